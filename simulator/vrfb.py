@@ -74,6 +74,10 @@ C_I_DISCHARGE = 4  # discharge block: electrolyte current [A] at the AC command 
 N_FIXED_COLUMNS = 4
 
 OCV_SOC_EPS = 1e-6  # the Nernst OCV diverges at SOC 0 and 1: the tables clamp the SOC to [eps, 1 - eps]
+IDLE_DEADBAND_W = 1e-3
+"""An AC command or inverter power closer to 0 than this [W] is idle: no current, pumps off. One value for
+the simulator and the software plant: a first-order lag that decays toward 0 W never reaches it exactly,
+and a battery 'operating' at 1e-300 W would drain its SOC through the pumps and the shunt current."""
 
 
 @dataclass(frozen=True)
@@ -535,27 +539,33 @@ def _command(soc: float, p_ac_cmd_w: float, tables: FloatArray) -> tuple[float, 
     # The power axis is fixed (a fraction of the inverter limit), so the column follows from the command
     # alone and only the row depends on the SOC; the clipping is a branch, taken rarely, so that the
     # SOC -> SOC dependency chain of a simulation stays short.
-    if cmd > 0.0:
+    if cmd >= IDLE_DEADBAND_W:
         column = C_I_DISCHARGE
         p_dis = tables[row, C_P_DISCHARGE_MAX_W]
         p_dis += w * (tables[row + 1, C_P_DISCHARGE_MAX_W] - p_dis)
         if cmd > p_dis:
             cmd = p_dis
-            if not cmd > 0.0:  # nothing available
+            if not cmd >= IDLE_DEADBAND_W:  # nothing available
                 return 0.0, 0.0
             return cmd, _interpolate(row, w, column, cmd * tables[0, H_Y_PER_W_DISCHARGE], tables)
         return cmd, _interpolate(row, w, column, cmd * tables[0, H_Y_PER_W_DISCHARGE], tables)
-    if cmd < 0.0:
+    if cmd <= -IDLE_DEADBAND_W:
         column = C_I_DISCHARGE + int(tables[0, H_N_POWER])
         p_ch = tables[row, C_P_CHARGE_MAX_W]
         p_ch += w * (tables[row + 1, C_P_CHARGE_MAX_W] - p_ch)
         if cmd < -p_ch:
             cmd = -p_ch
-            if not cmd < 0.0:
+            if not cmd <= -IDLE_DEADBAND_W:
                 return 0.0, 0.0
             return cmd, _interpolate(row, w, column, -cmd * tables[0, H_Y_PER_W_CHARGE], tables)
         return cmd, _interpolate(row, w, column, -cmd * tables[0, H_Y_PER_W_CHARGE], tables)
-    return 0.0, 0.0  # 0 W or NaN: idle, pumps off
+    return 0.0, 0.0  # within the idle deadband, or NaN: idle, pumps off
+
+
+@numba.njit(cache=True, inline="always")
+def idle_or(p_ac_w: float) -> float:
+    """An inverter's AC power [W] as delivered: 0 within the idle deadband."""
+    return p_ac_w if abs(p_ac_w) >= IDLE_DEADBAND_W else 0.0
 
 
 @numba.njit(cache=True)
@@ -672,6 +682,19 @@ class VrfbModel:
         """
         p_ch, p_dis = available_power(_checked_soc(soc), self.tables)
         return float(p_ch), float(p_dis)
+
+    def available_power_series(self, soc: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """`available_power` for a series of SOCs [-] (NaN gives 0 W): (charge, discharge) [W]."""
+        s = np.asarray(soc, dtype=np.float64)
+        grid = np.linspace(0.0, 1.0, int(self.tables[0, H_N_SOC]))
+        body = self.tables[1:]
+        x = np.clip(np.nan_to_num(s, nan=0.0), 0.0, 1.0)
+        p_ch = np.interp(x, grid, body[:, C_P_CHARGE_MAX_W])
+        p_dis = np.interp(x, grid, body[:, C_P_DISCHARGE_MAX_W])
+        nan = np.isnan(s)
+        p_ch[nan] = 0.0
+        p_dis[nan] = 0.0
+        return p_ch, p_dis
 
     def advance(self, soc: float, p_ac_cmd_w: float, dt_s: float) -> tuple[float, float]:
         """(soc_next [-], p_ac_metered_w [W]) after delivering the command for `dt_s` [s]; see `advance`.
