@@ -1,8 +1,9 @@
 """Benchmark: one year at the 2 s period (15,768,000 steps) per strategy, decision core + full VRFB model.
 
-Prints one JSON line per strategy:
-{"bench": "simulate_year", "strategy": "scm-rr", "steps": 15768000, "wall_s": ..., "steps_per_s": ...,
- "peak_rss_mb": ...}
+Every strategy runs with each battery response (lagged, the default, and ideal) and each ramp-control
+method of the ramp strategies (limiter, the default, and paper). Prints one JSON line per run:
+{"bench": "simulate_year", "strategy": "scm-rr", "ramp_method": "limiter", "response": "lagged",
+ "steps": 15768000, "wall_s": ..., "steps_per_s": ..., "peak_rss_mb": ...}
 
 The year is the embedded demo week repeated (its weather is cycled too). The compiled loop is warmed up
 on a short run first, so the figures are the simulation itself, not numba's one-off compilation.
@@ -18,7 +19,7 @@ import time
 import numpy as np
 
 from config import Strategy, load_config
-from simulator.engine import Forecast, simulate
+from simulator.engine import Forecast, Response, simulate
 from simulator.profiles import Profiles, demo_weather_path, demo_week, read_weather_file
 
 YEAR_STEPS = 365 * 43_200
@@ -51,27 +52,33 @@ def main() -> None:
         t_utc=profiles.t_utc[:1000], period_s=2.0, pv_w=profiles.pv_w[:1000], load_w=profiles.load_w[:1000],
         pv_source="", load_source="",
     )  # fmt: skip
-    for strategy in Strategy:
-        simulate(cfg, warm, strategy, forecast)
-        t0 = time.perf_counter()
-        result = simulate(cfg, profiles, strategy, forecast)
-        wall = time.perf_counter() - t0
-        steps = len(result.t_utc)
-        rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-        print(
-            json.dumps(
-                {
+    for kind in ("lagged", "ideal"):
+        response = Response.for_site(cfg, kind)
+        for strategy in Strategy:
+            for method in ("limiter", "paper") if strategy != Strategy.SCM else ("-",):
+                run_cfg = cfg
+                if method != "-":
+                    rc = cfg.setpoints.ramp_control.model_copy(update={"method": method})
+                    sp = cfg.setpoints.model_copy(update={"ramp_control": rc})
+                    run_cfg = cfg.model_copy(update={"setpoints": sp})
+                simulate(run_cfg, warm, strategy, forecast, response=response)
+                t0 = time.perf_counter()
+                result = simulate(run_cfg, profiles, strategy, forecast, response=response)
+                wall = time.perf_counter() - t0
+                steps = len(result.t_utc)
+                rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+                line = {
                     "bench": "simulate_year",
                     "strategy": strategy.value,
+                    "ramp_method": None if method == "-" else method,
+                    "response": kind,
                     "steps": steps,
                     "wall_s": round(wall, 3),
                     "steps_per_s": round(steps / wall),
                     "peak_rss_mb": round(rss_mb, 1),
                 }
-            ),
-            flush=True,
-        )
-        del result
+                print(json.dumps(line), flush=True)
+                del result
 
 
 if __name__ == "__main__":

@@ -25,11 +25,6 @@ class Strategy(enum.StrEnum):
     SCM_RR = "scm-rr"  # + PV ramp-rate control with a moving-average filter
     SCM_RR_WF = "scm-rr-wf"  # + night charging armed by a day-ahead weather forecast
 
-    @property
-    def code(self) -> int:
-        """The integer code used by the compiled decision core."""
-        return list(Strategy).index(self)
-
 
 def _hhmm(value: object) -> object:
     if isinstance(value, str):
@@ -88,6 +83,12 @@ class Battery(_Strict):
     ac_dc_efficiency: float = Field(0.88, gt=0, le=1, description="inverter AC/DC efficiency, each way [-]")
     standby_w: float = Field(30.0, ge=0, description="standby consumption of the battery system, AC side [W]")
     initial_soc: float = Field(0.30, ge=0, le=1, description="SOC at the start of a simulation [0..1]")
+    capacity_soc_span: float = Field(
+        0.85, gt=0, le=1, description="SOC span over which capacity_wh is delivered [0..1] (paper: 85 % DOD)"
+    )
+    dc_round_trip_efficiency: float = Field(
+        0.771, gt=0, le=1, description="battery round trip on the DC side [-] (paper: 77.1 +- 3.4 %)"
+    )
 
     @model_validator(mode="after")
     def _window(self) -> Battery:
@@ -95,11 +96,22 @@ class Battery(_Strict):
             raise ValueError(f"soc_min ({self.soc_min}) must be below soc_max ({self.soc_max})")
         return self
 
+    @property
+    def charge_ac_wh_per_soc(self) -> float:
+        """AC energy that raises the SOC from 0 to 1 on charge, estimated on the safe side [Wh]: the DC
+        energy a discharge delivers per unit of SOC, over the whole DC round trip and the inverter."""
+        dc_wh_per_soc = self.capacity_wh / self.capacity_soc_span
+        return dc_wh_per_soc / (self.dc_round_trip_efficiency * self.ac_dc_efficiency)
+
 
 class NightCharge(_Strict):
     """Night charging of strategy SCM+RR+WF (paper Fig. 5)."""
 
-    power_w: float = Field(2700.0, gt=0, description="constant AC charge power during the night charge [W]")
+    power_w: Annotated[float, Field(gt=0)] | Literal["auto"] = Field(
+        2700.0,
+        description="constant AC charge power during the night charge [W] (the paper's 2700 W), or auto: "
+        "the power that reaches target_soc by end_time from the SOC at the start, within the charge limit",
+    )
     decision_time: LocalTime = Field(dt.time(1, 30), description="local time of the forecast decision")
     start_time: LocalTime = Field(dt.time(2, 0), description="local time the charge may start")
     end_time: LocalTime = Field(dt.time(8, 0), description="local time the charge window ends")
@@ -132,6 +144,30 @@ def _after(t: int, origin: int) -> int:
     return (t - origin) % 86400
 
 
+class RampControl(_Strict):
+    """How SCM+RR and SCM+RR+WF control the PV ramps (docs/ramp-control.md)."""
+
+    method: Literal["limiter", "paper"] = Field(
+        "limiter",
+        description="limiter: bound the ramp of the grid exchange over as many cycles as an event lasts; "
+        "paper: Foles et al.'s flowchart (PV + battery follows the PV moving average on violating samples)",
+    )
+    soc_reserve: float = Field(
+        0.05,
+        ge=0,
+        lt=0.5,
+        description="limiter: SOC kept from self-consumption at each end of the battery's SOC window, for "
+        "ramp control only [0..1] (0.05 with a 0.20-0.70 window: SCM in 0.25-0.65)",
+    )
+    limiter_rate_fraction: float = Field(
+        0.9,
+        gt=0,
+        le=1,
+        description="limiter: the slope it allows the grid exchange, as a fraction of the ramp limit [-] "
+        "(below 1 so that measurement noise does not make a held ramp count as a violation)",
+    )
+
+
 class Setpoints(_Strict):
     """Operator setpoints of the strategy: what may be edited live."""
 
@@ -140,7 +176,10 @@ class Setpoints(_Strict):
     ramp_limit_pct_per_min: float = Field(
         10.0, gt=0, le=100, description="ramp-rate limit [%/min of the PV nameplate]"
     )
-    moving_average_window_s: float = Field(20.0, gt=0, le=3600, description="moving-average window [s]")
+    moving_average_window_s: float = Field(
+        20.0, gt=0, le=3600, description="moving-average window of the paper's ramp control [s]"
+    )
+    ramp_control: RampControl = RampControl()
     cloudy_weather_types: frozenset[int] = Field(
         frozenset({4, 5, 14, 16, 17, 18}),
         description="IPMA idWeatherType values that count as cloudy (paper Table 3, bold set)",
@@ -273,3 +312,13 @@ class Config(_Strict):
     observability: Observability = Observability()
     daemon: Daemon = Daemon()
     plant: Plant = Plant()
+
+    @model_validator(mode="after")
+    def _reserve_fits(self) -> Config:
+        b, rc = self.battery, self.setpoints.ramp_control
+        if rc.method == "limiter" and b.soc_min + rc.soc_reserve >= b.soc_max - rc.soc_reserve:
+            raise ValueError(
+                f"setpoints.ramp_control.soc_reserve ({rc.soc_reserve}) leaves no SOC window for "
+                f"self-consumption inside battery.soc_min..soc_max ({b.soc_min}..{b.soc_max})"
+            )
+        return self

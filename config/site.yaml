@@ -24,18 +24,24 @@ battery:                        # redT VRFB 5 kW / 60 kWh, Ingeteam inverters
   ac_dc_efficiency: 0.88        # measured
   standby_w: 30
   initial_soc: 0.30             # start of an offline simulation
+  capacity_soc_span: 0.85       # capacity_wh is delivered over this SOC span (85 % depth of discharge)
+  dc_round_trip_efficiency: 0.771   # measured 77.1 +- 3.4 %
 
 setpoints:
   strategy: scm-rr-wf           # scm | scm-rr | scm-rr-wf
   control_period_s: 2.0
   ramp_limit_pct_per_min: 10.0  # of the PV nameplate
-  moving_average_window_s: 20.0
+  ramp_control:
+    method: limiter             # limiter: bound the grid exchange's ramp | paper: the paper's flowchart
+    soc_reserve: 0.05           # SOC kept from SCM at each end of the window, for ramp control (SCM 25-65 %)
+    limiter_rate_fraction: 0.9  # the limiter ramps the grid at 90 % of the limit
+  moving_average_window_s: 20.0 # the paper method's PV moving average
   cloudy_weather_types: [4, 5, 14, 16, 17, 18]   # IPMA idWeatherType, paper Table 3 (bold)
   night_charge:
-    power_w: 2700
+    power_w: 2700               # the paper's constant power; auto: what reaches target_soc by end_time
     decision_time: "01:30"
     start_time: "02:00"
     end_time: "08:00"
     target_soc: 0.50
-    low_soc_trigger: null       # e.g. 0.22 also arms the charge when the SOC is near the lower limit
+    low_soc_trigger: null       # off; e.g. 0.22 also arms the charge when the SOC is near the lower limit
   fallback_power_w: 0

@@ -79,9 +79,10 @@ def _plant_fault(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    # The daemon runs the decision core's source as plain Python (about 15 us a cycle): numba's compiled
-    # code pays off over a simulated year, not for one step every 2 s, where it would cost ~60 MB of
-    # memory and a first cycle of up to 1.5 s spent compiling. The offline simulator keeps it compiled.
+    # The daemon runs the decision core's source as plain Python (about 8 us a call, with plain records:
+    # controller.decision.plain): numba's compiled code pays off over a simulated year, not for one step
+    # every 2 s, where it would cost ~60 MB of memory and a first cycle of up to 1.5 s spent compiling.
+    # The offline simulator keeps it compiled.
     os.environ.setdefault("NUMBA_DISABLE_JIT", "1")
     from controller.daemon.app import run_daemon_cli
 
@@ -141,6 +142,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--strategy", default="scm,scm-rr,scm-rr-wf", help="comma-separated strategies")
     p.add_argument("--timeseries", choices=["parquet", "csv", "none"], default="parquet")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument(
+        "--response",
+        choices=["lagged", "ideal"],
+        default="lagged",
+        help="how the battery answers: lagged (default: measure, then act, through the inverter's lag, "
+        "as the daemon lives it) or ideal (the command is delivered within its step, as in the paper)",
+    )
+    p.add_argument(
+        "--ramp-method",
+        metavar="limiter,paper",
+        help="ramp control of the ramp strategies (default: setpoints.ramp_control.method); two methods "
+        "run side by side",
+    )
     p.set_defaults(handler=_simulate)
 
     p = sub.add_parser("ramps", help="ramp-rate study of a PV profile (Table 1, Fig. 4b)")

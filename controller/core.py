@@ -1,36 +1,53 @@
 """The decision core: one pure step function for the three strategies (SCM, SCM+RR, SCM+RR+WF).
 
-`step` is compiled with numba so that the offline simulator runs a year at the 2 s period in seconds;
-the daemon calls the very same compiled function once per cycle (see `controller.decision` for the typed
-Python face of it). It does no I/O, reads no clock and never awaits: time comes in as `t_local_s`.
+`step` is written in the subset of Python numba compiles (`controller.jit`): the offline simulator calls it
+compiled, inside its own compiled loop, a year at the 2 s period in seconds; the daemon calls the same
+source once per cycle as plain Python, through `controller.decision.decide`. It does no I/O, reads no
+clock and never awaits: time comes in as `t_local_s`.
 
 Conventions, project-wide:
 - battery power is AC power at the inverter terminals [W], positive = discharge, negative = charge;
+- grid exchange is ``load - pv - battery`` [W], positive = import;
 - a measurement that is missing or untrusted is NaN;
 - `t_local_s` is the site's local wall-clock time as seconds since 1970-01-01 00:00 *local*
   (UTC seconds plus the UTC offset in force), so that `t_local_s % 86400` is the local time of day.
 
-State is a float64 vector (`new_state`) holding scalars then the moving-average ring buffer. `step`
-writes the successor state into that vector in place, so the simulator allocates nothing per step;
-`controller.decision.decide` wraps it as a pure function of (measurements, state, setpoints, now).
+The setpoints and the state have named, typed fields (`SETPOINTS`, `STATE`): compiled, one-element
+NumPy record arrays (cacheable by numba); in plain Python, a one-element list of an object with the same
+fields as attributes (`controller.decision.plain`). The moving-average ring buffer of the paper's method
+is an array of its own. `step` writes the successor state into `state` and `ring` in place, so the
+simulator allocates nothing per step; `controller.decision.decide` wraps it as a pure function.
+
+Ramp-rate control, two methods (``setpoints.ramp_control.method``):
+- ``limiter`` (default): bounds the ramp of the grid exchange. The base command (SCM, or the night charge)
+  defines the grid exchange it wants; each cycle the limiter moves its reference toward it by at most
+  ``limiter_rate_fraction x limit`` and commands the battery so the grid follows the reference, over as
+  many cycles as the event lasts, until they meet. SCM keeps ``soc_reserve`` at each end of the SOC window
+  for the limiter (Marcos et al. 2014; Martins et al. 2019).
+- ``paper``: the flowchart of Foles et al.: on a sample whose raw PV slope violates the limit the battery
+  makes PV + battery follow the PV moving average (their Eq. 2, corrected), SCM otherwise.
 """
 
 from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 import numpy.typing as npt
 
-# --- strategies --------------------------------------------------------------------------------------
+from controller.jit import njit
+
+# --- strategies and ramp-control methods (controller.decision maps the config's names to these) ----------
 STRATEGY_SCM = 0
 STRATEGY_SCM_RR = 1
 STRATEGY_SCM_RR_WF = 2
 
+METHOD_LIMITER = 0
+METHOD_PAPER = 1
+
 # --- modes (what the battery is doing this cycle) ----------------------------------------------------
 MODE_SCM = 0  # self-consumption: cover the deficit, absorb the surplus
-MODE_RAMP = 1  # ramp-rate control: follow the moving average of PV
+MODE_RAMP = 1  # ramp-rate control: the limiter holds the grid ramp, or PV + battery follows the PV average
 MODE_NIGHT_CHARGE = 2  # night charge at constant power
 MODE_FALLBACK = 3  # measurements missing or implausible: the configured safe command
 
@@ -46,7 +63,7 @@ REASON_MISSING_SOC = 7
 
 # --- flags (bit field) ---------------------------------------------------------------------------------
 FLAG_RAMP_VIOLATION = 1  # raw PV slope to the previous sample >= the limit (paper Eq. 1)
-FLAG_RAMP_CONTROLLED = 2  # ... and the battery was commanded the full smoothing power
+FLAG_RAMP_CONTROLLED = 2  # ... and the command, fully delivered, keeps the ramp rule (the paper's count)
 FLAG_CLIPPED = 4  # the command was reduced by the SOC window or a power limit
 
 # --- night-charge state machine -----------------------------------------------------------------------
@@ -55,217 +72,357 @@ NIGHT_ARMED = 1  # decided to charge; waiting for the start time
 NIGHT_CHARGING = 2
 NIGHT_DONE = 3  # charged to target, window ended, or decided not to charge
 
-# --- setpoint vector layout (float64) -------------------------------------------------------------------
-SP_STRATEGY = 0
-SP_NAMEPLATE_W = 1
-SP_PERIOD_S = 2
-SP_RAMP_LIMIT_PCT_MIN = 3
-SP_MA_SAMPLES = 4
-SP_SOC_MIN = 5
-SP_SOC_MAX = 6
-SP_CHARGE_MAX_W = 7
-SP_DISCHARGE_MAX_W = 8
-SP_NIGHT_POWER_W = 9
-SP_NIGHT_DECISION_S = 10  # local time of day [s]
-SP_NIGHT_START_S = 11  # seconds after the decision time
-SP_NIGHT_END_S = 12  # seconds after the decision time
-SP_NIGHT_TARGET_SOC = 13
-SP_LOW_SOC_TRIGGER = 14  # NaN = off
-SP_FALLBACK_W = 15
-SP_SIZE = 16
+ARMED_BY_NONE = 0
+ARMED_BY_FORECAST = 1
+ARMED_BY_LOW_SOC = 2
 
-# --- state vector layout (float64) ------------------------------------------------------------------------
-ST_PREV_T = 0  # t_local_s of the previous valid PV sample (NaN = none)
-ST_PREV_PV = 1
-ST_MA_SUM = 2
-ST_MA_COUNT = 3  # samples in the ring buffer
-ST_MA_HEAD = 4  # index of the next slot to write
-ST_MA_ADDS = 5  # additions since the sum was last recomputed exactly
-ST_NIGHT = 6  # NIGHT_* state
-ST_NIGHT_INDEX = 7  # which night (days since the epoch, counted from the decision time)
-ST_NIGHT_ARMED_BY = 8  # 0 = not armed, 1 = forecast, 2 = low SOC
-ST_HEADER = 9
+NO_NIGHT = np.iinfo(np.int64).min  # `night_index` before the first cycle
 
-GAP_PERIODS = 3.0  # a PV sample more than this many periods after the previous one starts afresh
+GAP_PERIODS = 3.0  # a sample more than this many periods after the previous one starts afresh
+AUTO_NIGHT_MARGIN = 1.15  # `power_w: auto` plans for 15 % more energy than the estimate needs
+AUTO_NIGHT_STEP = 1.05  # ... and raises its power when the plan needs 5 % more
+
+SETPOINTS = np.dtype(
+    [
+        ("strategy", np.int64),  # STRATEGY_*
+        ("ramp_method", np.int64),  # METHOD_*
+        ("nameplate_w", np.float64),  # PV nameplate [W]
+        ("period_s", np.float64),  # control period [s]
+        ("ramp_limit_pct_per_min", np.float64),  # [%/min of the nameplate]
+        ("limiter_rate_fraction", np.float64),  # the limiter's slope as a fraction of the limit [-]
+        ("ma_samples", np.int64),  # moving-average window of the paper's method [samples]
+        ("soc_min", np.float64),  # the SOC window [0..1]
+        ("soc_max", np.float64),
+        ("soc_reserve", np.float64),  # kept from SCM at each end of the window for the limiter [0..1]
+        ("charge_max_w", np.float64),  # inverter limits [W] (> 0)
+        ("discharge_max_w", np.float64),
+        ("night_power_w", np.float64),  # constant night-charge power [W]; NaN = auto
+        ("night_ac_wh_per_soc", np.float64),  # AC energy that raises the SOC from 0 to 1 [Wh] (for auto)
+        ("night_decision_s", np.float64),  # local time of day [s]
+        ("night_start_s", np.float64),  # seconds after the decision time
+        ("night_end_s", np.float64),  # seconds after the decision time
+        ("night_target_soc", np.float64),
+        ("low_soc_trigger", np.float64),  # NaN = off
+        ("fallback_w", np.float64),
+    ],
+    align=True,
+)
+
+STATE = np.dtype(
+    [
+        ("prev_t", np.float64),  # t_local_s of the previous valid PV sample (NaN = none)
+        ("prev_pv", np.float64),
+        ("ma_sum", np.float64),  # running sum of the ring buffer
+        ("ma_count", np.int64),  # samples in the ring buffer
+        ("ma_head", np.int64),  # index of the next slot to write
+        ("ma_adds", np.int64),  # additions since the sum was last recomputed exactly
+        ("night_phase", np.int64),  # NIGHT_*
+        ("night_index", np.int64),  # which night (days since the epoch, counted from the decision time)
+        ("night_armed_by", np.int64),  # ARMED_BY_*
+        ("night_power_w", np.float64),  # this night's power under `power_w: auto` [W] (NaN = not chosen)
+        ("grid_ref_w", np.float64),  # the limiter's grid-exchange reference [W] (NaN = none)
+        ("grid_ref_t", np.float64),  # t_local_s it was set at
+    ],
+    align=True,
+)
 
 FloatArray = npt.NDArray[np.float64]
+Record = np.recarray  # a one-element record array (SETPOINTS or STATE): attribute access, compiled or not
 
 
-def new_state(ma_samples: int) -> FloatArray:
-    """A fresh state vector for a moving average over `ma_samples` samples."""
-    state = np.zeros(ST_HEADER + int(ma_samples), dtype=np.float64)
-    state[ST_PREV_T] = np.nan
-    state[ST_NIGHT] = NIGHT_WAITING
-    state[ST_NIGHT_INDEX] = np.nan
+def new_setpoints() -> Record:
+    """A zeroed setpoint record; `controller.decision.setpoint_record` fills it from the configuration."""
+    return np.zeros(1, dtype=SETPOINTS).view(np.recarray)
+
+
+def new_state() -> Record:
+    """A fresh state: no previous sample, no night decided, no limiter reference."""
+    state = np.zeros(1, dtype=STATE).view(np.recarray)
+    s = state[0]
+    s["prev_t"] = np.nan
+    s["prev_pv"] = np.nan
+    s["night_phase"] = NIGHT_WAITING
+    s["night_index"] = NO_NIGHT
+    s["night_armed_by"] = ARMED_BY_NONE
+    s["night_power_w"] = np.nan
+    s["grid_ref_w"] = np.nan
+    s["grid_ref_t"] = np.nan
     return state
 
 
-@numba.njit(cache=True, inline="always")
+def new_ring(ma_samples: int) -> FloatArray:
+    """The moving-average ring buffer of the paper's method, `ma_samples` slots."""
+    return np.zeros(max(1, int(ma_samples)), dtype=np.float64)
+
+
+@njit(cache=True, inline="always")
 def _clip(
-    cmd: float, soc: float, p_charge_avail: float, p_discharge_avail: float, sp: FloatArray
+    cmd: float, soc: float, lo: float, hi: float, p_charge_avail: float, p_discharge_avail: float, sp: Record
 ) -> tuple[float, int]:
-    """Bound a command by the SOC window and the available power; return (command, reason)."""
-    max_dis = sp[SP_DISCHARGE_MAX_W]
+    """Bound a command by the SOC window [lo, hi] and the available power; return (command, reason).
+
+    A NaN SOC bounds by power only (the caller decides what an unknown SOC allows).
+    """
+    max_dis = sp.discharge_max_w
     if p_discharge_avail == p_discharge_avail and p_discharge_avail < max_dis:  # not NaN
         max_dis = max(p_discharge_avail, 0.0)
-    max_ch = sp[SP_CHARGE_MAX_W]
+    max_ch = sp.charge_max_w
     if p_charge_avail == p_charge_avail and p_charge_avail < max_ch:
         max_ch = max(p_charge_avail, 0.0)
     if cmd > 0.0:
-        if soc <= sp[SP_SOC_MIN]:
+        if soc <= lo:
             return 0.0, REASON_SOC_LOW
         if cmd > max_dis:
             return max_dis, REASON_POWER_LIMIT
     elif cmd < 0.0:
-        if soc >= sp[SP_SOC_MAX]:
+        if soc >= hi:
             return 0.0, REASON_SOC_HIGH
         if -cmd > max_ch:
             return -max_ch, REASON_POWER_LIMIT
     return cmd, REASON_NONE
 
 
-@numba.njit(cache=True, inline="always")
-def _push_pv(pv: float, t: float, sp: FloatArray, state: FloatArray) -> tuple[float, bool]:
-    """Add a PV sample; return (moving average incl. this sample, whether a previous sample is usable)."""
-    n = int(sp[SP_MA_SAMPLES])
-    prev_t = state[ST_PREV_T]
-    contiguous = prev_t == prev_t and 0.0 < t - prev_t <= GAP_PERIODS * sp[SP_PERIOD_S]
+@njit(cache=True, inline="always")
+def _push_pv(pv: float, contiguous: bool, sp: Record, st: Record, ring: FloatArray) -> float:
+    """Add a PV sample to the paper's moving average; return the average including this sample."""
+    n = sp.ma_samples
     if not contiguous:  # first sample, or after a gap: the filter restarts from this sample
-        state[ST_MA_SUM] = 0.0
-        state[ST_MA_COUNT] = 0.0
-        state[ST_MA_HEAD] = 0.0
-        state[ST_MA_ADDS] = 0.0
-    head = int(state[ST_MA_HEAD])
-    count = int(state[ST_MA_COUNT])
-    slot = ST_HEADER + head
+        st.ma_sum = 0.0
+        st.ma_count = 0
+        st.ma_head = 0
+        st.ma_adds = 0
+    head = st.ma_head
+    count = st.ma_count
     if count == n:
-        state[ST_MA_SUM] -= state[slot]
+        st.ma_sum -= ring[head]
     else:
         count += 1
-    state[slot] = pv
-    state[ST_MA_SUM] += pv
-    head = head + 1 if head + 1 < n else 0
-    state[ST_MA_HEAD] = head
-    state[ST_MA_COUNT] = count
-    adds = state[ST_MA_ADDS] + 1.0
+    ring[head] = pv
+    st.ma_sum += pv
+    st.ma_head = head + 1 if head + 1 < n else 0
+    st.ma_count = count
+    adds = st.ma_adds + 1
     if adds >= n:  # refresh the running sum now and then so rounding cannot accumulate
         total = 0.0
         for i in range(count):
-            total += state[ST_HEADER + i]
-        state[ST_MA_SUM] = total
-        adds = 0.0
-    state[ST_MA_ADDS] = adds
-    return state[ST_MA_SUM] / count, contiguous
+            total += ring[i]
+        st.ma_sum = total
+        adds = 0
+    st.ma_adds = adds
+    return float(st.ma_sum / count)
 
 
-@numba.njit(cache=True, inline="always")
-def _night(soc: float, forecast_cloudy: int, t: float, sp: FloatArray, state: FloatArray) -> bool:
+@njit(cache=True, inline="always")
+def _auto_night_power(soc: float, offset_s: float, p_charge_avail: float, sp: Record) -> float:
+    """`power_w: auto`: the constant power that reaches the target SOC by the window's end [W]."""
+    need_wh = max(sp.night_target_soc - soc, 0.0) * sp.night_ac_wh_per_soc * AUTO_NIGHT_MARGIN
+    left_s = max(sp.night_end_s - offset_s, sp.period_s)
+    power = need_wh * 3600.0 / left_s
+    cap = sp.charge_max_w
+    if p_charge_avail == p_charge_avail and 0.0 < p_charge_avail < cap:
+        cap = p_charge_avail
+    return float(min(power, cap))
+
+
+@njit(cache=True, inline="always")
+def _night(
+    soc: float, forecast_cloudy: int, p_charge_avail: float, t: float, sp: Record, st: Record
+) -> bool:
     """Advance the night-charge state machine; return True when this cycle must night-charge."""
-    since = t - sp[SP_NIGHT_DECISION_S]
-    night = math.floor(since / 86400.0)
+    since = t - sp.night_decision_s
+    night = int(math.floor(since / 86400.0))  # noqa: RUF046 - an int in numba too
     offset = since - night * 86400.0
-    if state[ST_NIGHT_INDEX] != night:  # a new night (NaN != anything): decide afresh
-        state[ST_NIGHT_INDEX] = night
-        state[ST_NIGHT] = NIGHT_WAITING
-        state[ST_NIGHT_ARMED_BY] = 0.0
-    phase = int(state[ST_NIGHT])
-    if offset >= sp[SP_NIGHT_END_S]:
+    if st.night_index != night:  # a new night: decide afresh
+        st.night_index = night
+        st.night_phase = NIGHT_WAITING
+        st.night_armed_by = ARMED_BY_NONE
+        st.night_power_w = np.nan
+    phase = st.night_phase
+    if offset >= sp.night_end_s:
         if phase != NIGHT_WAITING:
-            state[ST_NIGHT] = NIGHT_DONE
+            st.night_phase = NIGHT_DONE
         return False
     if phase == NIGHT_WAITING:
-        trigger = sp[SP_LOW_SOC_TRIGGER]
+        trigger = sp.low_soc_trigger
         if trigger == trigger and soc == soc and soc < trigger:
             phase = NIGHT_ARMED
-            state[ST_NIGHT_ARMED_BY] = 2.0
+            st.night_armed_by = ARMED_BY_LOW_SOC
         elif forecast_cloudy == 1:
             phase = NIGHT_ARMED
-            state[ST_NIGHT_ARMED_BY] = 1.0
+            st.night_armed_by = ARMED_BY_FORECAST
         elif forecast_cloudy == 0:
             phase = NIGHT_DONE
-    if phase == NIGHT_ARMED and offset >= sp[SP_NIGHT_START_S]:
+    if phase == NIGHT_ARMED and offset >= sp.night_start_s:
         phase = NIGHT_CHARGING
-    if phase == NIGHT_CHARGING and soc == soc and soc >= sp[SP_NIGHT_TARGET_SOC]:
+    if phase == NIGHT_CHARGING and soc == soc and soc >= sp.night_target_soc:
         phase = NIGHT_DONE
-    state[ST_NIGHT] = phase
-    return phase == NIGHT_CHARGING
+    if phase == NIGHT_CHARGING and sp.night_power_w != sp.night_power_w:  # auto
+        # Chosen at the start, then raised (never lowered) when the SOC falls behind the plan by more
+        # than AUTO_NIGHT_STEP: a few steps a night at most, each ramped by the limiter.
+        power = _auto_night_power(soc, offset, p_charge_avail, sp)
+        if st.night_power_w != st.night_power_w or power > st.night_power_w * AUTO_NIGHT_STEP:
+            st.night_power_w = power
+    st.night_phase = phase
+    return bool(phase == NIGHT_CHARGING)
 
 
-@numba.njit(cache=True)
+@njit(cache=True)
 def step(
     pv_w: float,
     load_w: float,
     soc: float,
     p_charge_avail_w: float,
     p_discharge_avail_w: float,
+    battery_w: float,
     forecast_cloudy: int,
     t_local_s: float,
-    sp: FloatArray,
-    state: FloatArray,
+    setpoints: Record,
+    state: Record,
+    ring: FloatArray,
 ) -> tuple[float, int, int, int]:
     """One control decision.
 
     Parameters
     ----------
-    pv_w : PV AC power [W], NaN if unknown.
+    pv_w : PV AC power [W], NaN (or any non-finite value) if unknown.
     load_w : building load [W] (grid import + PV + battery discharge), NaN if unknown.
     soc : battery state of charge [0..1], NaN if unknown.
     p_charge_avail_w, p_discharge_avail_w : the battery's SOC-dependent available AC power [W] (>= 0),
         NaN if the battery does not report it (the configured limits then apply alone).
+    battery_w : the battery's AC power as metered now [W], + = discharge, NaN if unknown: where the
+        limiter holds no reference (the first cycle, after a gap or a fallback) it starts from the grid
+        exchange as it is, ``load - pv - battery_w``.
     forecast_cloudy : the forecast for the local date of the coming decision time: 1 cloudy, 0 not
         cloudy, -1 not known yet.
     t_local_s : local wall-clock time [s since 1970-01-01 local].
-    sp : setpoint vector (`SP_*` layout), see `controller.decision.setpoint_vector`.
-    state : state vector from `new_state`; updated in place to the successor state.
+    setpoints : `SETPOINTS` record (one element), see `controller.decision.setpoint_record`.
+    state : `STATE` record (one element) from `new_state`; updated in place to the successor state.
+    ring : the paper method's moving-average buffer from `new_ring`; updated in place.
 
     Returns
     -------
     (battery command [W] + = discharge, MODE_*, REASON_*, FLAG_* bits)
     """
-    strategy = int(sp[SP_STRATEGY])
+    sp = setpoints[0]
+    st = state[0]
+    if not math.isfinite(pv_w):  # an infinity is as untrusted as a NaN
+        pv_w = np.nan
+    if not math.isfinite(load_w):
+        load_w = np.nan
+    if not math.isfinite(soc):
+        soc = np.nan
+    strategy = sp.strategy
+    ramp_control = strategy != STRATEGY_SCM
+    limiter = ramp_control and sp.ramp_method == METHOD_LIMITER
     flags = 0
     night = False
     if strategy == STRATEGY_SCM_RR_WF:
-        night = _night(soc, forecast_cloudy, t_local_s, sp, state)
+        night = _night(soc, forecast_cloudy, p_charge_avail_w, t_local_s, sp, st)
 
     pv_ok = pv_w == pv_w
     ma = 0.0
-    contiguous = False
-    prev_pv = state[ST_PREV_PV]
     if pv_ok:
-        ma, contiguous = _push_pv(pv_w, t_local_s, sp, state)
+        prev_t = st.prev_t
+        contiguous = prev_t == prev_t and 0.0 < t_local_s - prev_t <= GAP_PERIODS * sp.period_s
         if contiguous:
-            dt_min = (t_local_s - state[ST_PREV_T]) / 60.0
-            rr = (pv_w - prev_pv) / sp[SP_NAMEPLATE_W] / dt_min * 100.0  # paper Eq. (1) [%/min]
-            if abs(rr) >= sp[SP_RAMP_LIMIT_PCT_MIN]:
+            dt_min = (t_local_s - prev_t) / 60.0
+            rr = (pv_w - st.prev_pv) / sp.nameplate_w / dt_min * 100.0  # paper Eq. (1) [%/min]
+            if abs(rr) >= sp.ramp_limit_pct_per_min:
                 flags |= FLAG_RAMP_VIOLATION
-        state[ST_PREV_T] = t_local_s
-        state[ST_PREV_PV] = pv_w
+        if ramp_control and not limiter:
+            ma = _push_pv(pv_w, contiguous, sp, st, ring)
+        st.prev_t = t_local_s
+        st.prev_pv = pv_w
 
-    if soc != soc:
-        return sp[SP_FALLBACK_W], MODE_FALLBACK, REASON_MISSING_SOC, flags
+    soc_min, soc_max = sp.soc_min, sp.soc_max
+    if soc != soc:  # nothing is known of the SOC window: the fallback, within the power limits
+        st.grid_ref_w = np.nan
+        cmd, _ = _clip(sp.fallback_w, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
+        return cmd, MODE_FALLBACK, REASON_MISSING_SOC, flags
 
     if night:
-        cmd, reason = _clip(-sp[SP_NIGHT_POWER_W], soc, p_charge_avail_w, p_discharge_avail_w, sp)
-        if reason != REASON_NONE:
-            flags |= FLAG_CLIPPED
-        return cmd, MODE_NIGHT_CHARGE, reason, flags
-
-    if not pv_ok or load_w != load_w:
-        cmd, reason = _clip(sp[SP_FALLBACK_W], soc, p_charge_avail_w, p_discharge_avail_w, sp)
+        power = sp.night_power_w if sp.night_power_w == sp.night_power_w else st.night_power_w
+        base, reason = _clip(-power, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
+        mode = MODE_NIGHT_CHARGE
+        if not limiter or load_w != load_w or not pv_ok:  # no grid reference to hold without meters
+            st.grid_ref_w = np.nan
+            if reason != REASON_NONE:
+                flags |= FLAG_CLIPPED
+            return base, mode, reason, flags
+    elif not pv_ok or load_w != load_w:
+        st.grid_ref_w = np.nan
+        cmd, reason = _clip(sp.fallback_w, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
         return cmd, MODE_FALLBACK, REASON_MISSING_PV if not pv_ok else REASON_MISSING_LOAD, flags
+    else:
+        if ramp_control and not limiter:
+            return _paper(pv_w, load_w, soc, p_charge_avail_w, p_discharge_avail_w, ma, flags, sp)
+        lo, hi = soc_min, soc_max
+        if limiter:  # SCM leaves the reserve at each end of the window to the limiter
+            lo, hi = soc_min + sp.soc_reserve, soc_max - sp.soc_reserve
+        base, reason = _clip(load_w - pv_w, soc, lo, hi, p_charge_avail_w, p_discharge_avail_w, sp)
+        mode = MODE_SCM
+        if not limiter:
+            if reason != REASON_NONE:
+                flags |= FLAG_CLIPPED
+            return base, mode, reason, flags
 
+    # The limiter: the grid exchange follows the base command's at no more than the limiter's slope.
+    target = load_w - pv_w - base
+    ref = st.grid_ref_w
+    elapsed = t_local_s - st.grid_ref_t
+    if not (ref == ref and 0.0 < elapsed <= GAP_PERIODS * sp.period_s):
+        # first cycle, or after a gap or a fallback: start from the grid exchange as it is now
+        ref = load_w - pv_w - battery_w if math.isfinite(battery_w) else target
+        elapsed = sp.period_s
+    per_min_w = sp.limiter_rate_fraction * sp.ramp_limit_pct_per_min / 100.0 * sp.nameplate_w
+    slope_w = per_min_w * elapsed / 60.0
+    if target > ref + slope_w:
+        ref += slope_w
+    elif target < ref - slope_w:
+        ref -= slope_w
+    else:
+        ref = target
+    cmd = base
+    if ref != target:
+        cmd, held = _clip(
+            load_w - pv_w - ref, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp
+        )
+        mode = MODE_RAMP
+        reason = held
+        if held != REASON_NONE:  # the battery cannot hold the ramp fully: the reference follows it
+            ref = load_w - pv_w - cmd
+    if reason != REASON_NONE:
+        flags |= FLAG_CLIPPED
+    if flags & FLAG_RAMP_VIOLATION and (mode != MODE_RAMP or reason == REASON_NONE):
+        flags |= FLAG_RAMP_CONTROLLED  # the grid exchange commanded moves within the limit
+    st.grid_ref_w = ref
+    st.grid_ref_t = t_local_s
+    return cmd, mode, reason, flags
+
+
+@njit(cache=True, inline="always")
+def _paper(
+    pv_w: float,
+    load_w: float,
+    soc: float,
+    p_charge_avail_w: float,
+    p_discharge_avail_w: float,
+    ma: float,
+    flags: int,
+    sp: Record,
+) -> tuple[float, int, int, int]:
+    """The paper's flowchart (Fig. 5): smoothing on the violating samples only, SCM otherwise."""
+    soc_min, soc_max = sp.soc_min, sp.soc_max
     ramp_reason = REASON_NONE
-    if strategy != STRATEGY_SCM and flags & FLAG_RAMP_VIOLATION:
+    if flags & FLAG_RAMP_VIOLATION:
         rr_cmd = ma - pv_w  # corrected Eq. (2): PV + battery follows the moving average
-        cmd, reason = _clip(rr_cmd, soc, p_charge_avail_w, p_discharge_avail_w, sp)
+        cmd, reason = _clip(rr_cmd, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
         if reason == REASON_NONE:
             return cmd, MODE_RAMP, REASON_NONE, flags | FLAG_RAMP_CONTROLLED
         if reason == REASON_POWER_LIMIT:  # smooth as much as the battery can
             return cmd, MODE_RAMP, reason, flags | FLAG_CLIPPED
         ramp_reason = REASON_RAMP_INFEASIBLE  # the SOC window forbids this direction: fall back to SCM
-
-    cmd, reason = _clip(load_w - pv_w, soc, p_charge_avail_w, p_discharge_avail_w, sp)
+    cmd, reason = _clip(load_w - pv_w, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
     if reason != REASON_NONE:
         flags |= FLAG_CLIPPED
     if ramp_reason != REASON_NONE:

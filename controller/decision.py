@@ -1,4 +1,4 @@
-"""The typed Python face of the decision core: modes, reasons, setpoint vectors and a pure `decide`."""
+"""The typed Python face of the decision core: modes, reasons, setpoints, state and a pure `decide`."""
 
 from __future__ import annotations
 
@@ -7,11 +7,14 @@ import enum
 import math
 import zoneinfo
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
-from config.schema import Battery, Config, Setpoints, Site
+from config.schema import Battery, Config, Setpoints, Site, Strategy
 from controller import core
+from controller.jit import COMPILED
 
 
 class Mode(enum.IntEnum):
@@ -56,6 +59,86 @@ class Measurements:
     soc: float | None
     p_charge_avail_w: float | None = None
     p_discharge_avail_w: float | None = None
+    battery_w: float | None = None  # metered AC power, + = discharge
+
+
+STRATEGY_CODES: dict[Strategy, int] = {
+    Strategy.SCM: core.STRATEGY_SCM,
+    Strategy.SCM_RR: core.STRATEGY_SCM_RR,
+    Strategy.SCM_RR_WF: core.STRATEGY_SCM_RR_WF,
+}
+METHOD_CODES: dict[str, int] = {"limiter": core.METHOD_LIMITER, "paper": core.METHOD_PAPER}
+
+
+def _plain_type(dtype: np.dtype[Any], name: str) -> type:
+    """A class with one slot per field of a record dtype: plain-Python attribute access, about a hundred
+    times faster than a NumPy record's when the core runs uncompiled."""
+
+    def copy(self: Any) -> Any:
+        other = object.__new__(type(self))
+        for field in names:
+            setattr(other, field, getattr(self, field))
+        return other
+
+    names = tuple(dtype.names or ())
+    return type(name, (), {"__slots__": names, "copy": copy, "__doc__": f"a plain {name} record"})
+
+
+_PLAIN_TYPES = {id(core.SETPOINTS): _plain_type(core.SETPOINTS, "Setpoints"),
+                id(core.STATE): _plain_type(core.STATE, "State")}  # fmt: skip
+
+
+def plain(record: npt.NDArray[Any]) -> list[Any]:
+    """A record array as the plain-Python core takes it: a one-element list of an object with the same
+    fields, as Python ints and floats."""
+    dtype = core.SETPOINTS if record.dtype == core.SETPOINTS else core.STATE
+    obj: Any = object.__new__(_PLAIN_TYPES[id(dtype)])
+    row = record[0]
+    for name in record.dtype.names or ():
+        setattr(obj, name, row[name].item())
+    return [obj]
+
+
+def for_core(record: core.Record) -> Any:
+    """A setpoint or state record in the form `core.step` takes in this process: the record array when
+    the core is compiled, `plain` otherwise."""
+    return record if COMPILED else plain(record)
+
+
+@dataclass(frozen=True, slots=True)
+class CoreState:
+    """The core's state between cycles: the scalar record and the paper method's ring buffer, in the form
+    `core.step` takes in this process (`for_core`)."""
+
+    record: Any  # core.Record when compiled, a one-element list of a plain record otherwise
+    ring: Any  # core.FloatArray when compiled, a list of floats otherwise
+
+    @classmethod
+    def fresh(cls, ma_samples: int) -> CoreState:
+        ring = core.new_ring(ma_samples)
+        return cls(for_core(core.new_state()), ring if COMPILED else ring.tolist())
+
+    def copy(self) -> CoreState:
+        return CoreState([self.record[0].copy()] if isinstance(self.record, list) else self.record.copy(),
+                         self.ring.copy())  # fmt: skip
+
+    def with_ring(self, ma_samples: int) -> CoreState:
+        """This state with a fresh ring of `ma_samples` (a changed window): the filter restarts, the
+        night-charge and limiter state carry on."""
+        state = self.copy()
+        row = state.record[0]
+        row.ma_sum, row.ma_count, row.ma_head, row.ma_adds, row.prev_t = 0.0, 0, 0, 0, math.nan
+        ring = core.new_ring(ma_samples)
+        return CoreState(state.record, ring if isinstance(self.ring, np.ndarray) else ring.tolist())
+
+    def field(self, name: str) -> Any:
+        value = getattr(self.record[0], name)
+        return value.item() if isinstance(value, np.generic) else value
+
+    def snapshot(self) -> bytes:
+        """The state's exact content, for comparisons."""
+        names = core.STATE.names or ()
+        return repr(([self.field(n) for n in names], [float(x) for x in self.ring])).encode()
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,48 +149,66 @@ class Decision:
     ramp_violation: bool
     ramp_controlled: bool
     clipped: bool
-    state: core.FloatArray  # the successor state
+    state: CoreState  # the successor state
 
     @property
     def night_phase(self) -> NightPhase:
-        return NightPhase(int(self.state[core.ST_NIGHT]))
+        return NightPhase(int(self.state.field("night_phase")))
 
     @property
     def moving_average_w(self) -> float | None:
-        count = self.state[core.ST_MA_COUNT]
-        return float(self.state[core.ST_MA_SUM] / count) if count else None
+        """The paper method's PV moving average [W]; None under the limiter or before a sample."""
+        count = int(self.state.field("ma_count"))
+        return float(self.state.field("ma_sum")) / count if count else None
+
+    @property
+    def grid_reference_w(self) -> float | None:
+        """The limiter's grid-exchange reference [W], + = import; None when it holds none."""
+        ref = float(self.state.field("grid_ref_w"))
+        return ref if math.isfinite(ref) else None
 
 
 def _seconds(t: dt.time) -> float:
     return float(t.hour * 3600 + t.minute * 60 + t.second)
 
 
-def setpoint_vector(setpoints: Setpoints, battery: Battery, site: Site) -> core.FloatArray:
-    """Flatten the validated configuration into the core's setpoint vector."""
-    sp = np.zeros(core.SP_SIZE, dtype=np.float64)
+def setpoint_record(setpoints: Setpoints, battery: Battery, site: Site) -> core.Record:
+    """Flatten the validated configuration into the core's setpoint record."""
+    sp = core.new_setpoints()
+    r = sp[0]
     nc = setpoints.night_charge
+    rc = setpoints.ramp_control
     decision_s = _seconds(nc.decision_time)
-    sp[core.SP_STRATEGY] = setpoints.strategy.code
-    sp[core.SP_NAMEPLATE_W] = site.pv.nameplate_w
-    sp[core.SP_PERIOD_S] = setpoints.control_period_s
-    sp[core.SP_RAMP_LIMIT_PCT_MIN] = setpoints.ramp_limit_pct_per_min
-    sp[core.SP_MA_SAMPLES] = setpoints.moving_average_samples
-    sp[core.SP_SOC_MIN] = battery.soc_min
-    sp[core.SP_SOC_MAX] = battery.soc_max
-    sp[core.SP_CHARGE_MAX_W] = battery.charge_power_max_w
-    sp[core.SP_DISCHARGE_MAX_W] = battery.discharge_power_max_w
-    sp[core.SP_NIGHT_POWER_W] = nc.power_w
-    sp[core.SP_NIGHT_DECISION_S] = decision_s
-    sp[core.SP_NIGHT_START_S] = (_seconds(nc.start_time) - decision_s) % 86400
-    sp[core.SP_NIGHT_END_S] = (_seconds(nc.end_time) - decision_s) % 86400
-    sp[core.SP_NIGHT_TARGET_SOC] = nc.target_soc
-    sp[core.SP_LOW_SOC_TRIGGER] = math.nan if nc.low_soc_trigger is None else nc.low_soc_trigger
-    sp[core.SP_FALLBACK_W] = setpoints.fallback_power_w
+    r["strategy"] = STRATEGY_CODES[setpoints.strategy]
+    r["ramp_method"] = METHOD_CODES[rc.method]
+    r["nameplate_w"] = site.pv.nameplate_w
+    r["period_s"] = setpoints.control_period_s
+    r["ramp_limit_pct_per_min"] = setpoints.ramp_limit_pct_per_min
+    r["limiter_rate_fraction"] = rc.limiter_rate_fraction
+    r["ma_samples"] = setpoints.moving_average_samples
+    r["soc_min"] = battery.soc_min
+    r["soc_max"] = battery.soc_max
+    r["soc_reserve"] = rc.soc_reserve
+    r["charge_max_w"] = battery.charge_power_max_w
+    r["discharge_max_w"] = battery.discharge_power_max_w
+    r["night_power_w"] = math.nan if nc.power_w == "auto" else nc.power_w
+    r["night_ac_wh_per_soc"] = battery.charge_ac_wh_per_soc
+    r["night_decision_s"] = decision_s
+    r["night_start_s"] = (_seconds(nc.start_time) - decision_s) % 86400
+    r["night_end_s"] = (_seconds(nc.end_time) - decision_s) % 86400
+    r["night_target_soc"] = nc.target_soc
+    r["low_soc_trigger"] = math.nan if nc.low_soc_trigger is None else nc.low_soc_trigger
+    r["fallback_w"] = setpoints.fallback_power_w
     return sp
 
 
-def config_setpoint_vector(config: Config) -> core.FloatArray:
-    return setpoint_vector(config.setpoints, config.battery, config.site)
+def config_setpoint_record(config: Config) -> core.Record:
+    return setpoint_record(config.setpoints, config.battery, config.site)
+
+
+def core_setpoints(config: Config) -> Any:
+    """The configuration's setpoints in the form `core.step` takes in this process (`for_core`)."""
+    return for_core(config_setpoint_record(config))
 
 
 def _nan(value: float | None) -> float:
@@ -116,12 +217,17 @@ def _nan(value: float | None) -> float:
 
 def decide(
     measurements: Measurements,
-    state: core.FloatArray,
-    sp: core.FloatArray,
+    state: CoreState,
+    sp: Any,
     t_local_s: float,
     forecast_cloudy: bool | None,
 ) -> Decision:
-    """Pure: the decision for one cycle and the successor state; `state` is left untouched."""
+    """Pure: the decision for one cycle and the successor state; `state` is left untouched.
+
+    `sp` is a setpoint record (`setpoint_record`), best already in this process's form (`for_core`).
+    """
+    if not COMPILED and isinstance(sp, np.ndarray):
+        sp = plain(sp)
     successor = state.copy()
     m = measurements
     cmd, mode, reason, flags = core.step(
@@ -130,10 +236,12 @@ def decide(
         _nan(m.soc),
         _nan(m.p_charge_avail_w),
         _nan(m.p_discharge_avail_w),
+        _nan(m.battery_w),
         -1 if forecast_cloudy is None else int(forecast_cloudy),
         float(t_local_s),
         sp,
-        successor,
+        successor.record,
+        successor.ring,
     )
     return Decision(
         command_w=float(cmd),
@@ -155,10 +263,10 @@ def local_seconds(t: dt.datetime, tz: zoneinfo.ZoneInfo) -> float:
     return t.timestamp() + offset.total_seconds()
 
 
-def night_date(t_local_s: float, sp: core.FloatArray) -> dt.date:
+def night_date(t_local_s: float, sp: Any) -> dt.date:
     """The local date whose decision time opens the night that `t_local_s` belongs to.
 
     This is the date whose forecast the core's `forecast_cloudy` input must describe.
     """
-    since = t_local_s - sp[core.SP_NIGHT_DECISION_S]
+    since = t_local_s - float(sp[0].night_decision_s)
     return dt.date(1970, 1, 1) + dt.timedelta(days=math.floor(since / 86400.0))

@@ -1,18 +1,22 @@
 """The offline simulation: the decision core and the VRFB model, step by step, over PV and load profiles.
 
 The loop is compiled with numba and calls `controller.core.step`, the very function the daemon calls each
-cycle, so a strategy exists once. The battery delivers each step's command over that step, within its
-SOC-dependent limits; the SOC the core sees is the model's SOC at the start of the step.
+cycle, so a strategy exists once. How the battery answers is a `Response`: ``ideal`` (the command is
+delivered within its step, the paper's assumption) or ``lagged`` (the default: measure, then act, through
+the inverter's first-order lag, as the daemon lives it; see docs/ramp-control.md).
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import functools
+import hashlib
 import math
+import sys
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import Any, Literal
 
 import numba
 import numpy as np
@@ -20,7 +24,7 @@ import numpy.typing as npt
 
 from config.schema import Config, Strategy
 from controller import core
-from controller.decision import setpoint_vector
+from controller.decision import CoreState, setpoint_record
 from simulator import vrfb
 from simulator.profiles import Profiles
 
@@ -30,6 +34,15 @@ Calendar = tuple[int, npt.NDArray[Any]]  # (first hour or night since the epoch,
 CHUNK_STEPS = 43_200  # one simulated day at 2 s: the unit of progress reporting
 
 
+@numba.njit(cache=True, inline="always")
+def _quantised(soc: float, per_unit: float) -> float:
+    """The SOC as a register with `per_unit` counts per unit SOC reads it (rounded half away from zero,
+    as `drivers.codec.encode` writes it); `per_unit` 0 = exact."""
+    if per_unit > 0.0:
+        return math.floor(soc * per_unit + 0.5) / per_unit
+    return soc
+
+
 @numba.njit(cache=True)
 def _simulate(
     pv_w: F64,
@@ -37,10 +50,16 @@ def _simulate(
     t_utc: F64,
     offsets: Calendar,
     nights: Calendar,
-    sp: F64,
-    state: F64,
+    sp: core.Record,
+    state: core.Record,
+    ring: F64,
     tables: F64,
     soc: float,
+    p_inverter: float,
+    lagged: bool,
+    lag_mean: float,
+    lag_end: float,
+    soc_per_unit: float,
     dt_s: float,
     start: int,
     stop: int,
@@ -49,26 +68,127 @@ def _simulate(
     out_soc: F64,
     out_mode: npt.NDArray[np.int8],
     out_flags: npt.NDArray[np.int8],
-) -> float:
+) -> tuple[float, float]:
     offset_first, offset_table = offsets
     night_first, night_table = nights
-    decision_s = sp[core.SP_NIGHT_DECISION_S]
+    decision_s = sp[0].night_decision_s
+    standby = tables[0, vrfb.H_STANDBY_W]
+    metered = vrfb.idle_or(p_inverter) - standby  # what the inverter's meter reads at the first step
     for k in range(start, stop):
         hour = int(math.floor(t_utc[k] / 3600.0))  # noqa: RUF046 - an int index in numba too
         t_local = t_utc[k] + offset_table[hour - offset_first]
         night = int(math.floor((t_local - decision_s) / 86400.0))  # noqa: RUF046
         cloudy = night_table[night - night_first]
         p_charge, p_discharge = vrfb.available_power(soc, tables)
+        if lagged:
+            metered = vrfb.idle_or(p_inverter) - standby
         cmd, mode, _reason, flags = core.step(
-            pv_w[k], load_w[k], soc, p_charge, p_discharge, cloudy, t_local, sp, state
-        )
+            pv_w[k], load_w[k], _quantised(soc, soc_per_unit), p_charge, p_discharge, metered, cloudy,
+            t_local, sp, state, ring,
+        )  # fmt: skip
         out_soc[k] = soc
-        soc, p_battery = vrfb.advance(soc, cmd, dt_s, tables)
+        if lagged:
+            # The meters read at the start of the step, before the command; over the step the inverter
+            # moves toward the command (clipped to what the battery gives) with a first-order lag.
+            out_battery[k] = metered
+            target = min(max(cmd, -p_charge), p_discharge)
+            soc, _ = vrfb.advance(soc, target + (p_inverter - target) * lag_mean, dt_s, tables)
+            p_inverter = target + (p_inverter - target) * lag_end
+        else:  # delivered within the step; the next step's meters see this one's power
+            soc, metered = vrfb.advance(soc, cmd, dt_s, tables)
+            out_battery[k] = metered
+            p_inverter = metered + standby
         out_cmd[k] = cmd
-        out_battery[k] = p_battery
         out_mode[k] = mode
         out_flags[k] = flags
-    return soc
+    return soc, p_inverter
+
+
+def drop_stale_cache(folder: Path, stem: str, sources: Iterable[Path]) -> bool:
+    """Delete numba's cached machine code ``<stem>.*.nbi/nbc`` in `folder` unless `sources` are unchanged.
+
+    numba keys a cached function on its own source file only: after an edit of `controller.core` or
+    `simulator.vrfb`, `_simulate` would otherwise load the machine code of the old decision core and
+    battery model, silently. A fingerprint of the sources, kept beside the cache, decides. Returns
+    whether it deleted (or found nothing to keep); a read-only folder is left alone.
+    """
+    digest = hashlib.sha256()
+    for source in sources:
+        digest.update(source.read_bytes())
+    stamp = folder / f"{stem}.deps.sha256"
+    try:
+        if stamp.is_file() and stamp.read_text(encoding="ascii") == digest.hexdigest():
+            return False
+        for stale in folder.glob(f"{stem}.*.nb[ic]"):
+            stale.unlink(missing_ok=True)
+        stamp.write_text(digest.hexdigest(), encoding="ascii")
+    except OSError:  # a read-only install: numba does not cache there either
+        return False
+    return True
+
+
+_cache_folder = getattr(getattr(_simulate, "_cache", None), "cache_path", None)
+if _cache_folder is not None:  # None: numba's JIT disabled
+    drop_stale_cache(
+        Path(_cache_folder),
+        Path(__file__).stem,
+        [Path(str(m.__file__)) for m in (core, vrfb, sys.modules[__name__])],
+    )
+
+
+@dataclass(frozen=True)
+class Response:
+    """How the simulated battery answers the controller.
+
+    ``ideal`` is the paper's assumption: the battery delivers each command over the step it is given in,
+    and the meters see it there. ``lagged`` is the real loop, as the daemon lives it against the plant or
+    the devices: the meters read at the start of a step, the command follows, and the inverter moves
+    toward it with a first-order lag of `time_constant_s`; the controller reads the SOC as the
+    inverter's register gives it (`soc_resolution`).
+    """
+
+    kind: Literal["ideal", "lagged"] = "lagged"
+    time_constant_s: float = 1.0
+    soc_resolution: float = 0.0  # [0..1] per count of the SOC register; 0 = exact
+
+    def describe(self) -> str:
+        if self.kind == "ideal":
+            return "ideal (the command is delivered within its step)"
+        step = 100.0 * self.soc_resolution
+        res = f"SOC read in steps of {step:g} %" if step else "SOC exact"
+        return f"lagged (measure, then act; first-order lag {self.time_constant_s:g} s; {res})"
+
+    @classmethod
+    def for_site(cls, config: Config, kind: str = "lagged") -> Response:
+        """The response of the configured site: the plant's inverter lag, the inverter map's SOC step."""
+        if kind not in ("ideal", "lagged"):
+            raise ValueError(f"unknown battery response {kind!r}; expected ideal or lagged")
+        if kind == "ideal":
+            return cls("ideal", 0.0, 0.0)
+        return cls(
+            "lagged",
+            float(config.plant.response_time_constant_s),
+            soc_register_resolution(config.devices.battery_inverter.map) or 0.0,
+        )
+
+
+def soc_register_resolution(map_name: str) -> float | None:
+    """The SOC step [0..1] of an inverter map's SOC register; None when the map's scale is dynamic
+    (a SunSpec scale factor) or the map names no SOC register."""
+    from drivers.devices import INVERTER_ROLES
+    from drivers.registermap import load_register_map
+
+    roles = INVERTER_ROLES.get(map_name)
+    if roles is None:
+        return None
+    try:
+        reg = load_register_map(map_name).get(roles.soc)
+    except Exception:  # an unknown map is the daemon's error to report, not the simulation's
+        return None
+    if reg.scale_register is not None:
+        return None
+    step = abs(reg.scale)
+    return step / 100.0 if reg.unit == "%" else step
 
 
 @dataclass(frozen=True)
@@ -124,13 +244,13 @@ def offset_calendar(t_utc: F64, tz: dt.tzinfo) -> Calendar:
     return first, table
 
 
-def night_calendar(t_utc: F64, offsets: Calendar, sp: F64, forecast: Forecast) -> Calendar:
+def night_calendar(t_utc: F64, offsets: Calendar, sp: core.Record, forecast: Forecast) -> Calendar:
     """The core's `forecast_cloudy` input for every night that `t_utc` spans (named by the local date of
     its decision time): 1 cloudy, 0 not, -1 no forecast. (first night since the epoch, table)."""
     if len(t_utc) == 0:
         return 0, np.full(1, -1, dtype=np.int64)
     _, table = offsets
-    decision_s = float(sp[core.SP_NIGHT_DECISION_S])
+    decision_s = float(sp[0]["night_decision_s"])
     lo, hi = float(t_utc.min()) + table.min(), float(t_utc.max()) + table.max()
     first = math.floor((lo - decision_s) / 86400.0)
     last = math.floor((hi - decision_s) / 86400.0)
@@ -163,28 +283,41 @@ def simulate(
     strategy: Strategy,
     forecast: Forecast,
     *,
+    response: Response | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> RunResult:
-    """Run one strategy over the profiles; `progress(n_steps_done)` is called after each chunk."""
+    """Run one strategy over the profiles; `progress(n_steps_done)` is called after each chunk.
+
+    `response` defaults to the site's lagged response (`Response.for_site`).
+    """
+    if response is None:
+        response = Response.for_site(config)
     setpoints = config.setpoints.model_copy(
         update={"strategy": strategy, "control_period_s": profiles.period_s}
     )
-    sp = setpoint_vector(setpoints, config.battery, config.site)
+    sp = setpoint_record(setpoints, config.battery, config.site)
     model = battery_model(vrfb.VrfbParams.from_battery(config.battery))
     n = len(profiles.t_utc)
     t_utc = np.ascontiguousarray(profiles.t_utc, dtype=np.float64)
     offsets = offset_calendar(t_utc, config.site.tz)
     nights = night_calendar(t_utc, offsets, sp, forecast)
-    state = core.new_state(setpoints.moving_average_samples)
+    state = CoreState.fresh(setpoints.moving_average_samples)
     out_cmd, out_battery, out_soc = np.empty(n), np.empty(n), np.empty(n)
     out_mode, out_flags = np.empty(n, dtype=np.int8), np.empty(n, dtype=np.int8)
     soc0 = soc = config.battery.initial_soc
     pv = np.ascontiguousarray(profiles.pv_w, dtype=np.float64)
     load = np.ascontiguousarray(profiles.load_w, dtype=np.float64)
+    dt_s = float(profiles.period_s)
+    tau = response.time_constant_s
+    lag_end = math.exp(-dt_s / tau) if tau > 0 else 0.0
+    lag_mean = tau / dt_s * (1.0 - lag_end) if tau > 0 else 0.0
+    per_unit = 1.0 / response.soc_resolution if response.soc_resolution > 0 else 0.0
+    p_inverter = 0.0
     for start in range(0, n, CHUNK_STEPS):
         stop = min(n, start + CHUNK_STEPS)
-        soc = _simulate(
-            pv, load, t_utc, offsets, nights, sp, state, model.tables, soc, profiles.period_s, start, stop,
+        soc, p_inverter = _simulate(
+            pv, load, t_utc, offsets, nights, sp, state.record, state.ring, model.tables, soc, p_inverter,
+            response.kind == "lagged", lag_mean, lag_end, per_unit, dt_s, start, stop,
             out_cmd, out_battery, out_soc, out_mode, out_flags,
         )  # fmt: skip
         if progress is not None:
@@ -208,6 +341,8 @@ def simulate(
             "load_source": profiles.load_source,
             "weather_source": forecast.source,
             "initial_soc": soc0,
+            "response": response.describe(),
+            "ramp_method": config.setpoints.ramp_control.method if strategy != Strategy.SCM else None,
         },
     )
 

@@ -9,7 +9,7 @@ import pytest
 
 from config import Config, ConfigError, default_config_path, load_config, parse_model
 from controller.daemon.config_watch import ConfigWatcher
-from controller.decision import setpoint_vector
+from controller.decision import setpoint_record
 
 
 def test_embedded_defaults_are_the_papers_site() -> None:
@@ -72,7 +72,7 @@ def test_live_edit_valid_is_applied_with_its_changes(tmp_path: Path) -> None:
     assert new is not None and new.setpoints.ramp_limit_pct_per_min == 5.0
     outcome = watcher.reload()  # unchanged since: nothing to apply
     assert outcome.applied == {}
-    assert setpoint_vector(new.setpoints, new.battery, new.site)[3] == 5.0
+    assert setpoint_record(new.setpoints, new.battery, new.site)[0].ramp_limit_pct_per_min == 5.0
 
 
 def test_live_edit_invalid_is_refused_and_setpoints_stay(tmp_path: Path) -> None:

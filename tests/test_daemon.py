@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import datetime as dt
+import itertools
 import json
 import os
 import signal
@@ -388,8 +389,9 @@ async def test_a_restart_during_the_night_charge_resumes_from_the_persisted_deci
                      control_port=0) as plant:  # fmt: skip
         cfg = write_yaml(tmp_path / "site.yaml", config_doc(plant, data, ipma.base_url, "scm-rr-wf"))
         async with daemon(cfg, tmp_path / "first.log") as first:
-            charge_start = dt.datetime(2018, 1, 3, 2, 0, 30, tzinfo=dt.UTC).timestamp()
-            await wait_for("the night charge", lambda: plant.state.t_utc >= charge_start, first)
+            # the limiter ramps the grid from SCM's discharge to the charge at 10 %/min: minutes, not one step
+            charged = dt.datetime(2018, 1, 3, 2, 10, tzinfo=dt.UTC).timestamp()
+            await wait_for("the night charge", lambda: plant.state.t_utc >= charged, first)
             assert plant.state.setpoint_w == -2700.0
             assert await first.stop() == 0, first.log_text()
     decided = first.events("forecast.decision")
@@ -411,8 +413,10 @@ async def test_a_restart_during_the_night_charge_resumes_from_the_persisted_deci
 
     second_rows = [r for r in rows(data / "telemetry.sqlite") if r["t_utc"] >= again.timestamp()]
     assert len(second_rows) == 15
-    assert all(r["mode"] == "night-charge" and r["forecast_cloudy"] == 1 for r in second_rows[1:])
-    assert second_rows[-1]["battery_cmd_w"] == -2700.0
+    # the charge resumes at once, ramped in by the limiter from the grid as the restart left it
+    assert all(r["mode"] in ("ramp", "night-charge") and r["forecast_cloudy"] == 1 for r in second_rows[1:])
+    commands = [r["battery_cmd_w"] for r in second_rows[1:]]
+    assert all(b < a < 0 for a, b in itertools.pairwise(commands))
     assert not second.events("forecast.decision"), "the persisted decision was used, IPMA not asked again"
 
 

@@ -18,7 +18,6 @@ from apscheduler.schedulers.asyncio import AsyncIOScheduler
 from apscheduler.triggers.cron import CronTrigger
 
 from config.schema import Config
-from controller import core
 from controller import decision as core_api
 from controller.daemon.forecast import (
     DECISIONS_FILE,
@@ -231,12 +230,12 @@ async def test_restart_during_a_night_charge_resumes_it(ipma_server: IpmaServer,
     assert ipma_server.hits() == 1
     assert [e["event"] for e in logs] == ["forecast.restored"]
 
-    sp = core_api.config_setpoint_vector(config)
+    sp = core_api.config_setpoint_record(config)
     t_local = core_api.local_seconds(now, LISBON)
     night = core_api.night_date(t_local, sp)
     assert night == NIGHT and second.cloudy_for(night) is True
     # the core starts afresh after the restart, too; at 03:00 it charges straight away
-    fresh = core.new_state(config.setpoints.moving_average_samples)
+    fresh = core_api.CoreState.fresh(config.setpoints.moving_average_samples)
     cycle = core_api.decide(
         core_api.Measurements(pv_w=0.0, load_w=400.0, soc=0.30), fresh, sp, t_local, second.cloudy_for(night)
     )

@@ -9,7 +9,7 @@ from structlog.testing import capture_logs
 
 from config import Config, Strategy
 from controller.daemon.loop import ControlLoop, CycleRecord
-from controller.decision import Decision
+from controller.decision import Decision, NightPhase
 from tests.fakes import FakeClock, FakeInverter, FakeMeter
 
 
@@ -23,10 +23,16 @@ class Recorder:
         self.overran.append(overran)
 
 
-def make_loop(config: Config | None = None) -> tuple[ControlLoop, FakeClock, FakeMeter, FakeMeter, FakeInverter, Recorder]:
+def make_loop(
+    config: Config | None = None, strategy: Strategy | None = None
+) -> tuple[ControlLoop, FakeClock, FakeMeter, FakeMeter, FakeInverter, Recorder]:
     if config is None:  # fakes hold their values still: no frozen-value detection unless a test wants it
         base = Config()
         config = base.model_copy(update={"daemon": base.daemon.model_copy(update={"stale_after_s": 1e9})})
+    if strategy is not None:  # the fake meters do not answer the battery: SCM where a test needs them not to
+        config = config.model_copy(
+            update={"setpoints": config.setpoints.model_copy(update={"strategy": strategy})}
+        )
     clock = FakeClock()
     pv, grid, inv = FakeMeter(clock, 1000.0), FakeMeter(clock, 500.0), FakeInverter(clock)
     rec = Recorder()
@@ -64,7 +70,7 @@ async def test_an_overrun_is_counted_and_the_schedule_skips_ahead() -> None:
 
 
 async def test_scm_command_from_measured_grid_pv_and_battery() -> None:
-    loop, clock, pv, grid, inv, rec = make_loop()
+    loop, clock, pv, grid, inv, rec = make_loop(strategy=Strategy.SCM)
     inv.power_w = 200.0  # discharging 200 W already; grid imports 500 W, PV gives 1000 W: load 1700 W
     await run_cycles(loop, 1)
     r = rec.records[0]
@@ -73,8 +79,18 @@ async def test_scm_command_from_measured_grid_pv_and_battery() -> None:
     assert inv.commands == [700.0]
 
 
-async def test_a_meter_that_stops_answering_gives_the_fallback_logged_once() -> None:
+async def test_the_limiter_starts_from_the_grid_exchange_as_measured() -> None:
+    """First cycle of the default strategy: SCM wants the grid at 0 W, it is at 500 W: the limiter ramps
+    it from there instead of stepping (0.9 x 10 %/min of 6740 W = 20.22 W per 2 s cycle)."""
     loop, clock, pv, grid, inv, rec = make_loop()
+    inv.power_w = 200.0
+    await run_cycles(loop, 1)
+    r = rec.records[0]
+    assert r.mode == "ramp" and r.battery_cmd_w == pytest.approx(200.0 + 0.9 * 0.1 * 6740.0 * 2.0 / 60.0)
+
+
+async def test_a_meter_that_stops_answering_gives_the_fallback_logged_once() -> None:
+    loop, clock, pv, grid, inv, rec = make_loop(strategy=Strategy.SCM)
     with capture_logs() as logs:
         await run_cycles(loop, 1)
         pv.fail = True
@@ -148,10 +164,10 @@ async def test_a_live_edit_applies_at_the_next_cycle_boundary() -> None:
 
 async def test_a_new_filter_window_keeps_the_night_state() -> None:
     loop, *_ = make_loop()
-    loop.state[6] = 2.0  # NIGHT_CHARGING
+    loop.state.record[0].night_phase = NightPhase.CHARGING
     sp = Config().setpoints.model_copy(update={"moving_average_window_s": 60.0})
     loop.apply_config(Config().model_copy(update={"setpoints": sp}))
-    assert len(loop.state) == 9 + 30 and loop.state[6] == 2.0
+    assert len(loop.state.ring) == 30 and loop.state.field("night_phase") == NightPhase.CHARGING
 
 
 @pytest.mark.parametrize("strategy", list(Strategy))

@@ -25,9 +25,16 @@ from typing import Any, Protocol, TypeVar
 import structlog
 
 from config.schema import Config
-from controller import core
 from controller.daemon.clock import Clock
-from controller.decision import Decision, Measurements, decide, local_seconds, night_date, setpoint_vector
+from controller.decision import (
+    CoreState,
+    Decision,
+    Measurements,
+    core_setpoints,
+    decide,
+    local_seconds,
+    night_date,
+)
 from drivers.protocols import BatteryInverter, BatteryReading, MeterReading, PowerMeter
 
 log = structlog.get_logger("vrfb_ems.loop")
@@ -128,8 +135,8 @@ class ControlLoop:
         self._faults = FaultLog()
         self._freeze: dict[str, _Freeze] = {}
         self.config = config
-        self.sp = setpoint_vector(config.setpoints, config.battery, config.site)
-        self.state = core.new_state(config.setpoints.moving_average_samples)
+        self.sp = core_setpoints(config)
+        self.state = CoreState.fresh(config.setpoints.moving_average_samples)
         self.last_command_w: float = 0.0
         self._clock_failing = False
 
@@ -138,12 +145,10 @@ class ControlLoop:
         """Take new setpoints at a cycle boundary; the filter restarts only if its window changed."""
         old_n = self.config.setpoints.moving_average_samples
         self.config = config
-        self.sp = setpoint_vector(config.setpoints, config.battery, config.site)
+        self.sp = core_setpoints(config)
         new_n = config.setpoints.moving_average_samples
         if new_n != old_n:
-            fresh = core.new_state(new_n)
-            fresh[core.ST_NIGHT : core.ST_HEADER] = self.state[core.ST_NIGHT : core.ST_HEADER]
-            self.state = fresh
+            self.state = self.state.with_ring(new_n)
 
     @property
     def period_s(self) -> float:
@@ -225,7 +230,8 @@ class ControlLoop:
 
         t_local = local_seconds(dt.datetime.fromtimestamp(t_utc, tz=dt.UTC), self.config.site.tz)
         cloudy = self.forecast.cloudy_for(night_date(t_local, self.sp))
-        decision = decide(Measurements(pv_w, load_w, soc, p_ch, p_dis), self.state, self.sp, t_local, cloudy)
+        measured = Measurements(pv_w, load_w, soc, p_ch, p_dis, battery_w)
+        decision = decide(measured, self.state, self.sp, t_local, cloudy)
         self.state = decision.state
         command = decision.command_w
 
