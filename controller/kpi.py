@@ -336,9 +336,9 @@ def kpis(flows: EnergyFlows, ramps: RampCounts | None = None) -> dict[str, Any]:
     Returns
     -------
     dict
-        ``{"SCR", "SSR", "GRF", "BCR", "EG", "FGU", "TGU", "FBU", "TBU", "CRR"}`` -> float in 0..1 (SSR may
-        go below 0 when the grid charges the battery more than the PV covers the load) or None on a zero
-        denominator, plus ``"energy_wh"`` (`EnergyFlows.as_dict`) and ``"ramps"``
+        ``{"SCR", "SSR", "GRF", "BCR", "EG", "FGU", "TGU", "FBU", "TBU", "CRR", "CRR_commanded"}`` -> float
+        in 0..1 (SSR may go below 0 when the grid charges the battery more than the PV covers the load) or
+        None on a zero denominator, plus ``"energy_wh"`` (`EnergyFlows.as_dict`) and ``"ramps"``
         (`controller.ramps.RampCounts.as_dict`). JSON-ready.
 
     Notes
@@ -352,7 +352,9 @@ def kpis(flows: EnergyFlows, ramps: RampCounts | None = None) -> dict[str, Any]:
       the discharge share FBU / (FBU + TBU).
     - EG = E_from_grid / (E_from_grid + E_to_grid) (= FGU / GRF).
     - FGU, TGU, FBU, TBU = E_from_grid, E_to_grid, E_from_battery, E_to_battery over E_load.
-    - CRR = controlled / original violating ramps of the raw PV.
+    - CRR = raw-PV violations at which the grid exchange stayed within the limit / raw-PV violations
+      (the outcome); CRR_commanded = the paper's count, violations the core commanded away / raw-PV
+      violations (`controller.ramps.RampCounts`).
     """
     e_load = flows.e_load_wh
     e_grid = flows.e_from_grid_wh + flows.e_to_grid_wh
@@ -370,6 +372,7 @@ def kpis(flows: EnergyFlows, ramps: RampCounts | None = None) -> dict[str, Any]:
         "FBU": _ratio(flows.e_from_battery_wh, e_load),
         "TBU": _ratio(flows.e_to_battery_wh, e_load),
         "CRR": None if ramps is None else ramps.crr,
+        "CRR_commanded": None if ramps is None else ramps.crr_commanded,
         "energy_wh": flows.as_dict(),
         "ramps": None if ramps is None else ramps.as_dict(),
     }

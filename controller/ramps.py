@@ -1,4 +1,4 @@
-"""PV ramp-rate counting: three definitions of a violation, the controlled-ramps count and a moving average.
+"""PV ramp-rate counting: three definitions of a violation, the counts on the grid exchange, a moving average.
 
 A ramp rate is always Eq. (1) of Foles et al.: the change of power over a time difference, relative to the
 nameplate, in %/min::
@@ -19,7 +19,11 @@ The three definitions differ only in which two values are compared (see ``docs/k
     consecutive averages over back-to-back intervals of ``window`` seconds (EPRI / NREL style), the
     intervals counted from the first sample of the series.
 
-A violation is ``|RR| >= limit`` (the core's test). Everything here is vectorised numpy and allocates
+A violation is ``|RR| >= limit`` (the core's test). Ramps are counted on the series the world sees
+(`count_ramps`): the raw PV, the grid exchange (metered, or ``load - pv - battery``) and the PV + battery
+output with the delivered battery power. A raw-PV violation is *controlled* when the grid exchange stayed
+within the limit at the same comparison; the paper's own count, what the core commanded, is kept apart
+as ``commanded``. Everything here is vectorised numpy and allocates
 O(N): one year at 2 s (15.8 M samples) is counted in well under a second per definition.
 """
 
@@ -283,60 +287,146 @@ def count_violations(
     return int(np.count_nonzero(violations(p_w, dt_s, nameplate_w, limit_pct_per_min, definition, window_s)))
 
 
-def delivered_power(pv_w: npt.ArrayLike, battery_w: npt.ArrayLike, ramp_mode: npt.ArrayLike) -> FloatArray:
-    """The power the PV + battery system delivers as seen by the ramp-rate objective.
+class RampWatch:
+    """A measured series, one value per control cycle: does its slope to the previous value violate the
+    limit (Eq. 1, as the core tests the PV)? For the daemon's metered grid exchange, live."""
+
+    def __init__(self) -> None:
+        self._t: float | None = None
+        self._x: float | None = None
+
+    def update(
+        self, t_s: float, x: float | None, nameplate_w: float, limit_pct_per_min: float, max_gap_s: float
+    ) -> bool:
+        """Take the value at `t_s` [s]; True when it violates against the previous one (at most
+        `max_gap_s` earlier). A missing value (None or not finite) breaks the series."""
+        prev_t, prev_x = self._t, self._x
+        if x is None or not math.isfinite(x):
+            self._t = self._x = None
+            return False
+        self._t, self._x = t_s, x
+        if prev_t is None or prev_x is None or not 0.0 < t_s - prev_t <= max_gap_s:
+            return False
+        rr = (x - prev_x) / nameplate_w / ((t_s - prev_t) / 60.0) * 100.0
+        return abs(rr) >= limit_pct_per_min
+
+
+def _compared(x: FloatArray, dt_s: float, definition: Definition, window_s: float) -> FloatArray:
+    """Per comparison, the earlier value each later one is compared with (NaN where there is none):
+    samples for "paper" and "sliding-window", interval averages for "interval-average"."""
+    if definition == "interval-average":
+        avg = interval_averages(x, dt_s, window_s)
+        out = np.full(avg.size, np.nan)
+        out[1:] = avg[:-1]
+        return out
+    lag = 1 if definition == "paper" else window_samples(window_s, dt_s)
+    out = np.full(x.size, np.nan)
+    out[lag:] = x[:-lag]
+    return out
+
+
+def _per_comparison(x: FloatArray, dt_s: float, definition: Definition, window_s: float) -> FloatArray:
+    """The later value of each comparison: the sample itself, or the interval average."""
+    return interval_averages(x, dt_s, window_s) if definition == "interval-average" else x
+
+
+def _on_samples(hit: BoolArray, size: int, dt_s: float, definition: Definition, window_s: float) -> BoolArray:
+    """A per-comparison mask as a per-sample mask (intervals: at their first sample)."""
+    if definition != "interval-average":
+        return hit
+    mask = np.zeros(size, dtype=np.bool_)
+    mask[np.flatnonzero(hit) * window_samples(window_s, dt_s)] = True
+    return mask
+
+
+def infeasible_violations(
+    pv_w: npt.ArrayLike,
+    load_w: npt.ArrayLike,
+    grid_w: npt.ArrayLike,
+    charge_avail_w: npt.ArrayLike,
+    discharge_avail_w: npt.ArrayLike,
+    dt_s: float,
+    nameplate_w: float,
+    limit_pct_per_min: float,
+    definition: str = DEFAULT_DEFINITION,
+    window_s: float = DEFAULT_WINDOW_S,
+    standby_w: float = 0.0,
+) -> BoolArray:
+    """Where no battery power within the available limits could have kept the grid exchange within the limit.
 
     Parameters
     ----------
-    pv_w : array_like
-        PV AC power [W].
-    battery_w : array_like
-        Battery AC power [W], + = discharge.
-    ramp_mode : array_like of bool
-        True at the steps where the decision core was in ramp-rate control (``mode == MODE_RAMP``).
+    pv_w, load_w, grid_w : array_like
+        PV, load and grid exchange [W] (grid + = import), one value per control step of ``dt_s``.
+    charge_avail_w, discharge_avail_w : array_like
+        Battery AC power available at each step [W], >= 0 (the SOC-dependent limits, capped by the
+        inverter).
+    dt_s, nameplate_w, limit_pct_per_min, definition, window_s
+        As for `violations`.
+    standby_w : float
+        The battery's standby draw [W], metered with its power: the metered battery power spans
+        ``[-charge - standby, discharge - standby]``.
 
     Returns
     -------
     numpy.ndarray
-        ``P_out = P_PV + P_battery`` at the ramp-control steps, ``P_PV`` elsewhere [W]: outside ramp control
-        the battery serves the load (self-consumption) and is not part of the smoothed output.
+        Boolean mask like `violations`: True where the grid exchange, compared as the definition says with
+        the value it really had, could not have stayed within the limit even with the battery at its full
+        available charge or discharge power (``grid = load - pv - battery``). The controller's own
+        history is taken as given; the SOC window is not a limit here, the battery's power is.
     """
-    pv = _floats(pv_w)
-    bat = _floats(battery_w)
-    mask = np.asarray(ramp_mode, dtype=np.bool_)
-    if not (pv.shape == bat.shape == mask.shape):
-        raise ValueError(f"shape mismatch: pv {pv.shape}, battery {bat.shape}, ramp_mode {mask.shape}")
-    return np.where(mask, pv + bat, pv)
+    d = _check_definition(definition)
+    pv, load, grid = _floats(pv_w), _floats(load_w), _floats(grid_w)
+    ch, dis = _floats(charge_avail_w), _floats(discharge_avail_w)
+    if not (pv.shape == load.shape == grid.shape == ch.shape == dis.shape):
+        raise ValueError("pv_w, load_w, grid_w, charge_avail_w and discharge_avail_w must have one length")
+    span_s = window_s if d != "paper" else dt_s
+    limit_w = limit_pct_per_min / 100.0 * nameplate_w * span_s / 60.0
+    net = _per_comparison(load - pv, dt_s, d, window_s)
+    need = net - _compared(grid, dt_s, d, window_s)  # the battery power that holds the grid where it was
+    lo = -_per_comparison(ch, dt_s, d, window_s) - standby_w - limit_w
+    hi = _per_comparison(dis, dt_s, d, window_s) - standby_w + limit_w
+    with np.errstate(invalid="ignore"):
+        hit = (need <= lo) | (need >= hi)
+    return _on_samples(hit, pv.size, dt_s, d, window_s)
 
 
 @dataclass(frozen=True, slots=True)
 class RampCounts:
-    """Violating ramps of the raw PV and how many of them the EMS controlled.
+    """Violations of the ramp limit, counted on what the grid sees.
 
     Attributes
     ----------
     definition : str
         The violation definition used ("paper", "sliding-window" or "interval-average").
     original : int
-        Violations of the raw PV series (without an EMS).
-    controlled : int
-        Violations removed by the EMS.
-    remaining : int
-        ``original - controlled`` (paper) or the violations of the delivered power (other definitions).
-    limit_pct_per_min : float
-        The limit [%/min of the nameplate].
-    nameplate_w : float
-        ``P_N`` [W].
-    dt_s : float
-        Control step [s].
+        Violations of the raw PV series (what the grid would see without a battery).
+    controlled : int or None
+        Raw-PV violations at which the grid exchange stayed within the limit (the outcome-based CRR
+        numerator); None when no grid series was given.
+    grid_violations : int or None
+        Every violation of the grid exchange, whatever its cause (PV, load, the controller itself).
+    output_violations : int or None
+        Every violation of the PV + battery output (battery = delivered, not commanded, power).
+    infeasible : int or None
+        Raw-PV violations that no battery power within the available limits could have kept within the
+        limit (`infeasible_violations`); None without the inputs.
+    commanded : int or None
+        "paper" only: raw-PV violation steps at which the core commanded the full smoothing
+        (``FLAG_RAMP_CONTROLLED``): the paper's count, what it commanded, not what the grid saw.
+    limit_pct_per_min, nameplate_w, dt_s : float
+        The limit [%/min of the nameplate], ``P_N`` [W] and the control step [s].
     window_s : float or None
         Window [s] of the non-paper definitions; None for "paper".
     """
 
     definition: str
     original: int
-    controlled: int
-    remaining: int
+    controlled: int | None
+    grid_violations: int | None
+    output_violations: int | None
+    infeasible: int | None
+    commanded: int | None
     limit_pct_per_min: float
     nameplate_w: float
     dt_s: float
@@ -344,8 +434,40 @@ class RampCounts:
 
     @property
     def crr(self) -> float | None:
-        """Controlled ramps ratio, ``controlled / original`` [0..1]; None when there is no violation."""
-        return self.controlled / self.original if self.original else None
+        """Controlled ramps ratio on the outcome, ``controlled / original`` [0..1]; None when it cannot
+        be counted (no violation, or no grid series)."""
+        return self.controlled / self.original if self.original and self.controlled is not None else None
+
+    @property
+    def crr_commanded(self) -> float | None:
+        """The paper's CRR, ``commanded / original`` [0..1]: the share of violations it commanded away."""
+        return self.commanded / self.original if self.original and self.commanded is not None else None
+
+    def __add__(self, other: RampCounts) -> RampCounts:
+        """The counts of two periods counted alike (e.g. telemetry segments of different steps)."""
+        if (self.definition, self.limit_pct_per_min, self.nameplate_w) != (
+            other.definition,
+            other.limit_pct_per_min,
+            other.nameplate_w,
+        ):
+            raise ValueError("only counts of one definition, limit and nameplate add up")
+
+        def plus(a: int | None, b: int | None) -> int | None:
+            return None if a is None or b is None else a + b
+
+        return RampCounts(
+            definition=self.definition,
+            original=self.original + other.original,
+            controlled=plus(self.controlled, other.controlled),
+            grid_violations=plus(self.grid_violations, other.grid_violations),
+            output_violations=plus(self.output_violations, other.output_violations),
+            infeasible=plus(self.infeasible, other.infeasible),
+            commanded=plus(self.commanded, other.commanded),
+            limit_pct_per_min=self.limit_pct_per_min,
+            nameplate_w=self.nameplate_w,
+            dt_s=self.dt_s,
+            window_s=self.window_s,
+        )
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready description (the ``"ramps"`` entry of kpis.json)."""
@@ -354,8 +476,11 @@ class RampCounts:
             "definition": self.definition,
             "description": _DESCRIPTIONS[self.definition],
             "original": self.original,
-            "remaining": self.remaining,
             "controlled": self.controlled,
+            "grid_violations": self.grid_violations,
+            "output_violations": self.output_violations,
+            "infeasible": self.infeasible,
+            "commanded": self.commanded,
             "limit_pct_per_min": float(self.limit_pct_per_min),
             "nameplate_w": float(self.nameplate_w),
             "dt_s": float(self.dt_s),
@@ -372,11 +497,15 @@ def count_ramps(
     *,
     definition: str = DEFAULT_DEFINITION,
     window_s: float = DEFAULT_WINDOW_S,
-    ramp_controlled: npt.ArrayLike | None = None,
+    grid_w: npt.ArrayLike | None = None,
     battery_w: npt.ArrayLike | None = None,
-    ramp_mode: npt.ArrayLike | None = None,
+    load_w: npt.ArrayLike | None = None,
+    charge_avail_w: npt.ArrayLike | None = None,
+    discharge_avail_w: npt.ArrayLike | None = None,
+    standby_w: float = 0.0,
+    ramp_controlled: npt.ArrayLike | None = None,
 ) -> RampCounts:
-    """Count the violating ramps of the raw PV and those the EMS controlled (the CRR numerator).
+    """Count the violations of the raw PV, of the grid exchange and of the PV + battery output.
 
     Parameters
     ----------
@@ -392,51 +521,66 @@ def count_ramps(
         Violation definition.
     window_s : float
         Window [s] of the non-paper definitions.
-    ramp_controlled : array_like of bool, optional
-        "paper" only: per step, the core's ``FLAG_RAMP_CONTROLLED`` (the battery was commanded the full
-        smoothing power). Absent = nothing was controlled.
+    grid_w : array_like, optional
+        The grid exchange [W], + = import: metered (telemetry) or ``load - pv - battery`` (simulation).
+        Gives ``controlled`` and ``grid_violations``.
     battery_w : array_like, optional
-        Other definitions: battery AC power [W], + = discharge (the delivered, not the commanded, power).
-    ramp_mode : array_like of bool, optional
-        Other definitions: True where the core was in ``MODE_RAMP``. Absent (or ``battery_w`` absent) = the
-        delivered power is the PV alone, nothing was controlled.
+        Delivered battery AC power [W], + = discharge. Gives ``output_violations``.
+    load_w, charge_avail_w, discharge_avail_w : array_like, optional
+        Load [W] and available battery power [W]; with ``grid_w`` they give ``infeasible``.
+    standby_w : float
+        The battery's standby draw [W], included in `battery_w` (see `infeasible_violations`).
+    ramp_controlled : array_like of bool, optional
+        "paper" only: the core's ``FLAG_RAMP_CONTROLLED`` per step; gives ``commanded``.
 
     Returns
     -------
     RampCounts
-        "paper": ``controlled`` = raw-violation steps flagged controlled, ``remaining = original -
-        controlled``. Other definitions: ``remaining`` = violations of the delivered power
-        (`delivered_power`), ``controlled = max(original - remaining, 0)``.
     """
     d = _check_definition(definition)
     pv = _floats(pv_w)
     raw = violations(pv, dt_s, nameplate_w, limit_pct_per_min, d, window_s)
-    original = int(np.count_nonzero(raw))
-    if d == "paper":
-        if ramp_controlled is None:
-            controlled = 0
-        else:
-            flags = np.asarray(ramp_controlled, dtype=np.bool_)
-            if flags.shape != pv.shape:
-                raise ValueError(f"shape mismatch: pv {pv.shape}, ramp_controlled {flags.shape}")
-            controlled = int(np.count_nonzero(raw & flags))
-        remaining = original - controlled
-        window: float | None = None
-    else:
-        if battery_w is None or ramp_mode is None:
-            remaining = original
-        else:
-            p_out = delivered_power(pv, battery_w, ramp_mode)
-            remaining = count_violations(p_out, dt_s, nameplate_w, limit_pct_per_min, d, window_s)
-        controlled = max(original - remaining, 0)
-        window = float(window_s)
+
+    def series(x: npt.ArrayLike | None, name: str) -> FloatArray | None:
+        if x is None:
+            return None
+        a = _floats(x)
+        if a.shape != pv.shape:
+            raise ValueError(f"shape mismatch: pv {pv.shape}, {name} {a.shape}")
+        return a
+
+    grid = series(grid_w, "grid_w")
+    battery = series(battery_w, "battery_w")
+    load = series(load_w, "load_w")
+    ch = series(charge_avail_w, "charge_avail_w")
+    dis = series(discharge_avail_w, "discharge_avail_w")
+    controlled = grid_violations = output_violations = infeasible = commanded = None
+    if grid is not None:
+        grid_hit = violations(grid, dt_s, nameplate_w, limit_pct_per_min, d, window_s)
+        grid_violations = int(np.count_nonzero(grid_hit))
+        controlled = int(np.count_nonzero(raw & ~grid_hit))
+        if load is not None and ch is not None and dis is not None:
+            hopeless = infeasible_violations(
+                pv, load, grid, ch, dis, dt_s, nameplate_w, limit_pct_per_min, d, window_s, standby_w
+            )
+            infeasible = int(np.count_nonzero(raw & hopeless))
+    if battery is not None:
+        output_violations = count_violations(pv + battery, dt_s, nameplate_w, limit_pct_per_min, d, window_s)
+    if ramp_controlled is not None and d == "paper":
+        flags = np.asarray(ramp_controlled, dtype=np.bool_)
+        if flags.shape != pv.shape:
+            raise ValueError(f"shape mismatch: pv {pv.shape}, ramp_controlled {flags.shape}")
+        commanded = int(np.count_nonzero(raw & flags))
     return RampCounts(
         definition=d,
-        original=original,
+        original=int(np.count_nonzero(raw)),
         controlled=controlled,
-        remaining=remaining,
+        grid_violations=grid_violations,
+        output_violations=output_violations,
+        infeasible=infeasible,
+        commanded=commanded,
         limit_pct_per_min=float(limit_pct_per_min),
         nameplate_w=float(nameplate_w),
         dt_s=float(dt_s),
-        window_s=window,
+        window_s=None if d == "paper" else float(window_s),
     )

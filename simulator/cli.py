@@ -13,7 +13,7 @@ from config import Config, ConfigError, Strategy, load_config
 from controller import ramps
 from controller.kpi import compute_kpis
 from controller.timeutil import parse_instant
-from simulator.engine import Forecast, RunResult, nights_charged, simulate
+from simulator.engine import Forecast, Response, RunResult, battery_model, nights_charged, simulate
 from simulator.profiles import (
     ProfileError,
     Profiles,
@@ -22,6 +22,9 @@ from simulator.profiles import (
     oracle_weather,
     read_weather_file,
 )
+from simulator.vrfb import VrfbParams
+
+RAMP_METHODS = ("limiter", "paper")
 
 
 class UserError(Exception):
@@ -94,15 +97,21 @@ def load_forecast(weather: str | None, cfg: Config, profiles: Profiles, demo: bo
 def evaluate(result: RunResult, cfg: Config, definition: str) -> dict[str, Any]:
     """The kpis.json entry of one run: KPIs from the same code the daemon's telemetry uses."""
     sp = cfg.setpoints
+    model = battery_model(VrfbParams.from_battery(cfg.battery))
+    charge_avail, discharge_avail = model.available_power_series(result.soc)
     counts = ramps.count_ramps(
         result.pv_w,
         result.meta["period_s"],
         cfg.site.pv.nameplate_w,
         sp.ramp_limit_pct_per_min,
         definition=definition,
-        ramp_controlled=result.ramp_controlled,
+        grid_w=result.grid_w,
         battery_w=result.battery_w,
-        ramp_mode=result.mode == 1,
+        load_w=result.load_w,
+        charge_avail_w=charge_avail,
+        discharge_avail_w=discharge_avail,
+        standby_w=cfg.battery.standby_w,
+        ramp_controlled=result.ramp_controlled,
     )
     k = compute_kpis(
         result.pv_w,
@@ -125,25 +134,54 @@ def _progress(total: int) -> Any:
     return tqdm(total=total, unit="step", unit_scale=True, delay=1.0, file=sys.stderr, leave=False)
 
 
+def _methods(text: str | None, cfg: Config) -> list[str]:
+    if text is None:
+        return [cfg.setpoints.ramp_control.method]
+    out = []
+    for name in (n.strip() for n in text.split(",")):
+        if name not in RAMP_METHODS:
+            raise UserError(f"--ramp-method: unknown method {name!r} (known: {', '.join(RAMP_METHODS)})")
+        if name not in out:
+            out.append(name)
+    return out
+
+
+def cases(strategies: list[Strategy], methods: list[str], cfg: Config) -> dict[str, tuple[Strategy, Config]]:
+    """The runs of a simulation: result name -> (strategy, configuration). With several ramp methods, each
+    ramp-controlling strategy runs once per method and its name gains the method ("scm-rr-limiter")."""
+    out: dict[str, tuple[Strategy, Config]] = {}
+    for s in strategies:
+        for m in methods if s != Strategy.SCM else methods[:1]:
+            rc = cfg.setpoints.ramp_control.model_copy(update={"method": m})
+            setpoints = cfg.setpoints.model_copy(update={"ramp_control": rc})
+            run_cfg = cfg.model_copy(update={"setpoints": setpoints})
+            name = s.value if len(methods) == 1 or s == Strategy.SCM else f"{s.value}-{m}"
+            out[name] = (s, run_cfg)
+    return out
+
+
 def run_simulate(args: argparse.Namespace) -> int:
     from simulator import report
 
     try:
         strategies = _strategies(args.strategy)
         cfg, profiles = load_inputs(args)
+        methods = _methods(args.ramp_method, cfg)
+        response = Response.for_site(cfg, args.response)
         forecast = load_forecast(args.weather, cfg, profiles, demo=args.pv is None)
-    except (ConfigError, ProfileError, UserError) as exc:
+    except (ConfigError, ProfileError, UserError, ValueError) as exc:
         print(f"vrfb-ems simulate: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     results: dict[str, RunResult] = {}
-    with _progress(len(profiles.t_utc) * len(strategies)) as bar:
-        for s in strategies:
-            results[s.value] = simulate(cfg, profiles, s, forecast, progress=bar.update)
-    for r in results.values():
-        evaluate(r, cfg, args.ramp_definition)
+    runs = cases(strategies, methods, cfg)
+    with _progress(len(profiles.t_utc) * len(runs)) as bar:
+        for name, (s, run_cfg) in runs.items():
+            results[name] = simulate(run_cfg, profiles, s, forecast, response=response, progress=bar.update)
+    for name, r in results.items():
+        evaluate(r, runs[name][1], args.ramp_definition)
         r.meta["forecast_detail"] = {str(k): v for k, v in forecast.detail.items()}
     elapsed = time.perf_counter() - t0
     report.write_kpis_json(results, out / "kpis.json")
@@ -151,7 +189,10 @@ def run_simulate(args: argparse.Namespace) -> int:
         for name, r in results.items():
             report.write_timeseries(r, out / f"timeseries-{name}.{args.timeseries}", args.timeseries)
     if not args.no_plots:
-        report.write_plots(results, out, nameplate_w=cfg.site.pv.nameplate_w)
+        report.write_plots(
+            results, out, nameplate_w=cfg.site.pv.nameplate_w,
+            limit_pct_per_min=cfg.setpoints.ramp_limit_pct_per_min,
+        )  # fmt: skip
     print(report.format_table(results))
     print(
         f"\n{len(profiles.t_utc):,} steps of {profiles.period_s:g} s x {len(strategies)} strategies "

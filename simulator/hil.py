@@ -293,11 +293,40 @@ def _print_status(text: str) -> None:
     sys.stdout.flush()
 
 
+HIL_RAMP_DEFINITIONS = ("paper", "interval-average")  # per 2 s sample, and on 60 s interval averages
+AGREE_REL, AGREE_ABS = 0.15, 5  # two violation counts agree within 15 % or 5 counts, the larger
+
+
+def counts_agree(a: int | None, b: int | None) -> bool | None:
+    """Whether two violation counts agree within `AGREE_REL` or `AGREE_ABS`, whichever is larger."""
+    if a is None or b is None:
+        return None
+    return abs(a - b) <= max(AGREE_REL * max(a, b), AGREE_ABS)
+
+
+def _register(soc: Any, resolution: float) -> Any:
+    """The SOC as the inverter's register reads it (rounded half up to its resolution; 0 = exact)."""
+    return soc if not resolution else np.floor(np.asarray(soc) / resolution + 0.5) * resolution
+
+
+def _mae_pp(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float | None:
+    err = np.abs(a - b) * 100.0
+    if mask is not None:
+        err = err[mask]
+    return _round(float(err.mean())) if err.size else None
+
+
 def compare(cfg: Config, spec: HilSpec, steps: int, wall_s: float) -> dict[str, Any]:
-    """The offline simulation of the run's window, and the comparison with telemetry and plant truth."""
+    """The offline simulation of the run's window, and the comparison with telemetry and plant truth.
+
+    The simulation runs the site's lagged response (measure, then act, through the plant's inverter lag,
+    the SOC read as the inverter's register gives it), as the daemon lives it against the plant. The
+    daemon's SOC (the register) is compared with the simulated SOC as that register would read it; the
+    plant's true SOC with the simulated SOC itself.
+    """
     from controller.daemon.telemetry import read_cycles, read_meta, telemetry_kpis
     from simulator.cli import evaluate, load_forecast
-    from simulator.engine import simulate
+    from simulator.engine import Response, simulate
     from simulator.profiles import demo_week
     from simulator.report import write_kpis_json
 
@@ -306,53 +335,81 @@ def compare(cfg: Config, spec: HilSpec, steps: int, wall_s: float) -> dict[str, 
     end = start + dt.timedelta(seconds=steps * period)
     profiles = demo_week(period, cfg.site).window(start, end)
     forecast = load_forecast(None, cfg, profiles, demo=True)
-    sim = simulate(cfg, profiles, spec.strategy, forecast)
-    sim_kpis = evaluate(sim, cfg, "paper")
+    response = Response.for_site(cfg)
+    sim = simulate(cfg, profiles, spec.strategy, forecast, response=response)
+    sim_kpis = {d: evaluate(sim, cfg, d) for d in HIL_RAMP_DEFINITIONS}
+    sim.kpis = sim_kpis["paper"]
     write_kpis_json({spec.strategy.value: sim}, spec.out / "kpis-sim.json")
 
     db = spec.out / "telemetry.sqlite"
     tel = read_cycles(db)
-    hil_kpis = telemetry_kpis(tel, read_meta(db))
+    meta = read_meta(db)
+    hil_kpis = {d: telemetry_kpis(tel, meta, definition=d) for d in HIL_RAMP_DEFINITIONS}
     (spec.out / "kpis.json").write_text(
-        json.dumps({spec.strategy.value: hil_kpis}, indent=2, default=_json_default) + "\n", encoding="utf-8"
+        json.dumps({spec.strategy.value: hil_kpis["paper"]}, indent=2, default=_json_default) + "\n",
+        encoding="utf-8",
     )
 
     t0 = profiles.t_utc[0]
+    sim_soc = np.asarray(sim.soc)
+    register = _register(sim_soc, response.soc_resolution)
     idx = np.rint((tel["t_utc"] - t0) / period).astype(np.int64)
-    ok = (idx >= 0) & (idx < len(sim.soc)) & np.isfinite(tel["soc"])
-    soc_err = np.abs(tel["soc"][ok] - sim.soc[idx[ok]]) * 100.0
+    ok = (idx >= 0) & (idx < len(sim_soc)) & np.isfinite(tel["soc"])
+    tel_soc, at = tel["soc"][ok], idx[ok]
+    b, rc = cfg.battery, cfg.setpoints.ramp_control
+    rests = [b.soc_min, b.soc_max]
+    if rc.method == "limiter" and spec.strategy != Strategy.SCM:
+        rests += [b.soc_min + rc.soc_reserve, b.soc_max - rc.soc_reserve]
+    parked = np.zeros(len(sim_soc), dtype=np.bool_)
+    for level in rests:  # where the SOC rests on a limit, both runs agree by construction
+        parked |= np.abs(sim_soc - level) <= 0.01
     truth = _read_truth(spec.out / "plant-truth.csv")
-    truth_err = np.zeros(0)
+    truth_mae = truth_moving = None
     if truth is not None:
         t_idx = np.rint((truth["t_utc"] - t0) / period).astype(np.int64)
-        t_ok = (t_idx >= 0) & (t_idx < len(sim.soc))
-        truth_err = np.abs(truth["soc"][t_ok] - sim.soc[t_idx[t_ok]]) * 100.0
+        t_ok = (t_idx >= 0) & (t_idx < len(sim_soc))
+        truth_soc, t_at = truth["soc"][t_ok], t_idx[t_ok]
+        truth_mae = _mae_pp(truth_soc, sim_soc[t_at])
+        truth_moving = _mae_pp(truth_soc, sim_soc[t_at], ~parked[t_at])
 
     summary: dict[str, Any] = {}
     with contextlib.suppress(OSError, ValueError):
         summary = json.loads((spec.out / "daemon-data" / "run-summary.json").read_text(encoding="utf-8"))
-    crr_hil, crr_sim = hil_kpis.get("CRR"), sim_kpis.get("CRR")
+    grid_hil = {d: (hil_kpis[d].get("ramps") or {}).get("grid_violations") for d in HIL_RAMP_DEFINITIONS}
+    grid_sim = {d: (sim_kpis[d].get("ramps") or {}).get("grid_violations") for d in HIL_RAMP_DEFINITIONS}
+    crr_hil, crr_sim = hil_kpis["paper"].get("CRR"), sim_kpis["paper"].get("CRR")
     result: dict[str, Any] = {
         "strategy": spec.strategy.value,
+        "ramp_method": cfg.setpoints.ramp_control.method,
         "clock": spec.clock,
         "start": start.isoformat(),
         "hours": spec.hours,
         "period_s": period,
+        "simulated_response": response.describe(),
         "cycles": int(summary.get("cycles", len(tel["t_utc"]))),
         "telemetry_rows": len(tel["t_utc"]),
         "telemetry_rows_equal_cycles": len(tel["t_utc"]) == int(summary.get("cycles", -1)),
         "expected_cycles": steps,
         "overruns": int(summary.get("overruns", int(np.count_nonzero(tel.get("overrun", np.zeros(0)))))),
-        "soc_mae_pp": _round(float(soc_err.mean())) if soc_err.size else None,
-        "soc_max_abs_pp": _round(float(soc_err.max())) if soc_err.size else None,
-        "soc_mae_pp_plant_truth": _round(float(truth_err.mean())) if truth_err.size else None,
-        "soc_end_hil": _round(float(tel["soc"][ok][-1])) if ok.any() else None,
+        "soc_mae_pp": _mae_pp(tel_soc, register[at]),
+        "soc_mae_pp_off_limits": _mae_pp(tel_soc, register[at], ~parked[at]),
+        "soc_max_abs_pp": _round(float(np.max(np.abs(tel_soc - register[at])) * 100.0)) if at.size else None,
+        "soc_mae_pp_plant_truth": truth_mae,
+        "soc_mae_pp_plant_truth_off_limits": truth_moving,
+        "steps_off_limits": int(np.count_nonzero(~parked)),
+        "soc_min_plant_truth": _round(float(truth["soc"].min())) if truth is not None else None,
+        "soc_end_hil": _round(float(tel_soc[-1])) if tel_soc.size else None,
+        "soc_end_plant_truth": _round(float(truth["soc"][-1])) if truth is not None else None,
         "soc_end_sim": _round(float(sim.soc_end)),
+        "soc_end_sim_register": _round(float(_register(sim.soc_end, response.soc_resolution))),
+        "grid_violations_hil": grid_hil,
+        "grid_violations_sim": grid_sim,
+        "grid_violations_agree": {d: counts_agree(grid_hil[d], grid_sim[d]) for d in HIL_RAMP_DEFINITIONS},
         "crr_hil": crr_hil,
         "crr_sim": crr_sim,
         "crr_diff_pp": None if crr_hil is None or crr_sim is None else _round(100.0 * abs(crr_hil - crr_sim)),
-        "ramps_hil": hil_kpis.get("ramps"),
-        "ramps_sim": sim_kpis.get("ramps"),
+        "ramps_hil": {d: hil_kpis[d].get("ramps") for d in HIL_RAMP_DEFINITIONS},
+        "ramps_sim": {d: sim_kpis[d].get("ramps") for d in HIL_RAMP_DEFINITIONS},
         "faults": summary.get("faults", {}),
         "wall_s": round(wall_s, 2),
     }
@@ -415,15 +472,22 @@ def format_result(r: dict[str, Any]) -> str:
     def pct(x: Any) -> str:
         return "n/a" if x is None else f"{100.0 * float(x):.1f} %"
 
+    hil, sim = r["grid_violations_hil"], r["grid_violations_sim"]
     return "\n".join(
         [
             f"HIL {r['strategy']} ({r['clock']} clock) from {r['start']} for {r['hours']:g} h: "
             f"{r['cycles']} cycles, {r['telemetry_rows']} telemetry rows, {r['overruns']} overruns, "
             f"{r['wall_s']:.1f} s wall",
-            f"SOC vs simulation: mean abs error {r['soc_mae_pp']} pp "
-            f"(plant truth {r['soc_mae_pp_plant_truth']} pp), "
-            f"max {r['soc_max_abs_pp']} pp; end SOC {pct(r['soc_end_hil'])} (sim {pct(r['soc_end_sim'])})",
-            f"CRR: HIL {pct(r['crr_hil'])}, simulation {pct(r['crr_sim'])}",
+            f"SOC vs simulation: mean abs error {r['soc_mae_pp']} pp (register vs register) "
+            f"(plant truth {r['soc_mae_pp_plant_truth']} pp; off the limits "
+            f"{r['soc_mae_pp_off_limits']} pp), "
+            f"max {r['soc_max_abs_pp']} pp; end SOC: plant {pct(r['soc_end_plant_truth'])} "
+            f"(register {pct(r['soc_end_hil'])}), simulation {pct(r['soc_end_sim'])} "
+            f"(register {pct(r['soc_end_sim_register'])})",
+            f"grid ramp violations, HIL vs simulation: per sample {hil['paper']} vs {sim['paper']}, "
+            f"60 s interval averages {hil['interval-average']} vs {sim['interval-average']}",
+            f"CRR (raw-PV violations the grid did not see): HIL {pct(r['crr_hil'])}, "
+            f"simulation {pct(r['crr_sim'])}",
         ]
     )
 

@@ -21,12 +21,13 @@ from matplotlib.figure import Figure
 
 from controller import core
 from controller.kpi import KPI_NAMES
-from controller.ramps import delivered_power
+from controller.ramps import violations as ramp_violations
 
 F64 = npt.NDArray[np.float64]
 
 STRATEGY_LABELS = {"scm": "SCM", "scm-rr": "SCM+RR", "scm-rr-wf": "SCM+RR+WF"}
 RAMP_STRATEGIES = frozenset({"scm-rr", "scm-rr-wf"})
+RAMP_METHOD_NAMES = ("limiter", "paper")
 
 # Foles et al., Table 4 (simulated week 1-7 January 2018) [%]
 PAPER_TABLE4: dict[str, dict[str, float]] = {
@@ -43,7 +44,6 @@ IDEAL: dict[str, float] = {"SCR": 100.0, "SSR": 100.0, "GRF": 100.0, "BCR": 50.0
 
 _ENERGY_ROWS = ("E_load", "E_pv", "E_from_grid", "E_to_grid", "E_to_battery", "E_from_battery")
 _PLOT_POINTS = 4000  # points per drawn line after the min/max envelope
-_MAX_MARKERS = 20_000  # violation markers per panel; above this they are thinned evenly
 
 
 class StrategyResult(Protocol):
@@ -85,32 +85,60 @@ def _pct(x: Any) -> str:
     return "n/a" if x is None else f"{100.0 * float(x):.2f}"
 
 
+def strategy_of(name: str) -> str:
+    """The strategy of a result name: "scm-rr-limiter" -> "scm-rr" (several ramp methods side by side)."""
+    for method in RAMP_METHOD_NAMES:
+        if name.endswith("-" + method):
+            return name.removesuffix("-" + method)
+    return name
+
+
+def _label(name: str) -> str:
+    base = strategy_of(name)
+    label = STRATEGY_LABELS.get(base, base)
+    return label if base == name else f"{label} {name.removeprefix(base + '-')}"
+
+
+# The rows of the ramp block of the table: (kpis["ramps"] key, label).
+RAMP_ROWS = (
+    ("original", "raw PV"),
+    ("grid_violations", "grid exchange"),
+    ("output_violations", "PV + battery"),
+    ("controlled", "raw, not at grid"),
+    ("infeasible", "raw, beyond power"),
+    ("commanded", "raw, commanded"),
+)
+
+
 def format_kpi_table(results: Results) -> str:
     """The KPIs as a text table like the paper's Table 4.
 
     Parameters
     ----------
     results : mapping of str to StrategyResult
-        Strategy name -> result.
+        Result name -> result.
 
     Returns
     -------
     str
-        Rows = KPIs [%] then energy totals [kWh] and the ramp counts; for each strategy a column of ours
-        and one of the paper's value (its simulated week, for reference), then the paper's ideal.
+        Rows = KPIs [%], energy totals [kWh] and the ramp violations; for each result a column of ours and
+        one of the paper's value (its simulated week, for reference), then the paper's ideal. The paper's
+        CRR is a count of what its controller commanded: its column stands beside our CRR_commanded, not
+        beside CRR, which counts what the grid saw.
     """
     names = list(results)
     head = ["KPI [%]"]
     for name in names:
-        head += [STRATEGY_LABELS.get(name, name), "paper"]
+        head += [_label(name), "paper"]
     head.append("ideal")
     rows: list[list[str]] = [head]
-    for kpi in KPI_NAMES:
+    for kpi in (*KPI_NAMES, "CRR_commanded"):
         row = [kpi]
         for name in names:
-            paper = PAPER_TABLE4.get(name, {}).get(kpi)
+            paper_key = {"CRR": None, "CRR_commanded": "CRR"}.get(kpi, kpi)
+            paper = PAPER_TABLE4.get(strategy_of(name), {}).get(paper_key) if paper_key else None
             row += [_pct(results[name].kpis.get(kpi)), "-" if paper is None else f"{paper:g}"]
-        row.append(f"{IDEAL[kpi]:g}")
+        row.append(f"{IDEAL[kpi if kpi in IDEAL else 'CRR']:g}")
         rows.append(row)
     rows.append([""] * len(head))
     rows.append(["energy [kWh]"] + [""] * (len(head) - 1))
@@ -126,18 +154,27 @@ def format_kpi_table(results: Results) -> str:
         row += ["n/a" if err is None else f"{100.0 * err:.2g}", ""]
     rows.append([*row, ""])
     rows.append([""] * len(head))
-    rows.append(["ramps"] + [""] * (len(head) - 1))
-    for key in ("original", "controlled", "remaining"):
-        row = [key]
+    rows.append(["ramp violations"] + [""] * (len(head) - 1))
+    for key, label in RAMP_ROWS:
+        row = [label]
         for name in names:
-            ramps = results[name].kpis.get("ramps") or {}
-            row += [str(ramps.get(key, "n/a")), ""]
+            value = (results[name].kpis.get("ramps") or {}).get(key)
+            row += ["n/a" if value is None else str(value), ""]
         rows.append([*row, ""])
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
     lines = ["  ".join(_cells(r, widths)).rstrip() for r in rows]
     lines.insert(1, "-" * max(len(line) for line in lines))
     lines.append("")
     lines.append(_ramp_note(results))
+    lines.append(
+        "CRR = raw-PV violations the grid exchange did not see / raw-PV violations (the outcome); "
+        "CRR_commanded = those the controller commanded away (the paper's count, beside its Table 4 CRR). "
+        "Rows 'raw, ...' count raw-PV violations: not seen at the grid, beyond the battery's available "
+        "power, commanded away."
+    )
+    responses = sorted({str(r.meta.get("response")) for r in results.values() if r.meta.get("response")})
+    if responses:
+        lines.append("battery response: " + "; ".join(responses))
     lines.append(
         "Formulas as printed in the paper's Table 2 (GRF = (E_from_grid + E_to_grid)/E_load, BCR = charge "
         "share); see docs/kpis.md for where its Table 4 differs."
@@ -280,10 +317,6 @@ def save_figure(fig: Figure, path: str | Path) -> Path:
     return out
 
 
-def _label(name: str) -> str:
-    return STRATEGY_LABELS.get(name, name)
-
-
 def plot_soc(results: Results, path: str | Path) -> Path:
     """SOC of each strategy over the period (paper Fig. 7).
 
@@ -314,13 +347,42 @@ def plot_soc(results: Results, path: str | Path) -> Path:
 
 def controls_ramps(name: str, result: StrategyResult) -> bool:
     """Whether a strategy does ramp-rate control (by name, or because it ever entered MODE_RAMP)."""
-    return name in RAMP_STRATEGIES or bool(np.any(np.asarray(result.mode) == core.MODE_RAMP))
+    return strategy_of(name) in RAMP_STRATEGIES or bool(np.any(np.asarray(result.mode) == core.MODE_RAMP))
 
 
-def _thin(idx: npt.NDArray[np.intp], limit: int = _MAX_MARKERS) -> npt.NDArray[np.intp]:
-    if idx.size <= limit:
-        return idx
-    return idx[np.linspace(0, idx.size - 1, limit).astype(np.intp)]
+def worst_ramp_events(
+    t_utc: npt.ArrayLike, pv_w: npt.ArrayLike, count: int = 3, window_s: float = 60.0, apart_s: float = 1800.0
+) -> list[float]:
+    """Instants [s UTC] of the largest PV changes over `window_s`, at least `apart_s` apart, worst first."""
+    t = np.asarray(t_utc, dtype=np.float64)
+    pv = np.asarray(pv_w, dtype=np.float64)
+    if t.size < 3:
+        return []
+    dt = float(np.median(np.diff(t)))
+    lag = max(1, round(window_s / dt))
+    if lag >= t.size:
+        lag = t.size - 1
+    change = np.abs(pv[lag:] - pv[:-lag])
+    change = np.where(np.isfinite(change), change, 0.0)
+    order = np.argsort(-change, kind="stable")  # ties: the earliest window, which ends at the change
+    picked: list[float] = []
+    for i in order[: 50 * count + 1000]:
+        if change[i] <= 0.0:
+            break
+        at = float(t[i + lag])
+        if all(abs(at - p) >= apart_s for p in picked):
+            picked.append(at)
+            if len(picked) == count:
+                break
+    return picked
+
+
+def _daily_violations(t: F64, x: F64, dt: float, nameplate_w: float, limit: float) -> tuple[F64, F64]:
+    """(day start [s UTC], violations of `x` that day) for the paper definition."""
+    hit = ramp_violations(x, dt, nameplate_w, limit)
+    day = np.floor(t / 86400.0)
+    days, index = np.unique(day, return_inverse=True)
+    return days * 86400.0, np.bincount(index, weights=hit.astype(np.float64), minlength=days.size)
 
 
 def plot_ramps(
@@ -329,75 +391,108 @@ def plot_ramps(
     span_utc: tuple[float, float] | None = None,
     *,
     nameplate_w: float | None = None,
+    limit_pct_per_min: float = 10.0,
+    events: int = 3,
+    half_width_s: float = 600.0,
 ) -> Path:
-    """PV against the delivered power, violating ramps of the raw PV marked.
+    """The ramps the grid sees: violations per day, then the worst PV ramp events zoomed.
 
-    One panel per ramp-controlling strategy (`controls_ramps`). Delivered power is PV + battery at the
-    steps in ramp-rate control, PV elsewhere (`controller.ramps.delivered_power`). Violations are the
-    core's flags (paper definition): green where the battery was commanded the full smoothing power, red
-    where it was not.
+    The top panel (periods of two days or more) counts per day the violations of the raw PV and of each
+    result's grid exchange (paper definition). Below, one row per event (the largest PV changes over 60 s,
+    `worst_ramp_events`) and one column per result: PV, PV + battery (delivered), the grid exchange
+    ``load - pv - battery`` with its violating samples marked, and the grid exchange the command aimed at
+    (``load - pv - command``: the limiter's envelope while it holds a ramp).
 
     Parameters
     ----------
     results : mapping of str to StrategyResult
-        Strategy name -> result.
+        Result name -> result (all over the same PV).
     path : str or Path
         PNG file to write.
     span_utc : (float, float), optional
-        Only draw ``start <= t_utc < end`` [s UTC] (a zoom); default the whole period.
+        Only look for events in ``start <= t_utc < end`` [s UTC]; default the whole period.
     nameplate_w : float, optional
-        PV nameplate [W], shown in the titles.
+        PV nameplate [W] for the limit (default: the results' ramp meta or 6740 W).
+    limit_pct_per_min : float
+        Ramp-rate limit [%/min of the nameplate].
+    events : int
+        How many events to zoom on.
+    half_width_s : float
+        Each zoom spans this much either side of the event [s].
 
     Returns
     -------
     Path
-        The file written (a note instead of panels when no strategy controls ramps).
+        The file written.
     """
-    names = [n for n, r in results.items() if controls_ramps(n, r)]
-    fig = new_figure(11, 3.2 * max(1, len(names)))
+    names = list(results)
     if not names:
+        raise ValueError("no results to plot")
+    first = results[names[0]]
+    t_all = np.asarray(first.t_utc, dtype=np.float64)
+    pv_all = np.asarray(first.pv_w, dtype=np.float64)
+    if nameplate_w is None:
+        nameplate_w = float((first.kpis.get("ramps") or {}).get("nameplate_w") or 6740.0)
+    dt = float(np.median(np.diff(t_all))) if t_all.size > 1 else 2.0
+    keep = np.ones(t_all.size, dtype=np.bool_)
+    if span_utc is not None:
+        keep = (t_all >= span_utc[0]) & (t_all < span_utc[1])
+    found = worst_ramp_events(t_all[keep], pv_all[keep], events)
+    overview = t_all.size > 1 and (t_all[-1] - t_all[0]) >= 2 * 86400.0
+    rows = len(found) + (1 if overview else 0)
+    fig = new_figure(4.2 * max(2, len(names)) + 1.0, 3.0 * max(1, rows))
+    if rows == 0:
         ax = fig.add_subplot()
-        ax.text(0.5, 0.5, "no ramp-controlling strategy in this run", ha="center", va="center")
+        ax.text(0.5, 0.5, "no PV ramp in this period", ha="center", va="center")
         ax.set_axis_off()
         return save_figure(fig, path)
-    axes = fig.subplots(len(names), 1, sharex=True, squeeze=False)[:, 0]
-    for ax, name in zip(axes, names, strict=True):
-        r = results[name]
-        t = np.asarray(r.t_utc, dtype=np.float64)
-        pv = np.asarray(r.pv_w, dtype=np.float64)
-        mode = np.asarray(r.mode)
-        out = delivered_power(pv, r.battery_w, mode == core.MODE_RAMP)
-        viol = np.asarray(r.ramp_violation, dtype=np.bool_)
-        ctrl = np.asarray(r.ramp_controlled, dtype=np.bool_)
-        if span_utc is not None:
-            keep = (t >= span_utc[0]) & (t < span_utc[1])
-            t, pv, out, viol, ctrl = t[keep], pv[keep], out[keep], viol[keep], ctrl[keep]
-        tp, pvp = downsample_minmax(t, pv)
-        to, outp = downsample_minmax(t, out)
-        ax.plot(utc_datetimes(tp), pvp / 1000.0, lw=0.8, color="tab:orange", label="PV")
-        ax.plot(utc_datetimes(to), outp / 1000.0, lw=0.8, color="tab:blue", label="PV + battery (delivered)")
-        marks = (
-            (viol & ctrl, "tab:green", "violation, controlled"),
-            (viol & ~ctrl, "tab:red", "violation, not controlled"),
-        )
-        for mask, color, label in marks:
-            idx = _thin(np.flatnonzero(mask))
-            n_marked = int(np.count_nonzero(mask))
-            ax.plot(
-                utc_datetimes(t[idx]),
-                pv[idx] / 1000.0,
-                ls="none",
-                marker=".",
-                ms=3,
-                color=color,
-                label=f"{label} ({n_marked})",
-            )
-        ax.set_ylabel("power [kW]")
-        suffix = "" if nameplate_w is None else f" (P_N = {nameplate_w:g} W)"
-        ax.set_title(f"{_label(name)}: PV and delivered power{suffix}")
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper right", fontsize="small")
-    axes[-1].set_xlabel("time (UTC)")
+    grid_spec = fig.add_gridspec(rows, len(names))
+    row = 0
+    if overview:
+        ax = fig.add_subplot(grid_spec[0, :])
+        days, raw = _daily_violations(t_all, pv_all, dt, nameplate_w, limit_pct_per_min)
+        width = 0.8 / (len(names) + 1)
+        x = np.arange(days.size, dtype=np.float64)
+        ax.bar(x - 0.4 + width / 2, raw, width, color="tab:orange", label="raw PV")
+        for i, name in enumerate(names):
+            r = results[name]
+            _, grid = _daily_violations(t_all, np.asarray(r.grid_w, dtype=np.float64), dt, nameplate_w,
+                                        limit_pct_per_min)  # fmt: skip
+            ax.bar(x - 0.4 + (i + 1.5) * width, grid, width, label=f"grid, {_label(name)}")
+        step = max(1, days.size // 16)
+        ax.set_xticks(x[::step], [str(d)[:10] for d in utc_datetimes(days[::step])], fontsize="small")
+        ax.set_ylabel("violations / day")
+        ax.set_title(f"Ramp violations per day (paper definition, {limit_pct_per_min:g} %/min of "
+                     f"{nameplate_w:g} W, {dt:g} s samples)")  # fmt: skip
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend(loc="upper right", fontsize="small", ncol=min(4, len(names) + 1))
+        row = 1
+    for at in found:
+        for col, name in enumerate(names):
+            r = results[name]
+            ax = fig.add_subplot(grid_spec[row, col])
+            t = np.asarray(r.t_utc, dtype=np.float64)
+            sel = (t >= at - half_width_s) & (t < at + half_width_s)
+            tt = utc_datetimes(t[sel])
+            pv = np.asarray(r.pv_w, dtype=np.float64)[sel]
+            bat = np.asarray(r.battery_w, dtype=np.float64)[sel]
+            grid = np.asarray(r.grid_w, dtype=np.float64)[sel]
+            aimed = np.asarray(r.load_w, dtype=np.float64)[sel] - pv - np.asarray(r.battery_cmd_w)[sel]
+            hit = ramp_violations(grid, dt, nameplate_w, limit_pct_per_min)
+            ax.plot(tt, pv / 1000.0, lw=0.9, color="tab:orange", label="PV")
+            ax.plot(tt, (pv + bat) / 1000.0, lw=0.9, color="tab:blue", label="PV + battery")
+            ax.plot(tt, aimed / 1000.0, lw=0.9, ls="--", color="0.55", label="grid, commanded")
+            ax.plot(tt, grid / 1000.0, lw=1.1, color="black", label="grid exchange")
+            ax.plot(tt[hit], grid[hit] / 1000.0, ls="none", marker=".", ms=4, color="tab:red",
+                    label=f"grid violation ({int(hit.sum())})")  # fmt: skip
+            when = str(utc_datetimes(np.array([at]))[0])[:16]
+            ax.set_title(f"{_label(name)}, {when} UTC", fontsize="small")
+            ax.grid(alpha=0.3)
+            ax.tick_params(labelsize="x-small")
+            if col == 0:
+                ax.set_ylabel("power [kW]")
+            ax.legend(loc="best", fontsize="xx-small")
+        row += 1
     return save_figure(fig, path)
 
 
@@ -448,7 +543,11 @@ def plot_kpis(results: Results, path: str | Path) -> Path:
 
 
 def write_plots(
-    results: Results, out_dir: str | Path, *, nameplate_w: float | None = None
+    results: Results,
+    out_dir: str | Path,
+    *,
+    nameplate_w: float | None = None,
+    limit_pct_per_min: float = 10.0,
 ) -> dict[str, Path]:
     """Write soc.png (Fig. 7), ramps.png and kpis.png (Fig. 8) into ``out_dir``.
 
@@ -459,7 +558,9 @@ def write_plots(
     out_dir : str or Path
         Output folder (created).
     nameplate_w : float, optional
-        PV nameplate [W], shown in the ramp plot's titles.
+        PV nameplate [W], for the ramp limit.
+    limit_pct_per_min : float
+        Ramp-rate limit [%/min of the nameplate].
 
     Returns
     -------
@@ -469,7 +570,9 @@ def write_plots(
     out = Path(out_dir)
     return {
         "soc_png": plot_soc(results, out / "soc.png"),
-        "ramps_png": plot_ramps(results, out / "ramps.png", nameplate_w=nameplate_w),
+        "ramps_png": plot_ramps(
+            results, out / "ramps.png", nameplate_w=nameplate_w, limit_pct_per_min=limit_pct_per_min
+        ),
         "kpis_png": plot_kpis(results, out / "kpis.png"),
     }
 

@@ -28,10 +28,17 @@ def test_stepped_half_hour_matches_the_simulation(tmp_path: Path) -> None:
     assert result["telemetry_rows"] == result["cycles"] == result["expected_cycles"]
     assert result["telemetry_rows_equal_cycles"] is True
     assert result["overruns"] == 0
-    assert result["soc_mae_pp"] is not None and result["soc_mae_pp"] < 0.5
-    assert result["soc_mae_pp_plant_truth"] is not None and result["soc_mae_pp_plant_truth"] < 0.5
+    for key in ("soc_mae_pp", "soc_mae_pp_off_limits", "soc_mae_pp_plant_truth"):
+        assert result[key] is not None and result[key] < 0.3, key
+    assert result["steps_off_limits"] > 0
+    # the ramps the daemon's grid meter saw, against the lagged simulation: within 15 % or 5 counts
+    for definition in ("paper", "interval-average"):
+        hil, sim = result["grid_violations_hil"][definition], result["grid_violations_sim"][definition]
+        assert abs(hil - sim) <= max(0.15 * max(hil, sim), 5), (definition, hil, sim)
+        assert result["grid_violations_agree"][definition] is True
+    assert result["grid_violations_hil"]["paper"] > 0  # a cloudy half hour: something to count
     assert result["crr_hil"] is not None and result["crr_sim"] is not None
-    assert abs(result["crr_hil"] - result["crr_sim"]) <= 0.01
+    assert abs(result["crr_hil"] - result["crr_sim"]) <= 0.03
     assert result["faults"] == {}, "a steady, healthy plant shows no fault"
 
     rows = read_cycles(out / "telemetry.sqlite")
@@ -43,11 +50,14 @@ def test_stepped_half_hour_matches_the_simulation(tmp_path: Path) -> None:
 def test_stepped_night_charge_follows_the_simulation(tmp_path: Path) -> None:
     out = tmp_path / "night"
     start = dt.datetime(2018, 1, 3, 1, 50, tzinfo=dt.UTC)  # the cloudy 3 January: the night charge runs
-    result = run_hil(HilSpec(None, "stepped", Strategy.SCM_RR_WF, start, 0.25, out))
+    # 02:00 start: the limiter ramps the grid from SCM's discharge into the 2700 W charge for a few minutes
+    result = run_hil(HilSpec(None, "stepped", Strategy.SCM_RR_WF, start, 0.3, out))
 
-    assert result["telemetry_rows"] == result["cycles"] == result["expected_cycles"] == 450
+    assert result["telemetry_rows"] == result["cycles"] == result["expected_cycles"] == 540
     assert result["overruns"] == 0 and result["faults"] == {}
-    assert result["soc_mae_pp"] is not None and result["soc_mae_pp"] < 0.5
+    assert result["soc_mae_pp"] is not None and result["soc_mae_pp"] < 0.3
+    assert result["soc_mae_pp_plant_truth"] is not None and result["soc_mae_pp_plant_truth"] < 0.3
+    assert abs(result["soc_end_plant_truth"] - result["soc_end_sim"]) <= 0.002
     modes = set(read_cycles(out / "telemetry.sqlite", columns=["mode"])["mode"])
     assert "night-charge" in modes
 

@@ -187,13 +187,15 @@ def test_balance_on_a_long_random_series() -> None:
 
 
 def test_crr_and_ramps_entry() -> None:
-    counts = RampCounts("paper", original=8, controlled=6, remaining=2, limit_pct_per_min=10.0,
-                        nameplate_w=6740.0, dt_s=2.0, window_s=None)  # fmt: skip
+    counts = RampCounts("paper", original=8, controlled=6, grid_violations=3, output_violations=3,
+                        infeasible=1, commanded=7, limit_pct_per_min=10.0, nameplate_w=6740.0, dt_s=2.0,
+                        window_s=None)  # fmt: skip
     k = kpi.compute_kpis(PV, LOAD, BATTERY, 3600.0, ramps=counts)
-    assert k["CRR"] == pytest.approx(0.75)
+    assert k["CRR"] == pytest.approx(0.75) and k["CRR_commanded"] == pytest.approx(7 / 8)
     assert k["ramps"]["definition"] == "paper"
-    assert (k["ramps"]["original"], k["ramps"]["controlled"], k["ramps"]["remaining"]) == (8, 6, 2)
-    none = RampCounts("paper", 0, 0, 0, 10.0, 6740.0, 2.0, None)
+    r = k["ramps"]
+    assert (r["original"], r["controlled"], r["grid_violations"], r["infeasible"], r["commanded"]) == (8, 6, 3, 1, 7)
+    none = RampCounts("paper", 0, 0, 0, 0, 0, 0, 10.0, 6740.0, 2.0, None)
     assert kpi.compute_kpis(PV, LOAD, BATTERY, 3600.0, ramps=none)["CRR"] is None
 
 

@@ -110,7 +110,34 @@ def test_a_scrape_shows_cycle_times_overruns_powers_soc_mode_and_errors(
     assert value(s, "vrfb_ems_mode_cycles_total", mode="ramp") == 1
     assert value(s, "vrfb_ems_ramp_violations_total") == 1
     assert value(s, "vrfb_ems_ramps_controlled_total") == 1
+    assert value(s, "vrfb_ems_ramp_violations_unseen_at_grid_total") == 1  # the grid stayed within
+    assert value(s, "vrfb_ems_grid_ramp_violations_total") == 0
     assert value(s, "vrfb_ems_forecast_cloudy") == 1
+
+
+def test_the_loop_counts_the_ramps_of_the_metered_grid_exchange(
+    served: tuple[Metrics, Health, Clock, MetricsServer],
+) -> None:
+    """The outcome at the grid meter, cycle by cycle (paper Eq. 1 on the metered grid exchange): what the
+    meter shows, whatever the controller meant."""
+    metrics, health, clock, server = served
+    base = Config()
+    config = base.model_copy(update={
+        "daemon": base.daemon.model_copy(update={"stale_after_s": 1e9}),
+        "setpoints": base.setpoints.model_copy(update={"strategy": "scm"}),
+    })  # fmt: skip
+    fake = FakeClock()
+    pv, grid, inv = FakeMeter(fake, 1000.0), FakeMeter(fake, 500.0), FakeInverter(fake, soc=0.3)
+    loop = ControlLoop(config, pv_meter=pv, grid_meter=grid, inverter=inv, clock=fake,
+                       sinks=[MetricsSink(metrics, health)])  # fmt: skip
+    for grid_w in (500.0, 510.0, 900.0, 905.0, 300.0):  # 22.5 W in 2 s is the limit: two violations
+        grid.power_w = grid_w
+        asyncio.run(loop.run(asyncio.Event(), max_cycles=loop.stats.cycles + 1))
+    grid.fail = True  # a missing reading breaks the series: no violation against a stale value
+    asyncio.run(loop.run(asyncio.Event(), max_cycles=loop.stats.cycles + 1))
+    grid.fail, grid.power_w = False, 5000.0
+    asyncio.run(loop.run(asyncio.Event(), max_cycles=loop.stats.cycles + 1))
+    assert value(scrape(server), "vrfb_ems_grid_ramp_violations_total") == 2
 
 
 def test_forecast_decision_and_telemetry_state_are_exported(

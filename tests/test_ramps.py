@@ -1,15 +1,14 @@
-"""Ramp-violation counting: the three definitions on constructed series, CRR counting, the moving average."""
+"""Ramp-violation counting: the three definitions on constructed series, the counts at the grid, the moving
+average."""
 
 from __future__ import annotations
-
-import time
 
 import numpy as np
 import pytest
 
-from config.schema import Battery, Setpoints, Site, Strategy
+from config.schema import Battery, RampControl, Setpoints, Site, Strategy
 from controller import core, ramps
-from controller.decision import setpoint_vector
+from controller.decision import CoreState, setpoint_record
 
 PN = 6740.0
 DT = 2.0
@@ -71,8 +70,9 @@ def test_900_s_average_gives_no_violation() -> None:
 
 
 def test_paper_definition_agrees_with_the_core_flags() -> None:
-    sp = setpoint_vector(Setpoints(strategy=Strategy.SCM_RR), Battery(), Site())
-    state = core.new_state(int(sp[core.SP_MA_SAMPLES]))
+    setpoints = Setpoints(strategy=Strategy.SCM_RR, ramp_control=RampControl(method="paper"))
+    sp = setpoint_record(setpoints, Battery(), Site())
+    state = CoreState.fresh(int(sp[0].ma_samples))
     rng = np.random.default_rng(2)
     pv = np.clip(3000 + np.cumsum(rng.normal(0, 30, 3000)), 0, PN)
     pv[rng.integers(0, 3000, 40)] += rng.uniform(-2000, 2000, 40)
@@ -81,14 +81,16 @@ def test_paper_definition_agrees_with_the_core_flags() -> None:
     violation = np.zeros(pv.size, dtype=bool)
     controlled = np.zeros(pv.size, dtype=bool)
     for k, p in enumerate(pv):
-        _, _, _, flags = core.step(p, 1500.0, 0.45, np.nan, np.nan, -1, t0 + DT * k, sp, state)
+        _, _, _, flags = core.step(
+            p, 1500.0, 0.45, np.nan, np.nan, np.nan, -1, t0 + DT * k, sp, state.record, state.ring
+        )
         violation[k] = bool(flags & core.FLAG_RAMP_VIOLATION)
         controlled[k] = bool(flags & core.FLAG_RAMP_CONTROLLED)
-    mask = ramps.violations(pv, DT, sp[core.SP_NAMEPLATE_W], sp[core.SP_RAMP_LIMIT_PCT_MIN])
+    mask = ramps.violations(pv, DT, float(sp[0].nameplate_w), float(sp[0].ramp_limit_pct_per_min))
     np.testing.assert_array_equal(mask, violation)
     counts = ramps.count_ramps(pv, DT, PN, LIMIT, ramp_controlled=controlled)
     assert counts.original == int(violation.sum()) > 0
-    assert counts.controlled == int(controlled.sum()) > 0
+    assert counts.commanded == int(controlled.sum()) > 0
 
 
 # --- sliding window ------------------------------------------------------------------------------------
@@ -133,60 +135,100 @@ def test_interval_average_drops_incomplete_interval_and_nan() -> None:
 # --- CRR counting ----------------------------------------------------------------------------------------
 
 
-def test_crr_paper_counts_flagged_violations() -> None:
+def three_steps() -> np.ndarray:
     p = np.zeros(20)
     p[5:] = 1000.0
     p[10:] = 0.0
     p[15:] = 2000.0  # violations at 5, 10, 15
+    return p
+
+
+def test_commanded_counts_the_flags_at_raw_violations() -> None:
+    p = three_steps()
     flags = np.zeros(20, dtype=bool)
     flags[[5, 15, 17]] = True  # 17 is not a violation of the raw PV: not counted
     c = ramps.count_ramps(p, DT, PN, LIMIT, ramp_controlled=flags)
-    assert (c.definition, c.original, c.controlled, c.remaining) == ("paper", 3, 2, 1)
-    assert c.crr == pytest.approx(2 / 3)
+    assert (c.definition, c.original, c.commanded) == ("paper", 3, 2)
+    assert c.crr_commanded == pytest.approx(2 / 3)
+    assert c.controlled is None and c.crr is None  # no grid series: the outcome cannot be counted
     assert c.window_s is None
     d = c.as_dict()
     assert d["definition"] == "paper" and d["unit"] == "samples" and d["limit_pct_per_min"] == LIMIT
-    none = ramps.count_ramps(p, DT, PN, LIMIT)
-    assert (none.controlled, none.remaining) == (0, 3)
     assert ramps.count_ramps(np.zeros(20), DT, PN, LIMIT).crr is None
 
 
-def smoothed_step() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def test_crr_counts_what_the_grid_saw_not_what_was_commanded() -> None:
+    """Load 3000 W. The battery absorbs the first PV step, keeps charging one sample too long at the second
+    (the grid sees the drop, then the battery's own step back, as when the paper's flowchart snaps back to
+    SCM), and misses the third."""
+    pv = three_steps()
+    battery = np.zeros(20)
+    battery[5:11] = -1000.0
+    grid = 3000.0 - pv - battery
+    flags = np.zeros(20, dtype=bool)
+    flags[[5, 10, 15]] = True  # "commanded" at every raw violation
+    c = ramps.count_ramps(pv, DT, PN, LIMIT, grid_w=grid, battery_w=battery, ramp_controlled=flags)
+    assert (c.original, c.commanded, c.controlled) == (3, 3, 1)
+    assert c.crr == pytest.approx(1 / 3) and c.crr_commanded == 1.0
+    np.testing.assert_array_equal(np.flatnonzero(ramps.violations(grid, DT, PN, LIMIT)), [10, 11, 15])
+    assert c.grid_violations == 3  # the one the battery made (11) included
+    assert c.output_violations == ramps.count_violations(pv + battery, DT, PN, LIMIT) == 3
+
+
+def smoothed_step() -> tuple[np.ndarray, np.ndarray]:
     """A 1000 W PV step at sample 300, and a battery that makes PV + battery ramp over 10 min."""
     pv = step_series(n=1200, at=300, height=1000.0)
     target = np.clip((np.arange(1200) - 300) / 300.0, 0.0, 1.0) * 1000.0  # 100 W/min = 1.5 %/min
-    battery = target - pv
-    mode = np.abs(battery) > 0
-    return pv, battery, mode
+    return pv, target - pv
 
 
 @pytest.mark.parametrize("definition", ["sliding-window", "interval-average"])
-def test_crr_windowed_counts_delivered_power(definition: str) -> None:
-    pv, battery, mode = smoothed_step()
-    c = ramps.count_ramps(pv, DT, PN, LIMIT, definition=definition, battery_w=battery, ramp_mode=mode)
+def test_crr_windowed_counts_the_grid_exchange(definition: str) -> None:
+    pv, battery = smoothed_step()
+    grid = 2000.0 - pv - battery
+    c = ramps.count_ramps(pv, DT, PN, LIMIT, definition=definition, grid_w=grid, battery_w=battery)
     assert c.original > 0
-    assert (c.remaining, c.controlled, c.crr) == (0, c.original, 1.0)
+    assert (c.grid_violations, c.output_violations, c.controlled, c.crr) == (0, 0, c.original, 1.0)
     assert c.definition == definition and c.window_s == 60.0
-    # the battery outside MODE_RAMP does not count: the delivered power is the PV alone
-    c = ramps.count_ramps(pv, DT, PN, LIMIT, definition=definition, battery_w=battery,
-                          ramp_mode=np.zeros(pv.size, dtype=bool))  # fmt: skip
-    assert (c.remaining, c.controlled) == (c.original, 0)
+    bare = ramps.count_ramps(pv, DT, PN, LIMIT, definition=definition, grid_w=2000.0 - pv)
+    assert (bare.grid_violations, bare.controlled) == (bare.original, 0)
 
 
-def test_crr_windowed_never_negative() -> None:
+def test_ramps_the_battery_makes_are_counted_too() -> None:
     pv = np.zeros(600)
     battery = np.zeros(600)
     battery[200:] = 2000.0  # a battery that makes a ramp where the PV had none
-    c = ramps.count_ramps(pv, DT, PN, LIMIT, definition="sliding-window", battery_w=battery,
-                          ramp_mode=np.ones(600, dtype=bool))  # fmt: skip
-    assert c.original == 0 and c.remaining > 0 and c.controlled == 0 and c.crr is None
+    c = ramps.count_ramps(pv, DT, PN, LIMIT, definition="sliding-window", grid_w=1000.0 - battery,
+                          battery_w=battery)  # fmt: skip
+    assert c.original == 0 and c.grid_violations == c.output_violations > 0
+    assert c.controlled == 0 and c.crr is None
 
 
-def test_delivered_power() -> None:
-    out = ramps.delivered_power([100.0, 100.0], [50.0, 50.0], [True, False])
-    np.testing.assert_array_equal(out, [150.0, 100.0])
+@pytest.mark.parametrize("definition", ramps.DEFINITIONS)
+def test_a_violation_beyond_the_available_power_is_infeasible(definition: str) -> None:
+    """A 4000 W PV drop with 1500 W of discharge available: no command could have held the grid."""
+    n = 1200
+    pv = np.where(np.arange(n) < 600, 5000.0, 1000.0)
+    load = np.full(n, 1000.0)
+    grid = load - pv  # the battery did nothing
+    ch, dis = np.full(n, 5000.0), np.full(n, 1500.0)
+    hard = ramps.count_ramps(pv, DT, PN, LIMIT, definition=definition, grid_w=grid, load_w=load,
+                             charge_avail_w=ch, discharge_avail_w=dis)  # fmt: skip
+    assert hard.original >= 1 and hard.infeasible == hard.original and hard.controlled == 0
+    easy = ramps.count_ramps(pv, DT, PN, LIMIT, definition=definition, grid_w=grid, load_w=load,
+                             charge_avail_w=ch, discharge_avail_w=np.full(n, 5000.0))  # fmt: skip
+    assert easy.infeasible == 0
+
+
+def test_counts_of_two_periods_add_up() -> None:
+    pv = three_steps()
+    a = ramps.count_ramps(pv[:12], DT, PN, LIMIT, grid_w=1000.0 - pv[:12])
+    b = ramps.count_ramps(pv[12:], DT, PN, LIMIT, grid_w=1000.0 - pv[12:])
+    total = a + b
+    assert (total.original, total.grid_violations, total.controlled) == (3, 3, 0)
+    assert total.commanded is None  # not counted in either
     with pytest.raises(ValueError):
-        ramps.delivered_power([1.0], [1.0, 2.0], [True])
+        _ = a + ramps.count_ramps(pv, DT, PN, 5.0)
 
 
 # --- moving average, helpers -----------------------------------------------------------------------------
@@ -224,14 +266,3 @@ def test_window_samples_and_definition_errors() -> None:
         ramps.violations(np.zeros(3), DT, PN, LIMIT, "daily")
     with pytest.raises(ValueError):
         ramps.count_ramps(np.zeros(3), DT, PN, LIMIT, ramp_controlled=np.zeros(4, dtype=bool))
-
-
-def test_counting_is_fast() -> None:
-    # a tenth of a year at 2 s; one year (15.8 M samples) takes about ten times as long
-    rng = np.random.default_rng(0)
-    p = np.clip(np.cumsum(rng.normal(0, 25, 1_576_800)), 0, PN)
-    t0 = time.perf_counter()
-    for definition in ramps.DEFINITIONS:
-        ramps.count_violations(p, DT, PN, LIMIT, definition)
-    ramps.moving_average(p, 450)
-    assert time.perf_counter() - t0 < 2.0

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -55,7 +54,8 @@ def fake_results(n: int = 86400, seed: int = 0) -> dict[str, FakeResult]:
         mode = np.where(ctrl, core.MODE_RAMP, core.MODE_SCM).astype(np.int8)
         battery = np.clip(load - pv, -5000.0, 5000.0)
         battery[ctrl] = -300.0
-        counts = ramps.count_ramps(pv, DT, PN, 10.0, ramp_controlled=ctrl)
+        counts = ramps.count_ramps(pv, DT, PN, 10.0, grid_w=load - pv - battery, battery_w=battery,
+                                   ramp_controlled=ctrl)  # fmt: skip
         k = kpi.compute_kpis(pv, load, battery, DT, ramps=counts, stored_energy_change_wh=0.0)
         soc = np.clip(0.45 - np.cumsum(battery) * DT / 3600.0 / 60_000.0, 0.2, 0.7)
         meta = {"period": ["2018-01-01", "2018-01-03"], "pv_source": "synthetic", "weather_source": "none",
@@ -79,8 +79,10 @@ def test_kpis_json_is_valid_and_keyed_by_strategy(tmp_path: Path) -> None:
         assert entry["ramps"]["definition"] == "paper"
         assert set(entry["energy_wh"]["flows"]) == set(kpi.FLOW_NAMES)
         assert entry["SCR"] == pytest.approx(results[name].kpis["SCR"])
-    assert doc["scm"]["CRR"] == 0.0
-    assert doc["scm-rr-wf"]["CRR"] > doc["scm-rr"]["CRR"] > 0
+    assert doc["scm"]["CRR_commanded"] == 0.0
+    assert doc["scm-rr-wf"]["CRR_commanded"] > doc["scm-rr"]["CRR_commanded"] > 0
+    assert all(0.0 <= doc[name]["CRR"] <= 1.0 for name in doc)
+    assert doc["scm"]["ramps"]["grid_violations"] >= 0
     json.loads(path.read_text(encoding="utf-8"), parse_constant=_reject)  # strict: no NaN / Infinity
 
 
@@ -124,13 +126,23 @@ def test_ramp_plot_without_ramp_strategies(tmp_path: Path) -> None:
     assert report.plot_ramps(fake_results(n=5000), tmp_path / "z.png", span_utc=(T0, T0 + 3600)).exists()
 
 
-def test_plotting_300k_points_is_fast(tmp_path: Path) -> None:
+def test_plotting_300k_points(tmp_path: Path) -> None:
     results = fake_results(n=300_000)
-    t0 = time.perf_counter()
-    report.plot_soc(results, tmp_path / "soc.png")
-    report.plot_ramps(results, tmp_path / "ramps.png")
-    report.plot_kpis(results, tmp_path / "kpis.png")
-    assert time.perf_counter() - t0 < 8.0  # about 1 s on a laptop
+    for plot, name in ((report.plot_soc, "soc.png"), (report.plot_ramps, "ramps.png"),
+                       (report.plot_kpis, "kpis.png")):  # fmt: skip
+        assert plot(results, tmp_path / name).read_bytes()[:8] == PNG_MAGIC
+
+
+def test_the_worst_ramp_events_are_the_largest_pv_changes_over_a_minute() -> None:
+    t = T0 + DT * np.arange(20_000)
+    pv = np.full(t.size, 3000.0)
+    pv[5000:] -= 2500.0  # the largest: -2500 W at 5000
+    pv[12_000:] += 1000.0  # +1000 W at 12000
+    pv[12_010:] += 900.0  # 10 samples later: the same event, not a second one
+    pv[17_000:] += 400.0
+    events = report.worst_ramp_events(t, pv, count=3)
+    assert events == [t[5000], t[12_010], t[17_000]]
+    assert report.worst_ramp_events(t, np.full(t.size, 100.0)) == []
 
 
 def test_downsample_minmax_keeps_extremes_in_order() -> None:

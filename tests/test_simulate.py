@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from config import Strategy, load_config
-from controller import core
+from controller import core, ramps
 from controller.cli import main
 from simulator.engine import Forecast, local_offsets_s, simulate
 from simulator.profiles import Profiles, demo_weather_path, read_weather_file
@@ -30,13 +30,8 @@ def _kpis(out: Path) -> dict[str, Any]:
     return doc
 
 
-def _check_paper_properties(doc: dict[str, Any]) -> None:
-    """The properties the paper's Table 4 shows, which any sensible profile must keep."""
-    assert set(STRATEGIES) <= doc.keys()
-    scm, rr, wf = (doc[s] for s in STRATEGIES)
-    assert scm["CRR"] == 0.0
-    assert rr["CRR"] > 0.5  # SCM+RR controls most violating ramps
-    assert wf["CRR"] >= rr["CRR"]
+def _check_energy_properties(doc: dict[str, Any]) -> None:
+    """The energy identities the paper's Table 4 shows, which any run must keep."""
     for k in doc.values():
         e = k["energy_wh"]
         sources = e["E_pv"] + e["E_from_grid"] + e["E_from_battery"]
@@ -44,19 +39,41 @@ def _check_paper_properties(doc: dict[str, Any]) -> None:
         assert abs(sources - sinks) <= 1e-3 * e["E_load"]  # the AC balance closes within 0.1 % of the load
         assert k["GRF"] == pytest.approx(k["FGU"] + k["TGU"], rel=1e-9)
         assert k["EG"] == pytest.approx(k["FGU"] / k["GRF"], rel=1e-9)
-        assert k["ramps"]["definition"] == "paper"
-        assert k["ramps"]["remaining"] == k["ramps"]["original"] - k["ramps"]["controlled"]
-        for name in ("SCR", "SSR", "GRF", "BCR", "EG", "FGU", "TGU", "FBU", "TBU", "CRR"):
+        r = k["ramps"]
+        assert r["controlled"] + r["infeasible"] <= r["original"]  # what no battery could hold reached the grid
+        for name in ("SCR", "SSR", "GRF", "BCR", "EG", "FGU", "TGU", "FBU", "TBU", "CRR", "CRR_commanded"):
             assert -1e-9 <= k[name] <= 1.0 + 1e-9, name  # fractions, up to rounding
+
+
+def _check_the_limiter(ideal: dict[str, Any], lagged_60s: dict[str, Any]) -> None:
+    """Issue 7's acceptance, on the grid exchange: with the ideal response the limiter leaves at most 2 % of
+    the raw-PV violations to the grid (SCM+RR+WF), SCM+RR no more than SCM, at an SCR within 2 points of
+    SCM's; with the real loop's lagged response, on 60 s interval averages, at most 10 %."""
+    scm, rr, wf = (ideal[s] for s in ("scm", "scm-rr-limiter", "scm-rr-wf-limiter"))
+    assert wf["ramps"]["grid_violations"] <= 0.02 * wf["ramps"]["original"]
+    assert rr["ramps"]["grid_violations"] <= scm["ramps"]["grid_violations"]
+    for k in (rr, wf):
+        assert abs(k["SCR"] - scm["SCR"]) <= 0.02
+    wf60 = lagged_60s["scm-rr-wf"]["ramps"]
+    assert wf60["definition"] == "interval-average" and wf60["original"] > 0
+    assert wf60["grid_violations"] <= 0.10 * wf60["original"]
+    assert lagged_60s["scm-rr"]["ramps"]["grid_violations"] <= lagged_60s["scm"]["ramps"]["grid_violations"]
+
+
+def _simulate(out: Path, *args: str) -> dict[str, Any]:
+    assert main(["simulate", "--timeseries", "none", "--no-plots", "--out", str(out), *args]) == 0
+    return _kpis(out)
 
 
 def test_the_demo_week_keeps_the_papers_properties(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "demo"
     assert main(["simulate", "--out", str(out)]) == 0
     table = capsys.readouterr().out
-    assert "SCM+RR+WF" in table and "CRR" in table
+    assert "SCM+RR+WF" in table and "CRR_commanded" in table and "grid exchange" in table
+    assert "battery response: lagged" in table
     doc = _kpis(out)
-    _check_paper_properties(doc)
+    assert set(STRATEGIES) == doc.keys()
+    _check_energy_properties(doc)
     # night charging only before the days the weather file forecasts cloudy
     cloudy_ids = load_config().setpoints.cloudy_weather_types
     weather = read_weather_file(demo_weather_path())
@@ -70,24 +87,41 @@ def test_the_demo_week_keeps_the_papers_properties(tmp_path: Path, capsys: pytes
     assert {"t_utc", "pv_w", "load_w", "grid_w", "battery_cmd_w", "battery_w", "soc", "mode"} <= set(
         series.column_names
     )
+    grid = series.column("grid_w").to_numpy()
+    assert doc["scm-rr"]["ramps"]["grid_violations"] == ramps.count_violations(grid, 2.0, 6740.0, 10.0)
+
+
+def test_the_limiter_controls_the_ramps_the_grid_sees_on_the_demo_week(tmp_path: Path) -> None:
+    ideal = _simulate(tmp_path / "ideal", "--response", "ideal", "--ramp-method", "limiter,paper")
+    _check_energy_properties(ideal)
+    lagged = _simulate(tmp_path / "lagged", "--ramp-definition", "interval-average")
+    _check_the_limiter(ideal, lagged)
+    # the paper's flowchart is kept as it was: its commanded count reproduces the earlier figures exactly
+    assert ideal["scm-rr-paper"]["CRR_commanded"] == pytest.approx(7048 / 9508, abs=1e-9)
+    assert ideal["scm-rr-wf-paper"]["CRR_commanded"] == pytest.approx(8077 / 9508, abs=1e-9)
+    # ... and it adds to the ramps the grid sees, which is what the limiter mends
+    assert ideal["scm-rr-paper"]["ramps"]["grid_violations"] > ideal["scm"]["ramps"]["grid_violations"]
 
 
 def test_real_irradiance_converted_with_pvlib_keeps_the_properties(tmp_path: Path) -> None:
-    out = tmp_path / "payerne"
-    code = main([
-        "simulate", "--config", str(PAYERNE), "--pv", str(DATA / "bsrn_payerne_2016-06_1min.csv"),
+    inputs = [
+        "--config", str(PAYERNE), "--pv", str(DATA / "bsrn_payerne_2016-06_1min.csv"),
         "--pv-column", "ghi", "--pv-kind", "irradiance", "--pv-nameplate-w", "6740", "--weather", "oracle",
         "--start", "2016-06-01T00:00:00+00:00", "--end", "2016-06-08T00:00:00+00:00",
-        "--timeseries", "csv", "--no-plots", "--out", str(out),
-    ])  # fmt: skip
-    assert code == 0
+    ]  # fmt: skip
+    out = tmp_path / "payerne"
+    assert main(["simulate", *inputs, "--timeseries", "csv", "--no-plots", "--out", str(out)]) == 0
     doc = _kpis(out)
-    _check_paper_properties(doc)
+    _check_energy_properties(doc)
     meta = doc["scm-rr-wf"]["meta"]
     assert "oracle" in meta["weather_source"]
     cloudy = sorted(d for d, index in meta["forecast_detail"].items() if index < 0.75)
     assert meta["nights_charged"] == cloudy  # the oracle calls the dull days cloudy, and only those charge
     assert (out / "timeseries-scm.csv").read_text(encoding="utf-8").startswith("\"t_utc\"")
+    ideal = _simulate(tmp_path / "ideal", *inputs, "--response", "ideal", "--ramp-method", "limiter")
+    ideal = {("scm" if k == "scm" else f"{k}-limiter"): v for k, v in ideal.items()}
+    lagged = _simulate(tmp_path / "lagged", *inputs, "--ramp-definition", "interval-average")
+    _check_the_limiter(ideal, lagged)
 
 
 def test_the_ramp_study_runs_on_real_one_second_irradiance(tmp_path: Path) -> None:
@@ -140,3 +174,26 @@ def test_local_offsets_follow_daylight_saving() -> None:
     before = dt.datetime(2018, 3, 25, 0, 30, tzinfo=dt.UTC).timestamp()
     after = dt.datetime(2018, 3, 25, 1, 30, tzinfo=dt.UTC).timestamp()
     assert local_offsets_s(np.array([before, after]), tz).tolist() == [0.0, 3600.0]
+
+
+def test_a_changed_core_or_model_drops_the_simulators_cached_machine_code(tmp_path: Path) -> None:
+    """numba keys its cache on the defining file only; the simulator's loop compiles the core and the
+    VRFB model in, so their sources are fingerprinted beside the cache."""
+    from simulator.engine import drop_stale_cache
+
+    core_py, model_py = tmp_path / "core.py", tmp_path / "vrfb.py"
+    core_py.write_text("a = 1\n")
+    model_py.write_text("b = 1\n")
+    cached = [tmp_path / "engine._simulate-43.py311.nbi", tmp_path / "engine._simulate-43.py311.1.nbc"]
+    other = tmp_path / "vrfb.advance-589.py311.nbi"
+    for f in (*cached, other):
+        f.write_bytes(b"machine code")
+    assert drop_stale_cache(tmp_path, "engine", [core_py, model_py])  # no fingerprint yet: dropped
+    assert not any(f.exists() for f in cached) and other.exists()
+    for f in cached:
+        f.write_bytes(b"machine code")
+    assert not drop_stale_cache(tmp_path, "engine", [core_py, model_py])  # unchanged: kept
+    assert all(f.exists() for f in cached)
+    core_py.write_text("a = 2\n")  # an edit of the decision core
+    assert drop_stale_cache(tmp_path, "engine", [core_py, model_py])
+    assert not any(f.exists() for f in cached)

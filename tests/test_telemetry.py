@@ -374,6 +374,21 @@ def assert_same_kpis(got: dict[str, Any], expected: dict[str, Any]) -> None:
     assert got["ramps"] == expected["ramps"]
 
 
+def counts_of(d: dict[str, np.ndarray], lo: int, hi: int, step_s: float = 2.0) -> ramps.RampCounts:
+    """The ramp counts `vrfb-ems kpi` must give for rows lo..hi (no available-power column: the limits)."""
+    cfg = Config()
+    part = slice(lo, hi)
+    n = hi - lo
+    return ramps.count_ramps(
+        d["pv_w"][part], step_s, cfg.site.pv.nameplate_w, cfg.setpoints.ramp_limit_pct_per_min,
+        grid_w=d["grid_w"][part], battery_w=d["battery_w"][part], load_w=d["load_w"][part],
+        charge_avail_w=np.full(n, cfg.battery.charge_power_max_w),
+        discharge_avail_w=np.full(n, cfg.battery.discharge_power_max_w),
+        standby_w=cfg.battery.standby_w,
+        ramp_controlled=d["ramp_controlled"][part],
+    )
+
+
 def expected_kpis(d: dict[str, np.ndarray], dt_s: Any, counts: ramps.RampCounts) -> dict[str, Any]:
     cfg = Config()
     stored = (float(d["soc"][-1]) - float(d["soc"][0])) * cfg.battery.capacity_wh
@@ -386,12 +401,9 @@ def test_kpi_cli_gives_the_kpis_of_compute_kpis_on_the_same_arrays(tmp_path: Pat
     t = T0 + 2.0 * np.arange(n)
     path = tmp_path / "t.sqlite"
     write_db(path, t, d)
-    cfg = Config()
-    counts = ramps.count_ramps(
-        d["pv_w"], 2.0, cfg.site.pv.nameplate_w, cfg.setpoints.ramp_limit_pct_per_min,
-        ramp_controlled=d["ramp_controlled"],
-    )
-    assert counts.original > 50 and 0 < counts.controlled < counts.original  # a test with something to count
+    counts = counts_of(d, 0, n)
+    assert counts.original > 50 and counts.commanded is not None and 0 < counts.commanded < counts.original
+    assert counts.controlled is not None and counts.grid_violations  # a test with something to count
     expected = expected_kpis(d, 2.0, counts)
 
     done = kpi_cli("--db", str(path))
@@ -408,20 +420,9 @@ def test_kpi_cli_window_and_a_gap_while_the_daemon_was_down(tmp_path: Path) -> N
     t = np.concatenate([T0 + 2.0 * np.arange(n1), T0 + 2.0 * n1 + 5400.0 + 2.0 * np.arange(n2)])
     path = tmp_path / "t.sqlite"
     write_db(path, t, d)
-    cfg = Config()
-
-    def counts_of(lo: int, hi: int) -> ramps.RampCounts:
-        return ramps.count_ramps(
-            d["pv_w"][lo:hi], 2.0, cfg.site.pv.nameplate_w, cfg.setpoints.ramp_limit_pct_per_min,
-            ramp_controlled=d["ramp_controlled"][lo:hi],
-        )
 
     # The whole record: 90 min without rows integrate as one period, and no ramp spans the gap.
-    a, b = counts_of(0, n1), counts_of(n1, n1 + n2)
-    joined = ramps.RampCounts(
-        "paper", a.original + b.original, a.controlled + b.controlled, a.remaining + b.remaining,
-        a.limit_pct_per_min, a.nameplate_w, 2.0, None,
-    )
+    joined = counts_of(d, 0, n1) + counts_of(d, n1, n1 + n2)
     expected = expected_kpis(d, np.full(n1 + n2, 2.0), joined)
     done = kpi_cli("--db", str(path))
     assert done.returncode == 0, done.stderr
@@ -434,7 +435,7 @@ def test_kpi_cli_window_and_a_gap_while_the_daemon_was_down(tmp_path: Path) -> N
     lo, hi = 100, 1000
     iso = [dt.datetime.fromtimestamp(float(t[i]), dt.UTC).isoformat() for i in (lo, hi)]
     sub = {k: v[lo:hi] for k, v in d.items()}
-    expected = expected_kpis(sub, 2.0, counts_of(lo, hi))
+    expected = expected_kpis(sub, 2.0, counts_of(d, lo, hi))
     done = kpi_cli("--db", str(path), "--from", iso[0], "--to", iso[1])
     assert done.returncode == 0, done.stderr
     got = json.loads(done.stdout)
@@ -448,19 +449,12 @@ def test_kpi_cli_counts_ramps_with_the_step_of_each_period(tmp_path: Path) -> No
     t = np.concatenate([T0 + 2.0 * np.arange(n1), T0 + 2.0 * n1 + 1.0 * np.arange(n2)])
     path = tmp_path / "t.sqlite"
     write_db(path, t, d)
-    cfg = Config()
     nominal = 1.0  # the median step
     segments = ramp_segments(t, nominal)
     assert segments == [(0, n1 + 1, 2.0), (n1, n1 + n2, 1.0)]
-    parts = [
-        ramps.count_ramps(d["pv_w"][lo:hi], step, cfg.site.pv.nameplate_w, cfg.setpoints.ramp_limit_pct_per_min,
-                          ramp_controlled=d["ramp_controlled"][lo:hi])
-        for lo, hi, step in segments
-    ]
-    joined = ramps.RampCounts(
-        "paper", sum(p.original for p in parts), sum(p.controlled for p in parts), sum(p.remaining for p in parts),
-        parts[0].limit_pct_per_min, parts[0].nameplate_w, nominal, None,
-    )
+    joined = counts_of(d, 0, 0, nominal)
+    for lo, hi, step in segments:
+        joined += counts_of(d, lo, hi, step)
     dt_s = np.concatenate([np.full(n1, 2.0), np.full(n2, 1.0)])
     done = kpi_cli("--db", str(path))
     assert done.returncode == 0, done.stderr

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import datetime as dt
 import math
 import time
@@ -25,6 +26,7 @@ from typing import Any, Protocol, TypeVar
 import structlog
 
 from config.schema import Config
+from controller import core
 from controller.daemon.clock import Clock
 from controller.decision import (
     CoreState,
@@ -35,6 +37,7 @@ from controller.decision import (
     local_seconds,
     night_date,
 )
+from controller.ramps import RampWatch
 from drivers.protocols import BatteryInverter, BatteryReading, MeterReading, PowerMeter
 
 log = structlog.get_logger("vrfb_ems.loop")
@@ -74,6 +77,7 @@ class CycleRecord:
     p_charge_avail_w: float | None = None
     p_discharge_avail_w: float | None = None
     forecast_cloudy: bool | None = None
+    grid_ramp_violation: bool = False  # the metered grid exchange's slope to the last cycle violates
 
 
 class Sink(Protocol):
@@ -139,6 +143,7 @@ class ControlLoop:
         self.state = CoreState.fresh(config.setpoints.moving_average_samples)
         self.last_command_w: float = 0.0
         self._clock_failing = False
+        self._grid_ramps = RampWatch()
 
     # --- configuration ---------------------------------------------------------------------------
     def apply_config(self, config: Config) -> None:
@@ -262,6 +267,13 @@ class ControlLoop:
             p_discharge_avail_w=p_dis,
             forecast_cloudy=cloudy,
         )
+        sp = self.config.setpoints
+        grid_violation = self._grid_ramps.update(
+            t_utc, grid_w, self.config.site.pv.nameplate_w, sp.ramp_limit_pct_per_min,
+            core.GAP_PERIODS * sp.control_period_s,
+        )  # fmt: skip
+        if grid_violation:
+            record = dataclasses.replace(record, grid_ramp_violation=True)
         overran = lateness_s > self.period_s
         for sink in self.sinks:
             try:

@@ -211,7 +211,19 @@ class Metrics:
         )
         self.ramps_controlled = Counter(
             "ramps_controlled",
-            "violating cycles the battery was commanded to smooth",
+            "raw-PV violations the core commanded away (the paper's count: commands, not outcomes)",
+            namespace=ns,
+            registry=r,
+        )
+        self.grid_ramp_violations = Counter(
+            "grid_ramp_violations",
+            "cycles whose metered grid exchange ramp violated the limit, whatever the cause",
+            namespace=ns,
+            registry=r,
+        )
+        self.ramps_unseen_at_grid = Counter(
+            "ramp_violations_unseen_at_grid",
+            "raw-PV violations at which the metered grid exchange stayed within the limit (outcome CRR)",
             namespace=ns,
             registry=r,
         )
@@ -385,6 +397,10 @@ class MetricsSink:
     def cycle(self, record: CycleRecord, decision: Decision, overran: bool) -> None:
         row = CycleRow.from_cycle(record, overrun=overran)
         self.metrics.record_cycle(row)
+        if record.grid_ramp_violation:
+            self.metrics.grid_ramp_violations.inc()
+        elif record.ramp_violation and record.grid_w is not None:
+            self.metrics.ramps_unseen_at_grid.inc()
         for device, kind in device_error_kinds(record.faults):
             self.metrics.device_error(device, kind)
         self.health.cycle_done(faults=record.faults)

@@ -265,6 +265,10 @@ def config_meta(config: Config) -> dict[str, str]:
         "ramp_limit_pct_per_min": repr(config.setpoints.ramp_limit_pct_per_min),
         "control_period_s": repr(config.setpoints.control_period_s),
         "capacity_wh": repr(config.battery.capacity_wh),
+        "charge_power_max_w": repr(config.battery.charge_power_max_w),
+        "discharge_power_max_w": repr(config.battery.discharge_power_max_w),
+        "standby_w": repr(config.battery.standby_w),
+        "ramp_method": config.setpoints.ramp_control.method,
         "retention_days": repr(config.telemetry.retention_days),
     }
 
@@ -954,6 +958,14 @@ def _meta_float(meta: Mapping[str, str], key: str) -> float | None:
         return None
 
 
+def _available(data: Mapping[str, npt.NDArray[Any]], column: str, limit_w: float | None) -> npt.NDArray[Any]:
+    """An available-power column [W]; a row without it counts the configured inverter limit (or no limit)."""
+    if column not in data:
+        return np.full(len(data["t_utc"]), np.inf if limit_w is None else limit_w)
+    a = np.asarray(data[column], dtype=np.float64)
+    return np.where(np.isfinite(a), a, np.inf if limit_w is None else limit_w)
+
+
 def telemetry_kpis(
     data: Mapping[str, npt.NDArray[Any]],
     meta: Mapping[str, str],
@@ -965,7 +977,8 @@ def telemetry_kpis(
     Parameters
     ----------
     data : mapping
-        `read_cycles` output (at least t_utc, pv_w, load_w, battery_w, soc, mode, ramp_controlled).
+        `read_cycles` output (at least t_utc, pv_w, load_w, grid_w, battery_w, soc, mode, ramp_controlled;
+        p_charge_avail_w and p_discharge_avail_w when present).
     meta : mapping
         The database's ``meta``: ``nameplate_w`` and ``ramp_limit_pct_per_min`` for the ramp counts
         (defaults of the reference site when absent), ``capacity_wh`` for the losses.
@@ -993,35 +1006,33 @@ def telemetry_kpis(
     dt_s, gap, nominal = step_durations(t, None if t.size > 1 else _meta_float(meta, "control_period_s"))
 
     pv, load, bat = data["pv_w"], data["load_w"], data["battery_w"]
+    grid = np.asarray(data["grid_w"], dtype=np.float64)
+    charge_avail = _available(data, "p_charge_avail_w", _meta_float(meta, "charge_power_max_w"))
+    discharge_avail = _available(data, "p_discharge_avail_w", _meta_float(meta, "discharge_power_max_w"))
     controlled = np.asarray(data["ramp_controlled"], dtype=np.bool_)
-    ramp_mode = np.asarray(data["mode"] == "ramp", dtype=np.bool_)
-    window = ramps.DEFAULT_WINDOW_S
-    original = controlled_n = remaining = 0
-    for lo, hi, seg_dt in ramp_segments(t, nominal):
-        seg = ramps.count_ramps(
-            pv[lo:hi],
-            seg_dt,
+    standby = _meta_float(meta, "standby_w") or 0.0
+
+    def segment(lo: int, hi: int, step_s: float) -> ramps.RampCounts:
+        part = slice(lo, hi)
+        return ramps.count_ramps(
+            pv[part],
+            step_s,
             nameplate,
             limit,
             definition=definition,
-            window_s=window,
-            ramp_controlled=controlled[lo:hi],
-            battery_w=bat[lo:hi],
-            ramp_mode=ramp_mode[lo:hi],
+            window_s=ramps.DEFAULT_WINDOW_S,
+            grid_w=grid[part],
+            battery_w=bat[part],
+            load_w=load[part],
+            charge_avail_w=charge_avail[part],
+            discharge_avail_w=discharge_avail[part],
+            standby_w=standby,
+            ramp_controlled=controlled[part],
         )
-        original += seg.original
-        controlled_n += seg.controlled
-        remaining += seg.remaining
-    counts = ramps.RampCounts(
-        definition=definition,
-        original=original,
-        controlled=controlled_n,
-        remaining=remaining,
-        limit_pct_per_min=limit,
-        nameplate_w=nameplate,
-        dt_s=nominal,
-        window_s=None if definition == "paper" else window,
-    )
+
+    counts = segment(0, 0, nominal)  # no rows, nothing counted: the sum's start
+    for lo, hi, seg_dt in ramp_segments(t, nominal):
+        counts += segment(lo, hi, seg_dt)
     soc = np.asarray(data["soc"], dtype=np.float64)
     finite = np.flatnonzero(np.isfinite(soc))
     soc_start = float(soc[finite[0]]) if finite.size else None
@@ -1060,7 +1071,8 @@ _KPI_LABELS: Final = {
     "TGU": "to grid / load",
     "FBU": "from battery / load",
     "TBU": "to battery / load",
-    "CRR": "controlled ramps ratio",
+    "CRR": "controlled ramps ratio: raw-PV violations the grid exchange did not see",
+    "CRR_commanded": "the paper's CRR: raw-PV violations the core commanded away",
 }
 
 
@@ -1079,7 +1091,7 @@ def format_kpis(result: Mapping[str, Any], db: str) -> str:
         "",
         f"{'KPI':<5}{'[%]':>9}  ",
     ]
-    for name in KPI_NAMES:
+    for name in (*KPI_NAMES, "CRR_commanded"):
         value = result.get(name)
         shown = "n/a" if value is None else f"{100.0 * float(value):.2f}"
         lines.append(f"{name:<5}{shown:>9}  {_KPI_LABELS.get(name, '')}")
@@ -1097,8 +1109,10 @@ def format_kpis(result: Mapping[str, Any], db: str) -> str:
     if r:
         lines.append(
             f"ramps ({r['definition']}: {r['description']}; limit {r['limit_pct_per_min']:g} %/min of "
-            f"{r['nameplate_w']:g} W): {r['original']} violating, {r['controlled']} controlled, "
-            f"{r['remaining']} remaining"
+            f"{r['nameplate_w']:g} W, in {r['unit']}): raw PV {r['original']}, metered grid exchange "
+            f"{r['grid_violations']}, PV + battery {r['output_violations']}; of the raw PV violations "
+            f"{r['controlled']} not seen at the grid, {r['infeasible']} beyond the battery's power, "
+            f"{r['commanded']} commanded away"
         )
     if len(m["strategies"]) > 1:
         lines.append(f"note: the window spans several strategies ({', '.join(m['strategies'])})")
@@ -1121,7 +1135,10 @@ def run_kpi_cli(db_path: str, from_iso: str | None, to_iso: str | None, *, defin
         return _kpi_error(str(exc))
     if start is not None and end is not None and not start < end:
         return _kpi_error(f"--from ({from_iso}) must be before --to ({to_iso})")
-    needed = ("pv_w", "load_w", "battery_w", "soc", "mode", "ramp_controlled", "strategy")
+    needed = (
+        "pv_w", "load_w", "grid_w", "battery_w", "soc", "mode", "ramp_controlled", "strategy",
+        "p_charge_avail_w", "p_discharge_avail_w",
+    )  # fmt: skip
     try:
         meta = read_meta(db_path)
         data = read_cycles(db_path, start, end, columns=needed)
