@@ -50,7 +50,7 @@ def ensure_venv() -> None:
 def test(extra: list[str]) -> int:
     steps: list[tuple[str | Path, ...]] = [
         (BIN / "ruff", "check", "."),
-        (BIN / "mypy", "--strict", "controller", "drivers"),
+        (BIN / "mypy"),  # strict, on controller, drivers, config and simulator (pyproject.toml)
         (BIN / "python", "-m", "pytest", "-q", *extra),
     ]
     for step in steps:

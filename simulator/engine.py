@@ -197,7 +197,7 @@ class Forecast:
 
     source: str  # "file:<name>", "oracle" or "none"
     cloudy: Mapping[dt.date, bool]
-    detail: Mapping[dt.date, Any] = field(default_factory=dict)
+    detail: Mapping[str, Any] = field(default_factory=dict)  # ISO date -> what decided it
 
 
 @dataclass
@@ -224,11 +224,11 @@ class RunResult:
 
     @property
     def ramp_violation(self) -> npt.NDArray[np.bool_]:
-        return (self.flags & core.FLAG_RAMP_VIOLATION) != 0
+        return np.asarray((self.flags & core.FLAG_RAMP_VIOLATION) != 0, dtype=np.bool_)
 
     @property
     def ramp_controlled(self) -> npt.NDArray[np.bool_]:
-        return (self.flags & core.FLAG_RAMP_CONTROLLED) != 0
+        return np.asarray((self.flags & core.FLAG_RAMP_CONTROLLED) != 0, dtype=np.bool_)
 
 
 def offset_calendar(t_utc: F64, tz: dt.tzinfo) -> Calendar:

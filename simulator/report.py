@@ -382,7 +382,8 @@ def _daily_violations(t: F64, x: F64, dt: float, nameplate_w: float, limit: floa
     hit = ramp_violations(x, dt, nameplate_w, limit)
     day = np.floor(t / 86400.0)
     days, index = np.unique(day, return_inverse=True)
-    return days * 86400.0, np.bincount(index, weights=hit.astype(np.float64), minlength=days.size)
+    counts = np.bincount(index, weights=hit.astype(np.float64), minlength=days.size).astype(np.float64)
+    return (days * 86400.0).astype(np.float64), counts
 
 
 def plot_ramps(
