@@ -52,6 +52,7 @@ from simulator.hil import (
     IpmaStandIn,
     cli_command,
     ipma_daily_document,
+    plant_process,
     run_config,
     run_process,
     wait_for_plant,
@@ -190,21 +191,20 @@ def run_period(
     weather = read_weather_file(demo_weather_path())
     document = ipma_daily_document(weather, base.forecast.location_id, site.latitude_deg, site.longitude_deg)
     with IpmaStandIn(document) as ipma:
-        doc = run_config(base, spec, ipma.base_url)
-        doc["setpoints"]["control_period_s"] = period_s
-        cfg_path = out / "bench-config.yaml"
-        cfg_path.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
-        cfg = load_config(cfg_path)  # validates the derived configuration
-        control_url = f"http://127.0.0.1:{cfg.plant.control_port}"
-        plant_cmd = cli_command(
-            "plant", "--config", str(cfg_path), "--clock", "realtime", "--start", start.isoformat()
-        )
-        daemon_cmd = cli_command(
-            "run", "--config", str(cfg_path), "--clock", "system", "--max-cycles", str(cycles)
-        )
         plant_log, daemon_log = out / "plant.log", out / "daemon.log"
-        with run_process(plant_cmd, plant_log) as plant:
-            wait_for_plant(plant, control_url, plant_log)
+        plant_doc = run_config(base, spec, ipma.base_url)
+        plant_doc["setpoints"]["control_period_s"] = period_s
+        plant_args = ["--clock", "realtime", "--start", start.isoformat()]
+        with plant_process(plant_doc, out, plant_args, plant_log) as (plant, ports):
+            doc = run_config(base, spec, ipma.base_url, ports)
+            doc["setpoints"]["control_period_s"] = period_s
+            cfg_path = out / "bench-config.yaml"
+            cfg_path.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+            cfg = load_config(cfg_path)  # validates the derived configuration
+            wait_for_plant(plant, f"http://127.0.0.1:{cfg.plant.control_port}", plant_log)
+            daemon_cmd = cli_command(
+                "run", "--config", str(cfg_path), "--clock", "system", "--max-cycles", str(cycles)
+            )
             with run_process(daemon_cmd, daemon_log) as daemon:
                 sampler = ProcSampler(daemon.pid)
                 deadline = time.monotonic() + START_TIMEOUT_S

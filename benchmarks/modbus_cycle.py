@@ -25,8 +25,10 @@ import asyncio
 import contextlib
 import json
 import os
+import shutil
 import signal
 import sys
+import tempfile
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -39,7 +41,6 @@ from config.schema import Config  # noqa: E402
 from controller.daemon.clock import PlantSteppedClock  # noqa: E402
 from drivers.devices import make_inverter, make_meter  # noqa: E402
 from drivers.modbus import ConnectionPool  # noqa: E402
-from simulator.plant.testing import free_port  # noqa: E402
 
 WARMUP_CYCLES = 200
 HOST = "127.0.0.1"
@@ -55,10 +56,11 @@ def percentile(sorted_values: list[float], q: float) -> float:
 
 @contextlib.asynccontextmanager
 async def plant_subprocess() -> AsyncIterator[tuple[int, int, int]]:
-    ports = (free_port(), free_port(), free_port())
+    folder = tempfile.mkdtemp(prefix="vrfb-ems-bench-")
+    ports_file = Path(folder) / "ports.json"
     args = [
         "-m", "controller.cli", "plant", "--clock", "stepped", "--start", "2018-01-03T10:00:00",
-        "--meters-port", str(ports[0]), "--inverter-port", str(ports[1]), "--control-port", str(ports[2]),
+        "--meters-port", "0", "--inverter-port", "0", "--control-port", "0", "--ports-file", str(ports_file),
     ]  # fmt: skip
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = await asyncio.create_subprocess_exec(
@@ -69,7 +71,8 @@ async def plant_subprocess() -> AsyncIterator[tuple[int, int, int]]:
         while not (line := await proc.stdout.readline()).startswith(b"plant: clock"):
             if not line:
                 raise RuntimeError(f"the plant did not start (exit code {await proc.wait()})")
-        yield ports
+        bound = json.loads(ports_file.read_text(encoding="utf-8"))  # written before the lines are printed
+        yield bound["meters"], bound["inverter"], bound["control"]
     finally:
         if proc.returncode is None:
             proc.send_signal(signal.SIGTERM)
@@ -78,6 +81,7 @@ async def plant_subprocess() -> AsyncIterator[tuple[int, int, int]]:
             except TimeoutError:
                 proc.kill()
                 await proc.communicate()
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 @contextlib.asynccontextmanager

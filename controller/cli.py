@@ -67,6 +67,7 @@ def _plant(args: argparse.Namespace) -> int:
         inverter_port=args.inverter_port,
         control_port=args.control_port,
         truth=args.truth,
+        ports_file=args.ports_file,
     )
 
 
@@ -189,6 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--meters-port", type=int, metavar="PORT", help="meters' gateway port (0 = any free)")
     p.add_argument("--inverter-port", type=int, metavar="PORT", help="inverter port (0 = any free)")
     p.add_argument("--control-port", type=int, metavar="PORT", help="control HTTP port (0 = any free)")
+    p.add_argument("--ports-file", metavar="FILE", help="write the bound ports there as JSON once serving")
     p.set_defaults(handler=_plant)
 
     p = sub.add_parser("plant-fault", help="inject a fault into a running plant")

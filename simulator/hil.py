@@ -40,7 +40,7 @@ import yaml
 
 from config import Config, ConfigError, Strategy, load_config
 from controller.timeutil import parse_instant
-from simulator.plant.testing import free_port
+from simulator.plant.plant import PlantPorts
 
 START_TIMEOUT_S = 120.0  # the first start compiles the numba code: allow for a slow machine
 DEFAULT_START = "2018-01-03T10:00:00+00:00"
@@ -136,15 +136,17 @@ def _aware(text: str, name: str) -> dt.datetime:
         raise HilError(str(exc)) from exc
 
 
-def run_config(base: Config, spec: HilSpec, ipma_url: str) -> dict[str, Any]:
-    """The site's configuration with loopback ports, the run folder and the loopback IPMA."""
+def run_config(base: Config, spec: HilSpec, ipma_url: str, ports: PlantPorts | None = None) -> dict[str, Any]:
+    """The site's configuration with the run folder, the loopback IPMA and, once the plant serves, its
+    loopback ports for the daemon's devices (`plant_process` starts the plant on ports it picks)."""
     doc = base.model_dump(mode="json")
-    meters, inverter, control = free_port(), free_port(), free_port()
-    doc["plant"].update(
-        meters_port=meters, inverter_port=inverter, control_port=control, gateway_host="127.0.0.1"
-    )
-    for name, port in (("pv_meter", meters), ("grid_meter", meters), ("battery_inverter", inverter)):
-        doc["devices"][name].update(host="127.0.0.1", port=port, transport="tcp")
+    doc["plant"]["gateway_host"] = "127.0.0.1"
+    if ports is not None:
+        doc["plant"].update(meters_port=ports.meters, inverter_port=ports.inverter,
+                            control_port=ports.control or 0)  # fmt: skip
+        for name, port in (("pv_meter", ports.meters), ("grid_meter", ports.meters),
+                           ("battery_inverter", ports.inverter)):  # fmt: skip
+            doc["devices"][name].update(host="127.0.0.1", port=port, transport="tcp")
     if base.plant.inverter_map == "sunspec":
         doc["devices"]["battery_inverter"]["map"] = "sunspec"
     doc["observability"]["metrics_port"] = 0
@@ -164,6 +166,37 @@ def _get_json(url: str, timeout_s: float = 2.0) -> dict[str, Any]:
     with urllib.request.urlopen(url, timeout=timeout_s) as reply:
         data: dict[str, Any] = json.load(reply)
         return data
+
+
+def wait_for_ports(proc: subprocess.Popen[bytes], ports_file: Path, log_path: Path) -> PlantPorts:
+    """Wait until a plant started with ``--ports-file`` serves: the ports it bound. HilError if it died
+    or hung."""
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if ports_file.is_file():
+            ports = json.loads(ports_file.read_text(encoding="utf-8"))
+            return PlantPorts(int(ports["meters"]), int(ports["inverter"]), ports.get("control"))
+        if proc.poll() is not None:
+            tail = log_path.read_text(encoding="utf-8", errors="replace")[-2000:]
+            raise HilError(f"the plant exited with code {proc.returncode} at start-up:\n{tail}")
+        time.sleep(0.1)
+    raise HilError(f"the plant did not serve within {START_TIMEOUT_S:g} s (no {ports_file.name})")
+
+
+@contextlib.contextmanager
+def plant_process(
+    doc: dict[str, Any], out: Path, args: list[str], log_path: Path
+) -> Iterator[tuple[subprocess.Popen[bytes], PlantPorts]]:
+    """`vrfb-ems plant` on ports it binds itself (no port is picked here and bound later by another
+    process), with the configuration `doc`; yields the process and its ports once it serves."""
+    plant_cfg = out / "hil-plant.yaml"
+    plant_cfg.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+    ports_file = out / "plant-ports.json"
+    ports_file.unlink(missing_ok=True)
+    cmd = cli_command("plant", "--config", str(plant_cfg), "--meters-port", "0", "--inverter-port", "0",
+                      "--control-port", "0", "--ports-file", str(ports_file), *args)  # fmt: skip
+    with run_process(cmd, log_path) as proc:
+        yield proc, wait_for_ports(proc, ports_file, log_path)
 
 
 def wait_for_plant(proc: subprocess.Popen[bytes], control_url: str, log_path: Path) -> dict[str, Any]:
@@ -246,23 +279,22 @@ def run_hil(spec: HilSpec) -> dict[str, Any]:
     site = base.site
     document = ipma_daily_document(weather, base.forecast.location_id, site.latitude_deg, site.longitude_deg)
     with IpmaStandIn(document) as ipma:
-        doc = run_config(base, spec, ipma.base_url)
-        cfg_path = spec.out / "hil-config.yaml"
-        cfg_path.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
-        cfg = load_config(cfg_path)
-        control_url = f"http://127.0.0.1:{cfg.plant.control_port}"
         plant_clock, daemon_clock = _clock_args(spec.clock, start_iso)
         truth = spec.out / "plant-truth.csv"
-        plant_cmd = cli_command(
-            "plant", "--config", str(cfg_path), *plant_clock, "--start", start_iso, "--truth", str(truth)
-        )
-        daemon_cmd = cli_command("run", "--config", str(cfg_path), *daemon_clock)
-        daemon_cmd += (
-            ["--max-cycles", str(steps)] if spec.clock == "stepped" else ["--until", end.isoformat()]
-        )
+        plant_args = [*plant_clock, "--start", start_iso, "--truth", str(truth)]
         wall0 = time.perf_counter()
-        with run_process(plant_cmd, spec.out / "plant.log") as plant:
+        plant_doc = run_config(base, spec, ipma.base_url)
+        with plant_process(plant_doc, spec.out, plant_args, spec.out / "plant.log") as (plant, ports):
+            cfg_path = spec.out / "hil-config.yaml"
+            doc = run_config(base, spec, ipma.base_url, ports)
+            cfg_path.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+            cfg = load_config(cfg_path)
+            control_url = f"http://127.0.0.1:{cfg.plant.control_port}"
             wait_for_plant(plant, control_url, spec.out / "plant.log")
+            daemon_cmd = cli_command("run", "--config", str(cfg_path), *daemon_clock)
+            daemon_cmd += (
+                ["--max-cycles", str(steps)] if spec.clock == "stepped" else ["--until", end.isoformat()]
+            )
             with run_process(daemon_cmd, spec.out / "daemon.log") as daemon:
                 last = 0.0
                 while daemon.poll() is None:

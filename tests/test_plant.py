@@ -25,7 +25,7 @@ from drivers.registermap import Register, load_register_map, map_names
 from simulator.plant import ControlClient, ControlError, Plant, PlantError
 from simulator.plant.clock import ClockError, ClockSpec
 from simulator.plant.devices import DeviceRegisters
-from simulator.plant.testing import flat_profiles, free_port, ramp_profiles
+from simulator.plant.testing import flat_profiles, ramp_profiles
 from simulator.plant.truth import COLUMNS, read_truth
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -486,13 +486,13 @@ async def test_control_interface_refuses_bad_requests(plant: Plant) -> None:
 def start_plant_process(
     tmp_path: Path, *extra: str
 ) -> tuple[subprocess.Popen[str], dict[str, int], list[str]]:
-    ports = {"meters": free_port(), "inverter": free_port(), "control": free_port()}
     config = tmp_path / "site.yaml"
     config.write_text("plant:\n  setpoint_timeout_s: 4\n")
+    ports_file = tmp_path / "ports.json"
     cmd = [
         sys.executable, "-m", "controller.cli", "plant", "--config", str(config), "--clock", "stepped",
-        "--meters-port", str(ports["meters"]), "--inverter-port", str(ports["inverter"]),
-        "--control-port", str(ports["control"]), *extra,
+        "--meters-port", "0", "--inverter-port", "0", "--control-port", "0", "--ports-file", str(ports_file),
+        *extra,
     ]  # fmt: skip
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
@@ -506,6 +506,8 @@ def start_plant_process(
         lines.append(line.rstrip("\n"))
         if line.startswith("plant: clock"):
             break
+    # the plant binds its own ports (none is picked here and bound later) and says which, before its lines
+    ports = json.loads(ports_file.read_text(encoding="utf-8")) if ports_file.is_file() else {}
     return proc, ports, lines
 
 

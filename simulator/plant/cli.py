@@ -8,10 +8,13 @@ import json
 import signal
 import sys
 from pathlib import Path
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 from simulator.plant.control import ControlClient, ControlError
 from simulator.plant.faults import DeviceName, FaultError, FaultKind, make_fault
+
+if TYPE_CHECKING:
+    from simulator.plant.plant import PlantPorts
 
 
 def run_plant_cli(
@@ -23,15 +26,17 @@ def run_plant_cli(
     inverter_port: int | None = None,
     control_port: int | None = None,
     truth: str | Path | None = None,
+    ports_file: str | Path | None = None,
     duration_s: float | None = None,
     out: TextIO | None = None,
 ) -> int:
     """Serve the plant until SIGINT / SIGTERM (or for `duration_s` wall seconds); returns the exit code.
 
-    Ports default to config.plant; 0 picks a free port (the printed lines say which). `truth` names the
-    truth log (CSV, or SQLite for .sqlite/.sqlite3/.db), flushed when the plant stops. Exit codes: 0 after
-    a clean stop, 2 for an invalid configuration, clock or start, 1 when a port or the truth log cannot be
-    served or written.
+    Ports default to config.plant; 0 picks a free port (the printed lines say which, and `ports_file`, when
+    given, receives them as JSON once they are bound: ``{"meters": .., "inverter": .., "control": ..}``,
+    written whole or not at all). `truth` names the truth log (CSV, or SQLite for .sqlite/.sqlite3/.db),
+    flushed when the plant stops. Exit codes: 0 after a clean stop, 2 for an invalid configuration, clock
+    or start, 1 when a port or the truth log cannot be served or written.
     """
     from config import ConfigError, load_config
     from simulator.plant.clock import ClockError, ClockSpec
@@ -66,6 +71,8 @@ def run_plant_cli(
             print(f"vrfb-ems plant: {exc}", file=sys.stderr)
             return 1
         try:
+            if ports_file is not None:
+                _write_ports(Path(ports_file), plant.ports)
             for line in plant.describe():
                 print(f"plant: {line}", file=stream)
             stream.flush()
@@ -84,6 +91,14 @@ def run_plant_cli(
         return 0
 
     return asyncio.run(serve())
+
+
+def _write_ports(path: Path, ports: PlantPorts) -> None:
+    """The bound ports as JSON, renamed into place so that a reader never sees half a file."""
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(json.dumps({"meters": ports.meters, "inverter": ports.inverter,
+                                   "control": ports.control}), encoding="utf-8")  # fmt: skip
+    partial.replace(path)
 
 
 def run_plant_fault_cli(
