@@ -1,12 +1,17 @@
 """Benchmark: one year at the 2 s period (15,768,000 steps) per strategy, decision core + full VRFB model.
 
 Every strategy runs with each battery response (lagged, the default, and ideal) and each ramp-control
-method of the ramp strategies (limiter, the default, and paper). Prints one JSON line per run:
+method of the ramp strategies (limiter, the default, and paper), `RUNS` times. Prints one JSON line per
+configuration:
 {"bench": "simulate_year", "strategy": "scm-rr", "ramp_method": "limiter", "response": "lagged",
- "steps": 15768000, "wall_s": ..., "steps_per_s": ..., "peak_rss_mb": ...}
+ "steps": 15768000, "runs": 3, "wall_s": [...], "steps_per_s": <best run>, "steps_per_s_median": ...,
+ "peak_rss_mb": ...}
 
-The year is the embedded demo week repeated (its weather is cycled too). The compiled loop is warmed up
-on a short run first, so the figures are the simulation itself, not numba's one-off compilation.
+The year is the embedded demo week repeated (its weather is cycled too). Before timing, the compiled
+loop is warmed up on a short run (numba's one-off compilation or cache load is not the simulation) and
+one full-size run touches the memory the outputs need: on a virtual machine the first touch of fresh
+memory can cost more than the simulation (1.5 s for 400 MB seen here, 0.08 s the second time). The
+best of the runs is the code's figure; the median shows the machine's noise.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from simulator.engine import Forecast, Response, simulate
 from simulator.profiles import Profiles, demo_weather_path, demo_week, read_weather_file
 
 YEAR_STEPS = 365 * 43_200
+RUNS = 3
 
 
 def year_profiles() -> tuple[Profiles, Forecast]:
@@ -52,6 +58,7 @@ def main() -> None:
         t_utc=profiles.t_utc[:1000], period_s=2.0, pv_w=profiles.pv_w[:1000], load_w=profiles.load_w[:1000],
         pv_source="", load_source="",
     )  # fmt: skip
+    simulate(cfg, profiles, Strategy.SCM, forecast)  # the memory high-water mark, untimed
     for kind in ("lagged", "ideal"):
         response = Response.for_site(cfg, kind)
         for strategy in Strategy:
@@ -62,10 +69,13 @@ def main() -> None:
                     sp = cfg.setpoints.model_copy(update={"ramp_control": rc})
                     run_cfg = cfg.model_copy(update={"setpoints": sp})
                 simulate(run_cfg, warm, strategy, forecast, response=response)
-                t0 = time.perf_counter()
-                result = simulate(run_cfg, profiles, strategy, forecast, response=response)
-                wall = time.perf_counter() - t0
-                steps = len(result.t_utc)
+                walls = []
+                for _ in range(RUNS):
+                    t0 = time.perf_counter()
+                    result = simulate(run_cfg, profiles, strategy, forecast, response=response)
+                    walls.append(time.perf_counter() - t0)
+                    steps = len(result.t_utc)
+                    del result
                 rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
                 line = {
                     "bench": "simulate_year",
@@ -73,12 +83,13 @@ def main() -> None:
                     "ramp_method": None if method == "-" else method,
                     "response": kind,
                     "steps": steps,
-                    "wall_s": round(wall, 3),
-                    "steps_per_s": round(steps / wall),
+                    "runs": RUNS,
+                    "wall_s": [round(w, 3) for w in walls],
+                    "steps_per_s": round(steps / min(walls)),
+                    "steps_per_s_median": round(steps / float(np.median(walls))),
                     "peak_rss_mb": round(rss_mb, 1),
                 }
                 print(json.dumps(line), flush=True)
-                del result
 
 
 if __name__ == "__main__":
