@@ -34,7 +34,8 @@ def _check_config(args: argparse.Namespace) -> int:
     try:
         cfg = load_config(args.file)
     except ConfigError as exc:
-        print(f"invalid: {exc}", file=sys.stderr)
+        for line in exc.lines():  # every error of the file, one line each
+            print(f"invalid: {line}", file=sys.stderr)
         return 1
     sp = cfg.setpoints
     print(

@@ -6,6 +6,8 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from config import Config, ConfigError, default_config_path, load_config, parse_model
 from controller.daemon.config_watch import ConfigWatcher
@@ -108,3 +110,100 @@ def test_sighup_forces_a_reload(tmp_path: Path) -> None:
     watcher.request_reload()
     new = watcher.poll()
     assert new is not None and new.setpoints.fallback_power_w == 0.0
+
+
+# --- hostile files: every fault is a ConfigError with one bounded line ---------------------------------
+
+MAX_LINE = 300
+
+
+def _refused(data: bytes | str, tmp_path: Path) -> ConfigError:
+    path = tmp_path / "site.yaml"
+    path.write_bytes(data.encode() if isinstance(data, str) else data)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    for line in err.value.lines():
+        assert len(line) < MAX_LINE and "\n" not in line, line
+    assert len(str(err.value)) < MAX_LINE
+    return err.value
+
+
+@pytest.mark.parametrize(
+    ("data", "words", "line"),
+    [
+        ("site:\n  name: \xc9vora\n".encode("latin-1"), "not UTF-8 text", 2),
+        (bytes(range(256)) * 4, "not UTF-8 text", 2),
+        (b"", "empty", None),
+        (b"# only a comment\n\n", "empty", None),
+        ("a: " + "[" * 5000 + "]" * 5000 + "\n", "nested deeper than", 1),
+        ("setpoints: " + "{a: " * 2000 + "1" + "}" * 2000 + "\n", "nested deeper than", 1),
+        ("site:\n  name: '" + "x" * 2_000_000 + "'\n", "larger than", None),
+        ("setpoints:\n  control_period_s: " + "9" * 10000 + "\n", "cannot read '9999", 2),
+        ("battery:\n  soc_min: 0.2\nbattery:\n  soc_max: 0.6\n", "duplicate key 'battery'", 3),
+        ("battery:\n  soc_min: 0.2\n  soc_min: 0.3\n", "duplicate key 'soc_min'", 3),
+        ("setpoints:\n  night_charge:\n    power_w: 1\n    power_w: 2\n", "duplicate key 'power_w'", 4),
+        ("setpoints:\n  " + "k" * 100_000 + ": 1\n", "", None),
+        ("site:\n  name: '" + "y" * 100_000 + "'\n  latitude_deg: '" + "z" * 100_000 + "'\n", "site.latitude_deg", 3),
+    ],
+    ids=["latin-1", "binary", "empty", "comment-only", "nested-lists", "nested-maps", "oversized",
+         "huge-integer", "duplicate-top", "duplicate-nested", "duplicate-deep", "huge-key", "huge-value"],
+)
+def test_hostile_files_are_refused_with_one_bounded_line(
+    data: bytes | str, words: str, line: int | None, tmp_path: Path
+) -> None:
+    err = _refused(data, tmp_path)
+    assert words in str(err)
+    if line is not None:
+        assert err.line == line
+
+
+def test_every_error_is_listed_not_only_the_first(tmp_path: Path) -> None:
+    err = _refused("battery:\n  soc_min: -1\n  soc_max: 7\nsetpoints:\n  control_period_s: 0\n", tmp_path)
+    fields = [issue.field for issue in err.issues]
+    assert fields == ["battery.soc_min", "battery.soc_max", "setpoints.control_period_s"]
+    assert [issue.line for issue in err.issues] == [2, 3, 5]
+    assert len(err.lines()) == 3 and all(str(tmp_path / "site.yaml") in ln for ln in err.lines())
+    assert "[and 2 more errors]" in str(err)
+
+
+def test_an_alias_bomb_is_refused(tmp_path: Path) -> None:
+    levels = ["a: &a [" + ",".join(["1"] * 10) + "]"]
+    for i, name in enumerate("bcdefghi"):
+        prev = "abcdefghi"[i]
+        levels.append(f"{name}: &{name} [" + ",".join([f"*{prev}"] * 10) + "]")
+    err = _refused("\n".join(levels) + "\n", tmp_path)
+    assert "aliases expand to more than" in str(err)
+
+
+def test_merge_keys_are_not_duplicates() -> None:
+    text = (
+        "devices:\n"
+        "  pv_meter: &meter {map: circutor-cvm-1d, port: 5020, device_id: 1}\n"
+        "  grid_meter:\n    <<: *meter\n    device_id: 2\n"
+    )
+    cfg = parse_model(Config, text)
+    assert (cfg.devices.grid_meter.port, cfg.devices.grid_meter.device_id) == (5020, 2)
+
+
+_SITE_BYTES = default_config_path().read_bytes()
+
+
+@st.composite
+def _mangled_site_file(draw: st.DrawFn) -> bytes:
+    """The real site file cut, spliced and sprinkled with random bytes: close enough to reach validation."""
+    data = bytearray(_SITE_BYTES[: draw(st.integers(0, len(_SITE_BYTES)))])
+    for _ in range(draw(st.integers(0, 4))):
+        at = draw(st.integers(0, len(data)))
+        data[at:at] = draw(st.binary(max_size=8) | st.sampled_from([b": ", b"\n  ", b"[", b"{", b"&a", b"*a", b"-"]))
+    return bytes(data)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.binary(max_size=512) | st.text(max_size=256).map(str.encode) | _mangled_site_file())
+def test_the_loader_raises_only_config_error_for_any_bytes(data: bytes) -> None:
+    try:
+        cfg = parse_model(Config, data, "fuzz.yaml")
+    except ConfigError as exc:
+        assert all(len(line) < MAX_LINE and "\n" not in line for line in exc.lines())
+    else:
+        assert isinstance(cfg, Config)
