@@ -19,7 +19,7 @@ from typing import Any, TypeVar
 import yaml
 from pydantic import BaseModel, ValidationError
 
-from config.schema import Config
+from config.schema import Config, RuleError
 
 DEFAULT_SITE = "site.yaml"
 MAX_FILE_BYTES = 1 << 20  # a site file is a few kB
@@ -107,7 +107,7 @@ def parse_model(model: type[M], data: str | bytes, name: str = "<string>") -> M:
     try:
         return model.model_validate(tree)
     except ValidationError as exc:
-        issues = [_issue(err, node) for err in exc.errors()]
+        issues = [issue for err in exc.errors() for issue in _issues(err, node)]
         first = issues[0]
         raise ConfigError(name, first.field, first.reason, first.line, more=issues[1:]) from exc
     except (ValueError, TypeError, RecursionError) as exc:  # a validator that failed in an unforeseen way
@@ -243,6 +243,18 @@ def _yaml_line(exc: yaml.YAMLError, text: str) -> int | None:
     if isinstance(exc, yaml.reader.ReaderError):
         return text[: exc.position].count("\n") + 1
     return None
+
+
+def _issues(err: Any, node: yaml.Node) -> list[ConfigIssue]:
+    rule = err.get("ctx", {}).get("error")
+    if isinstance(rule, RuleError):  # cross-field rules: each at its own field
+        loc = tuple(err["loc"])
+        return [
+            ConfigIssue(short(".".join(str(p) for p in (*loc, field)), MAX_FIELD), short(reason, MAX_REASON),
+                        _line_of(node, (*loc, *field.split("."))))
+            for field, reason in rule.broken
+        ]  # fmt: skip
+    return [_issue(err, node)]
 
 
 def _issue(err: Any, node: yaml.Node) -> ConfigIssue:

@@ -15,7 +15,18 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
+
+
+class RuleError(ValueError):
+    """Cross-field rules a model breaks: (field path relative to that model, reason) pairs.
+
+    The loader reports each pair as its own issue at that field, with its line.
+    """
+
+    def __init__(self, broken: list[tuple[str, str]]) -> None:
+        self.broken = broken
+        super().__init__("; ".join(f"{field}: {reason}" for field, reason in broken))
 
 
 class Strategy(enum.StrEnum):
@@ -194,6 +205,28 @@ class Devices(_Strict):
     grid_meter: DeviceEndpoint = DeviceEndpoint(map="circutor-cvm-1d", port=5020, device_id=2)
     battery_inverter: DeviceEndpoint = DeviceEndpoint(map="ingeteam-sun-storage", port=5021, device_id=1)
 
+    @model_validator(mode="after")
+    def _one_id_per_device_on_a_link(self) -> Devices:
+        """Devices behind one gateway (or on one serial line) are told apart by their id alone."""
+        seen: dict[tuple[object, ...], str] = {}
+        broken = []
+        for name in ("pv_meter", "grid_meter", "battery_inverter"):
+            ep: DeviceEndpoint = getattr(self, name)
+            if ep.transport == "rtu":
+                link, where = ("rtu", ep.serial_port), f"serial line {ep.serial_port}"
+            else:
+                link, where = (ep.transport, ep.host.lower(), ep.port), f"{ep.transport} {ep.host}:{ep.port}"
+            other = seen.setdefault((*link, ep.device_id), name)
+            if other != name:
+                broken.append((
+                    f"{name}.device_id",
+                    f"{other} and {name} both use device id {ep.device_id} on {where}: "
+                    "each device on a link needs its own id",
+                ))  # fmt: skip
+        if broken:
+            raise RuleError(broken)
+        return self
+
 
 class Forecast(_Strict):
     """The day-ahead forecast that arms night charging (IPMA daily city forecast)."""
@@ -273,3 +306,29 @@ class Config(_Strict):
     observability: Observability = Observability()
     daemon: Daemon = Daemon()
     plant: Plant = Plant()
+
+    @model_validator(mode="after")
+    def _setpoints_within_the_battery(self) -> Config:
+        """Every power setpoint within the battery's limits, the night target inside the SOC window."""
+        bat = self.battery
+        broken = []
+        for field, watts in (
+            ("setpoints.fallback_power_w", self.setpoints.fallback_power_w),
+            ("daemon.shutdown_power_w", self.daemon.shutdown_power_w),
+        ):
+            if watts > bat.discharge_power_max_w:
+                broken.append((field, f"{watts:g} W exceeds battery.discharge_power_max_w "
+                                      f"({bat.discharge_power_max_w:g} W)"))  # fmt: skip
+            elif -watts > bat.charge_power_max_w:
+                broken.append((field, f"{watts:g} W charge exceeds battery.charge_power_max_w "
+                                      f"({bat.charge_power_max_w:g} W)"))  # fmt: skip
+        night = self.setpoints.night_charge
+        if isinstance(night.power_w, int | float) and night.power_w > bat.charge_power_max_w:
+            broken.append(("setpoints.night_charge.power_w", f"{night.power_w:g} W exceeds "
+                           f"battery.charge_power_max_w ({bat.charge_power_max_w:g} W)"))  # fmt: skip
+        if not bat.soc_min < night.target_soc <= bat.soc_max:
+            broken.append(("setpoints.night_charge.target_soc", f"{night.target_soc:g} is outside the SOC "
+                           f"window ({bat.soc_min:g}, {bat.soc_max:g}] of battery.soc_min/soc_max"))  # fmt: skip
+        if broken:
+            raise RuleError(broken)
+        return self

@@ -207,3 +207,48 @@ def test_the_loader_raises_only_config_error_for_any_bytes(data: bytes) -> None:
         assert all(len(line) < MAX_LINE and "\n" not in line for line in exc.lines())
     else:
         assert isinstance(cfg, Config)
+
+
+# --- bounds and cross-field rules -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("text", "field", "words"),
+    [
+        ("battery:\n  charge_power_max_w: .inf\n", "battery.charge_power_max_w", "finite"),
+        ("battery:\n  soc_min: .nan\n", "battery.soc_min", "finite"),
+        ("setpoints:\n  fallback_power_w: .nan\n", "setpoints.fallback_power_w", "finite"),
+        ("setpoints:\n  fallback_power_w: 1.0e+9\n", "setpoints.fallback_power_w", "discharge_power_max_w"),
+        ("battery:\n  discharge_power_max_w: 1000\nsetpoints:\n  fallback_power_w: 5900\n",
+         "setpoints.fallback_power_w", "1000"),
+        ("setpoints:\n  fallback_power_w: -5001\n", "setpoints.fallback_power_w", "charge_power_max_w"),
+        ("daemon:\n  shutdown_power_w: 5900\n", "daemon.shutdown_power_w", "discharge_power_max_w"),
+        ("daemon:\n  shutdown_power_w: -.inf\n", "daemon.shutdown_power_w", "finite"),
+        ("setpoints:\n  night_charge:\n    power_w: 6000\n", "setpoints.night_charge.power_w", "charge_power_max_w"),
+        ("setpoints:\n  night_charge:\n    target_soc: 0.9\n", "setpoints.night_charge.target_soc", "SOC window"),
+        ("setpoints:\n  night_charge:\n    target_soc: 0.1\n", "setpoints.night_charge.target_soc", "SOC window"),
+        ("devices:\n  grid_meter: {map: circutor-cvm-1d, port: 5020, device_id: 1}\n", "devices.grid_meter.device_id",
+         "device id 1"),
+        ("devices:\n  battery_inverter: {map: ingeteam-sun-storage, port: 5020, device_id: 2}\n", "devices.battery_inverter.device_id",
+         "device id 2"),
+    ],
+    ids=["inf-limit", "nan-soc", "nan-fallback", "huge-fallback", "fallback-over-discharge",
+         "fallback-over-charge", "shutdown-over-discharge", "shutdown-inf", "night-over-charge",
+         "target-above-window", "target-below-window", "same-meter-ids", "inverter-on-a-meter-id"],
+)
+def test_power_setpoints_and_cross_field_rules_are_enforced(text: str, field: str, words: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        parse_model(Config, text, "site.yaml")
+    assert err.value.field == field, err.value
+    assert words in err.value.reason, err.value
+
+
+def test_setpoints_at_the_limits_and_distinct_gateways_are_fine() -> None:
+    cfg = parse_model(
+        Config,
+        "battery:\n  charge_power_max_w: 3000\n  discharge_power_max_w: 1000\n"
+        "setpoints:\n  fallback_power_w: 1000\n  night_charge:\n    power_w: 3000\n    target_soc: 0.7\n"
+        "daemon:\n  shutdown_power_w: -3000\n"
+        "devices:\n  grid_meter: {map: circutor-cvm-1d, port: 5030, device_id: 1}\n",
+    )
+    assert (cfg.setpoints.fallback_power_w, cfg.daemon.shutdown_power_w) == (1000, -3000)

@@ -431,6 +431,7 @@ async def test_live_edits_apply_invalid_ones_are_refused_and_sighup_reloads(
             assert plant.state.setpoint_w < -1000.0  # charging the whole surplus (> 1000 W)
 
             doc["battery"]["charge_power_max_w"] = 800.0
+            doc["setpoints"]["night_charge"]["power_w"] = 800.0  # a power setpoint stays within the limits
             write_yaml(cfg, doc)
             await wait_for("config_applied", lambda: bool(d.events("config_applied")), d)
             applied_at = plant.state.tick
@@ -452,7 +453,10 @@ async def test_live_edits_apply_invalid_ones_are_refused_and_sighup_reloads(
 
     applied = d.events("config_applied")
     assert len(applied) == 1
-    assert applied[0]["changed"] == {"battery.charge_power_max_w": "5000.0 -> 800.0"}
+    assert applied[0]["changed"] == {
+        "battery.charge_power_max_w": "5000.0 -> 800.0",
+        "setpoints.night_charge.power_w": "2700.0 -> 800.0",
+    }
     refused = d.events("config_refused")[0]
     assert refused["file"] == str(cfg)
     assert "charge_power_max_w" in refused["field"]
