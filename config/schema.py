@@ -327,8 +327,9 @@ class Config(_Strict):
             broken.append(("setpoints.night_charge.power_w", f"{night.power_w:g} W exceeds "
                            f"battery.charge_power_max_w ({bat.charge_power_max_w:g} W)"))  # fmt: skip
         if not bat.soc_min < night.target_soc <= bat.soc_max:
-            broken.append(("setpoints.night_charge.target_soc", f"{night.target_soc:g} is outside the SOC "
-                           f"window ({bat.soc_min:g}, {bat.soc_max:g}] of battery.soc_min/soc_max"))  # fmt: skip
+            window = f"({bat.soc_min:g}, {bat.soc_max:g}] of battery.soc_min/soc_max"
+            broken.append(("setpoints.night_charge.target_soc",
+                           f"{night.target_soc:g} is outside the SOC window {window}"))  # fmt: skip
         if broken:
             raise RuleError(broken)
         return self

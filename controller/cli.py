@@ -30,9 +30,11 @@ def _ramps(args: argparse.Namespace) -> int:
 
 def _check_config(args: argparse.Namespace) -> int:
     from config import ConfigError, load_config
+    from controller.daemon.app import check_devices
 
     try:
         cfg = load_config(args.file)
+        check_devices(cfg, args.file)
     except ConfigError as exc:
         for line in exc.lines():  # every error of the file, one line each
             print(f"invalid: {line}", file=sys.stderr)

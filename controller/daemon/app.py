@@ -83,6 +83,60 @@ def make_clock(config: Config, options: RunOptions) -> Clock:
     return SystemClock()
 
 
+DEVICE_ROLES = ("pv_meter", "grid_meter", "battery_inverter")
+
+
+def _make_device(config: Config, role: str, kw: dict[str, Any], *, revert: bool = True) -> Any:
+    from drivers.devices import make_inverter, make_meter
+
+    endpoint = getattr(config.devices, role)
+    if role != "battery_inverter":
+        return make_meter(endpoint, **kw)
+    return make_inverter(
+        endpoint,
+        revert_s=config.plant.setpoint_timeout_s if revert else None,
+        setpoint_keepalive_s=config.daemon.setpoint_keepalive_s,
+        **kw,
+    )
+
+
+def make_devices(config: Config, monotonic: Callable[[], float] | None = None) -> list[Any]:
+    """The PV meter, the grid meter and the battery inverter of `config` (no I/O yet).
+
+    The PV and the grid meter share one gateway: one connection pool, so one connection and one lock.
+    Raises DeviceMisconfigured for a map that cannot be found or used; `check_devices` lists them all.
+    """
+    from drivers.modbus import ConnectionPool
+
+    kw: dict[str, Any] = {"pool": ConnectionPool()}
+    if monotonic is not None:
+        kw["clock"] = monotonic
+    return [_make_device(config, role, kw) for role in DEVICE_ROLES]
+
+
+def check_devices(config: Config, file: str) -> None:
+    """What `run` checks before it starts, for `check-config` too: the keep-alive below the inverter's
+    revert timeout, every device's register map found and valid with the registers of its role.
+    ConfigError lists every fault."""
+    from config.loader import ConfigIssue
+    from drivers.errors import DeviceMisconfigured
+    from drivers.modbus import ConnectionPool
+
+    issues = []
+    keepalive, revert = config.daemon.setpoint_keepalive_s, config.plant.setpoint_timeout_s
+    if keepalive >= revert:
+        why = f"{keepalive:g} s must be below the inverter's revert timeout plant.setpoint_timeout_s"
+        issues.append(ConfigIssue("daemon.setpoint_keepalive_s", f"{why} ({revert:g} s)"))
+    for role in DEVICE_ROLES:
+        try:
+            _make_device(config, role, {"pool": ConnectionPool()}, revert=False)
+        except DeviceMisconfigured as exc:
+            issues.append(ConfigIssue(f"devices.{role}.map", exc.message))
+    if issues:
+        first = issues[0]
+        raise ConfigError(file, first.field, first.reason, more=issues[1:])
+
+
 class _StopAt:
     """A sink that ends the run at a given instant of the loop's clock."""
 
@@ -241,23 +295,9 @@ class Daemon:
         return 0
 
     def _devices(self) -> tuple[Any, Any, Any]:
-        from drivers.devices import make_inverter, make_meter
-        from drivers.modbus import ConnectionPool
-
-        cfg = self.config
-        d = cfg.devices
-        pool = ConnectionPool()  # the PV and the grid meter share one gateway: one connection, one lock
         # Request timeouts are per endpoint (devices.*.timeout_s). The keep-alive and the reconnect backoff
         # run on the loop's clock: under a simulated clock the inverter's revert timeout is simulated too.
-        kw: dict[str, Any] = {"pool": pool, "clock": self.clock.monotonic}
-        pv = make_meter(d.pv_meter, **kw)
-        grid = make_meter(d.grid_meter, **kw)
-        inverter = make_inverter(
-            d.battery_inverter,
-            revert_s=cfg.plant.setpoint_timeout_s,
-            setpoint_keepalive_s=cfg.daemon.setpoint_keepalive_s,
-            **kw,
-        )
+        pv, grid, inverter = make_devices(self.config, self.clock.monotonic)
         return pv, grid, inverter
 
     def _clock_driven_jobs(self, forecast: ForecastService) -> Callable[[], Awaitable[None]]:
@@ -319,12 +359,14 @@ def run_daemon_cli(
     until: str | None = None,
     log_level: str | None = None,
 ) -> int:
-    """The `vrfb-ems run` command; exit 0 on a clean stop, 2 on a configuration or usage error."""
+    """The `vrfb-ems run` command; exit 0 on a clean stop, 2 on a configuration or usage error (the
+    checks of `check-config`, register maps included), 1 when it cannot start (data folder, plant clock)."""
     from controller.daemon.logging import configure_logging
 
     configure_logging(log_level or "info", json=True)
     try:
         config = load_config(config_path)
+        check_devices(config, config_path or "embedded defaults")
         if log_level is None and config.observability.log_level != "info":
             configure_logging(config.observability.log_level, json=True)
         parse_clock(clock)
