@@ -38,7 +38,6 @@ from controller.timeutil import parse_instant
 
 log = structlog.get_logger("vrfb_ems.daemon")
 
-SHUTDOWN_WRITE_TIMEOUT_S = 3.0
 SUMMARY_FILE = "run-summary.json"
 
 
@@ -281,7 +280,7 @@ class Daemon:
             if missed is not None and not missed.done():
                 missed.cancel()
                 await asyncio.gather(missed, return_exceptions=True)
-            await self._shutdown(loop, inverter)
+            await self._shutdown(loop)
             self._write_summary(loop)
             for close in reversed(self._closers):
                 with contextlib.suppress(Exception):
@@ -330,12 +329,14 @@ class Daemon:
         log.info("reload_requested", signal="SIGHUP")
         watcher.request_reload()
 
-    async def _shutdown(self, loop: ControlLoop, inverter: Any) -> None:
+    async def _shutdown(self, loop: ControlLoop) -> None:
         watts = self.config.daemon.shutdown_power_w
         try:
-            async with asyncio.timeout(SHUTDOWN_WRITE_TIMEOUT_S):
-                await inverter.command_power(watts)
-            log.info("shutdown_setpoint_written", power_w=watts)
+            clamp = await loop.command_shutdown(watts)
+            if clamp.bit:
+                log.warning("shutdown_setpoint_written", power_w=clamp.written_w, clamped=clamp.describe())
+            else:
+                log.info("shutdown_setpoint_written", power_w=clamp.written_w)
         except Exception as exc:  # the inverter reverts to 0 W on its own after its timeout
             log.error("shutdown_setpoint_failed", power_w=watts, error=f"{type(exc).__name__}: {exc}")
 

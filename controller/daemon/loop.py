@@ -27,6 +27,7 @@ import structlog
 from config.schema import Config
 from controller import core
 from controller.daemon.clock import Clock
+from controller.daemon.guard import Clamp, CommandLimits, GuardedInverter
 from controller.decision import Decision, Measurements, decide, local_seconds, night_date, setpoint_vector
 from drivers.protocols import BatteryInverter, BatteryReading, MeterReading, PowerMeter
 
@@ -34,6 +35,7 @@ log = structlog.get_logger("vrfb_ems.loop")
 
 T = TypeVar("T")
 
+SHUTDOWN_WRITE_TIMEOUT_S = 3.0
 FROZEN_MIN_ABS_W = 50.0  # readings closer to zero than this are never called frozen
 COUNTER_STEP_WH = 2.0  # a meter's energy counter must have moved by this at the power it reports
 
@@ -118,7 +120,14 @@ class ControlLoop:
         before_cycle: Callable[[], Config | None] | None = None,
         on_cycle_start: Callable[[], Awaitable[None]] | None = None,
     ) -> None:
-        self.pv_meter, self.grid_meter, self.inverter = pv_meter, grid_meter, inverter
+        self.pv_meter, self.grid_meter = pv_meter, grid_meter
+        # Every write to the inverter, the shutdown setpoint included, passes this one guard.
+        self.inverter = GuardedInverter(
+            inverter,
+            CommandLimits.from_battery(config.battery),
+            soc_max_age_s=config.daemon.stale_after_s,
+            clock=clock.monotonic,
+        )
         self.clock = clock
         self.forecast: ForecastSource = forecast or NoForecast()
         self.sinks = sinks or []
@@ -139,6 +148,8 @@ class ControlLoop:
         old_n = self.config.setpoints.moving_average_samples
         self.config = config
         self.sp = setpoint_vector(config.setpoints, config.battery, config.site)
+        self.inverter.limits = CommandLimits.from_battery(config.battery)
+        self.inverter.soc_max_age_s = config.daemon.stale_after_s
         new_n = config.setpoints.moving_average_samples
         if new_n != old_n:
             fresh = core.new_state(new_n)
@@ -227,9 +238,11 @@ class ControlLoop:
         cloudy = self.forecast.cloudy_for(night_date(t_local, self.sp))
         decision = decide(Measurements(pv_w, load_w, soc, p_ch, p_dis), self.state, self.sp, t_local, cloudy)
         self.state = decision.state
-        command = decision.command_w
-
-        await self._guard("inverter-write", self.inverter.command_power(command), deadline, faults)
+        await self._guard("inverter-write", self.inverter.command_power(decision.command_w), deadline, faults)
+        clamp = self.inverter.last
+        command = decision.command_w if clamp is None else clamp.written_w  # what the inverter was told
+        if clamp is not None and clamp.bit:
+            faults["inverter:clamped"] = clamp.describe()
         self.last_command_w = command
         self._faults.update(faults)
         for name in faults:
@@ -263,6 +276,13 @@ class ControlLoop:
             except Exception:  # a broken sink must not stop the control of the battery
                 log.exception("sink_failed", sink=type(sink).__name__)
         return record
+
+    async def command_shutdown(self, watts: float, timeout_s: float = SHUTDOWN_WRITE_TIMEOUT_S) -> Clamp:
+        """Write the shutdown setpoint through the guard; raises what the write raises (or TimeoutError)."""
+        async with asyncio.timeout(timeout_s):
+            await self.inverter.command_power(watts)
+        assert self.inverter.last is not None
+        return self.inverter.last
 
     async def _guard(self, name: str, call: Awaitable[T], limit_s: float, faults: dict[str, str]) -> T | None:
         try:

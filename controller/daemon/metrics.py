@@ -356,7 +356,8 @@ def device_error_kinds(faults: Iterable[str]) -> list[tuple[str, str]]:
     """(device, kind) pairs of one cycle's fault names, one error per device and kind.
 
     The loop names faults ``device`` (unreachable or failed), ``device:kind`` (``implausible``,
-    ``frozen``, ``soc``) and ``inverter-write`` (the setpoint could not be written). A device with only
+    ``frozen``, ``soc``; ``inverter:clamped``: the last guard cut the command) and ``inverter-write``
+    (the setpoint could not be written). A device with only
     its bare name counts as kind ``error``.
     """
     kinds: dict[str, list[str]] = {}
