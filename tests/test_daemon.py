@@ -508,3 +508,32 @@ async def test_no_plant_to_step_the_clock_is_a_one_line_start_error(tmp_path: Pa
     assert proc.returncode == 1
     lines = err.decode().strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("vrfb-ems run: cannot start:")
+
+
+# --- one controller per battery ---------------------------------------------------------------------------
+
+
+async def test_a_second_daemon_on_the_same_data_folder_is_refused_naming_the_holder(
+    tmp_path: Path, ipma: IpmaServer
+) -> None:
+    data = tmp_path / "data"
+    async with sunny_plant() as plant:
+        doc = config_doc(plant, data, ipma.base_url)
+        cfg = write_yaml(tmp_path / "site.yaml", doc)
+        async with daemon(cfg, tmp_path / "first.log") as first:
+            await wait_for("5 cycles", lambda: plant.state.tick >= 5, first)
+            async with daemon(cfg, tmp_path / "second.log") as second:
+                async with asyncio.timeout(WAIT_S):
+                    code = await second.proc.wait()
+            assert code == 1, second.log_text()
+            lines = [ln for ln in second.log_text().splitlines() if ln.startswith("vrfb-ems run:")]
+            assert len(lines) == 1 and len(lines[0]) < 300, second.log_text()
+            assert f"PID {first.proc.pid}" in lines[0] and str(data) in lines[0]
+            assert first.proc.returncode is None, "the first one runs on"
+            first.proc.kill()  # no clean exit: the kernel releases the lock with the process
+            await first.proc.wait()
+        async with daemon(cfg, tmp_path / "third.log", "--max-cycles", "3") as third:
+            async with asyncio.timeout(WAIT_S):
+                assert await third.proc.wait() == 0, third.log_text()
+    t = [r["t_utc"] for r in rows(data / "telemetry.sqlite")]
+    assert len(t) == len(set(t)), "no slot recorded twice"

@@ -1,7 +1,8 @@
 """`vrfb-ems run`: the daemon. Wires the configuration, the drivers, the control loop and its sinks, the
 forecast job, live setpoint edits, signals and systemd together, and shuts down safely.
 
-Start-up: load and validate the configuration, open the telemetry database, start the metrics endpoint,
+Start-up: load and validate the configuration, lock the data folder (a second daemon on it is refused
+with the PID of the first; `controller.daemon.lock`), open the telemetry database, start the metrics endpoint,
 connect the devices (a device that is down is not fatal: the loop's fallback covers it), restore the
 persisted forecast decisions and run tonight's decision if it was missed, schedule the daily job, send
 READY=1. Each cycle: take a valid live edit, run the forecast job when a simulated clock passes its time,
@@ -164,6 +165,7 @@ class Daemon:
         return dt.datetime.fromtimestamp(self.clock.time(), tz=dt.UTC)
 
     async def run(self) -> int:
+        from controller.daemon.lock import DataDirLock
         from controller.daemon.metrics import (
             Health,
             Metrics,
@@ -176,6 +178,8 @@ class Daemon:
 
         cfg = self.config
         self.data_dir.mkdir(parents=True, exist_ok=True)
+        lock = DataDirLock(self.data_dir)  # before anything that commands or records: one controller
+        self._closers.append(lock.release)
         notifier = Notifier()
         self._closers.append(notifier.close)
         if isinstance(self.clock, PlantSteppedClock):
