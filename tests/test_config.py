@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from structlog.testing import capture_logs
 
 from config import Config, ConfigError, default_config_path, load_config, parse_model
 from controller.daemon.config_watch import ConfigWatcher
@@ -33,6 +34,7 @@ def test_embedded_defaults_are_the_papers_site() -> None:
         ("setpoints:\n  night_charge:\n    start_time: '25:00'\n", "setpoints.night_charge.start_time", 3, "HH:MM"),
         ("setpoints:\n  strategy: smart\n", "setpoints.strategy", 2, "scm"),
         ("site:\n  timezone: Mars/Olympus\n", "site.timezone", 2, "unknown IANA"),
+        ("site:\n  timezone: Europe\n", "site.timezone", 2, "unknown IANA"),
         ("site: [1, 2\n", "", 2, "not valid YAML"),
         ("- a\n- b\n", "", 1, "mapping"),
     ],
@@ -67,7 +69,7 @@ def _write(path: Path, text: str) -> None:
 def test_live_edit_valid_is_applied_with_its_changes(tmp_path: Path) -> None:
     path = tmp_path / "site.yaml"
     path.write_text(default_config_path().read_text())
-    watcher = ConfigWatcher(path, load_config(path))
+    watcher = ConfigWatcher(path, load_config(path), settle_s=0.0)
     assert watcher.poll() is None
     _write(path, path.read_text().replace("ramp_limit_pct_per_min: 10.0", "ramp_limit_pct_per_min: 5.0"))
     new = watcher.poll()
@@ -80,7 +82,7 @@ def test_live_edit_valid_is_applied_with_its_changes(tmp_path: Path) -> None:
 def test_live_edit_invalid_is_refused_and_setpoints_stay(tmp_path: Path) -> None:
     path = tmp_path / "site.yaml"
     path.write_text(default_config_path().read_text())
-    watcher = ConfigWatcher(path, load_config(path))
+    watcher = ConfigWatcher(path, load_config(path), settle_s=0.0)
     _write(path, path.read_text().replace("target_soc: 0.50", "target_soc: 1.5"))
     assert watcher.poll() is None
     assert watcher.refused == 1
@@ -92,7 +94,7 @@ def test_live_edit_invalid_is_refused_and_setpoints_stay(tmp_path: Path) -> None
 def test_live_edit_of_devices_needs_a_restart(tmp_path: Path) -> None:
     path = tmp_path / "site.yaml"
     path.write_text(default_config_path().read_text())
-    watcher = ConfigWatcher(path, load_config(path))
+    watcher = ConfigWatcher(path, load_config(path), settle_s=0.0)
     _write(path, path.read_text() + "devices:\n  pv_meter:\n    map: circutor-cvm-1d\n    port: 6000\n")
     outcome = watcher.reload()
     assert outcome.applied == {}
@@ -103,7 +105,7 @@ def test_live_edit_of_devices_needs_a_restart(tmp_path: Path) -> None:
 def test_sighup_forces_a_reload(tmp_path: Path) -> None:
     path = tmp_path / "site.yaml"
     path.write_text(default_config_path().read_text())
-    watcher = ConfigWatcher(path, load_config(path))
+    watcher = ConfigWatcher(path, load_config(path), settle_s=0.0)
     watcher.current = watcher.current.model_copy(
         update={"setpoints": watcher.current.setpoints.model_copy(update={"fallback_power_w": 100.0})}
     )
@@ -252,3 +254,106 @@ def test_setpoints_at_the_limits_and_distinct_gateways_are_fine() -> None:
         "devices:\n  grid_meter: {map: circutor-cvm-1d, port: 5030, device_id: 1}\n",
     )
     assert (cfg.setpoints.fallback_power_w, cfg.daemon.shutdown_power_w) == (1000, -3000)
+
+
+# --- live edits that cannot hurt ---------------------------------------------------------------------------
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _watched(tmp_path: Path, text: str | None = None) -> tuple[Path, ConfigWatcher, _Clock]:
+    path = tmp_path / "site.yaml"
+    path.write_text(default_config_path().read_text() if text is None else text, encoding="utf-8")
+    clock = _Clock()
+    return path, ConfigWatcher(path, load_config(path), settle_s=1.0, clock=clock), clock
+
+
+def _edit(path: Path, data: bytes | str) -> None:
+    _write_bytes(path, data.encode() if isinstance(data, str) else data)
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    path.write_bytes(data)
+    st = path.stat()
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+
+
+@pytest.mark.parametrize(
+    "data",
+    [b"battery:\n  charge_power_max_w: 800\nsite:\n  name: \xc9vora\n", b"", b"setpoints: [" * 40, b"\x00\xff" * 50],
+    ids=["latin-1", "empty", "nested", "binary"],
+)
+def test_a_live_edit_that_cannot_be_read_is_refused_in_one_line_and_nothing_changes(
+    tmp_path: Path, data: bytes
+) -> None:
+    path, watcher, clock = _watched(tmp_path)
+    before = watcher.current
+    with capture_logs() as logs:
+        _edit(path, data)
+        assert watcher.poll() is None  # seen, settling
+        clock.t += 1.5
+        assert watcher.poll() is None  # settled, read, refused
+    assert watcher.current is before and watcher.refused == 1
+    refused = [e for e in logs if e["event"] == "config_refused"]
+    assert len(refused) == 1 and refused[0]["file"] == str(path)
+    assert len(str(refused[0])) < 600 and refused[0]["reason"]
+
+
+def test_a_live_edit_is_applied_only_once_the_file_has_settled(tmp_path: Path) -> None:
+    path, watcher, clock = _watched(tmp_path)
+    full = default_config_path().read_text().replace("discharge_power_max_w: 5000", "discharge_power_max_w: 1000")
+    cut = full[: full.index("discharge_power_max_w: 1000") + len("discharge_power_max_w: 10")]
+    _edit(path, cut)  # a writer half-way: valid YAML, the limit cut from 1000 to 10
+    assert watcher.poll() is None
+    clock.t += 0.5
+    _edit(path, full)  # the rest of the write lands before the file settled
+    assert watcher.poll() is None
+    clock.t += 0.6
+    assert watcher.poll() is None, "changed 0.6 s ago: not settled yet"
+    clock.t += 0.5
+    new = watcher.poll()
+    assert new is not None and new.battery.discharge_power_max_w == 1000.0
+    assert watcher.applied == 1, "the cut value 10 was never applied"
+
+
+def test_sighup_rereads_a_settled_file_at_once(tmp_path: Path) -> None:
+    path, watcher, clock = _watched(tmp_path)
+    watcher.current = watcher.current.model_copy(
+        update={"setpoints": watcher.current.setpoints.model_copy(update={"fallback_power_w": 100.0})}
+    )
+    watcher.request_reload()
+    new = watcher.poll()
+    assert new is not None and new.setpoints.fallback_power_w == 0.0
+
+
+def test_keys_that_disappear_are_named_when_their_value_goes_back_to_the_default(tmp_path: Path) -> None:
+    path, watcher, clock = _watched(
+        tmp_path, "battery:\n  charge_power_max_w: 800\n  soc_max: 0.7\nsetpoints:\n  night_charge:\n    power_w: 800\n"
+    )
+    with capture_logs() as logs:
+        _edit(path, "battery:\n  soc_max: 0.7\nsetpoints:\n  fallback_power_w: 0\n")  # the limits' keys are gone
+        watcher.poll()
+        clock.t += 1.5
+        new = watcher.poll()
+    assert new is not None and new.battery.charge_power_max_w == 5000.0
+    restored = [e for e in logs if e["event"] == "config_defaults_restored"]
+    assert len(restored) == 1
+    assert restored[0]["fields"] == {
+        "battery.charge_power_max_w": "800.0 -> 5000.0",
+        "setpoints.night_charge.power_w": "800.0 -> 2700.0",
+    }, "soc_max (still there) and fallback_power_w (newly set, at its default) are not named"
+
+
+def test_a_live_edit_that_breaks_a_rule_with_the_running_sections_is_refused(tmp_path: Path) -> None:
+    path, watcher, clock = _watched(tmp_path, "daemon:\n  shutdown_power_w: 1000\n")
+    _edit(path, "battery:\n  discharge_power_max_w: 500\n")  # valid alone; shutdown_power_w needs a restart
+    watcher.poll()
+    clock.t += 1.5
+    assert watcher.poll() is None
+    assert watcher.refused == 1 and watcher.current.battery.discharge_power_max_w == 5000.0

@@ -537,3 +537,34 @@ async def test_a_second_daemon_on_the_same_data_folder_is_refused_naming_the_hol
                 assert await third.proc.wait() == 0, third.log_text()
     t = [r["t_utc"] for r in rows(data / "telemetry.sqlite")]
     assert len(t) == len(set(t)), "no slot recorded twice"
+
+
+async def test_live_edits_that_cannot_be_read_are_refused_and_the_daemon_runs_on(
+    tmp_path: Path, ipma: IpmaServer
+) -> None:
+    data = tmp_path / "data"
+    async with sunny_plant() as plant:
+        doc = config_doc(plant, data, ipma.base_url)
+        cfg = write_yaml(tmp_path / "site.yaml", doc)
+        good = cfg.read_bytes()
+        async with daemon(cfg, tmp_path / "daemon.log") as d:
+            await wait_for("10 cycles", lambda: plant.state.tick >= 10, d)
+            bad_edits = [
+                good.replace(b"name: ", b"name: \xc9 ", 1),  # an editor saving Latin-1
+                b"",  # truncated to nothing
+                good[: good.index(b"charge_power_max_w: 5000") + len(b"charge_power_max_w: 50")][:-20],  # cut
+            ]
+            for n, bad in enumerate(bad_edits, start=1):
+                tmp = cfg.with_suffix(".tmp")
+                tmp.write_bytes(bad)
+                os.replace(tmp, cfg)
+                await wait_for(f"refusal {n}", lambda n=n: len(d.events("config_refused")) >= n, d)  # type: ignore[misc]
+                assert d.proc.returncode is None
+            at = plant.state.tick
+            await wait_for("5 more cycles", lambda: plant.state.tick >= at + 5, d)
+            assert plant.state.setpoint_w < -1000.0, "the running limits stay (5000 W)"
+            assert await d.stop() == 0, d.log_text()
+    refused = d.events("config_refused")
+    assert [e["file"] for e in refused] == [str(cfg)] * 3
+    assert "UTF-8" in refused[0]["reason"] and "empty" in refused[1]["reason"]
+    assert not d.events("config_applied")

@@ -171,9 +171,12 @@ class ControlLoop:
                 except Exception:  # a failing job must not stop the control of the battery
                     log.exception("cycle_start_job_failed")
             if self.before_cycle is not None:
-                changed = self.before_cycle()
-                if changed is not None:
-                    self.apply_config(changed)
+                try:
+                    changed = self.before_cycle()
+                    if changed is not None:
+                        self.apply_config(changed)
+                except Exception:  # a live edit must never stop the control of the battery
+                    log.exception("before_cycle_failed")
             period = self.period_s
             started = self.clock.monotonic()
             await self.run_cycle(started, lateness_s=max(0.0, started - next_start))
