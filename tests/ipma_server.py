@@ -42,12 +42,18 @@ class Reply:
     content_type: str = "application/json;charset=UTF-8"
     delay_s: float = 0.0  # wait this long before answering (a timeout test)
     gate: threading.Event | None = None  # answer only once this is set (or the server closes)
+    trickle_bytes_per_s: float = 0.0  # > 0: send the body at this rate (a server that never quite stalls)
+    trickle_headers: bool = False  # ... the status line and the headers too
 
     @classmethod
     def json(
         cls, payload: Any, status: int = 200, delay_s: float = 0.0, gate: threading.Event | None = None
     ) -> Reply:
         return cls(status, json.dumps(payload).encode(), delay_s=delay_s, gate=gate)
+
+    @classmethod
+    def trickle(cls, payload: Any, bytes_per_s: float = 2.0, headers: bool = False) -> Reply:
+        return cls(200, json.dumps(payload).encode(), trickle_bytes_per_s=bytes_per_s, trickle_headers=headers)
 
     @classmethod
     def raw(
@@ -77,6 +83,9 @@ class IpmaServer:
                 while reply.gate is not None and not reply.gate.wait(0.01):
                     if server._stop.is_set():
                         return
+                if reply.trickle_bytes_per_s > 0:
+                    self._trickle(reply)
+                    return
                 try:
                     self.send_response(reply.status)
                     self.send_header("Content-Type", reply.content_type)
@@ -86,6 +95,23 @@ class IpmaServer:
                     self.wfile.write(reply.body)
                 except (BrokenPipeError, ConnectionResetError):
                     pass  # the client gave up (its timeout)
+                self.close_connection = True
+
+            def _trickle(self, reply: Reply) -> None:
+                head = (
+                    f"HTTP/1.1 {reply.status} OK\r\nContent-Type: {reply.content_type}\r\n"
+                    f"Content-Length: {len(reply.body)}\r\nConnection: close\r\n\r\n"
+                ).encode()
+                slow = (head if reply.trickle_headers else b"") + reply.body
+                try:
+                    if not reply.trickle_headers:
+                        self.wfile.write(head)
+                    for i in range(len(slow)):
+                        if server._stop.wait(1.0 / reply.trickle_bytes_per_s):
+                            return  # shutting down
+                        self.wfile.write(slow[i : i + 1])
+                except OSError:
+                    pass  # the client gave up (its deadline)
                 self.close_connection = True
 
             def log_message(self, format: str, *args: Any) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import datetime as dt
 import json
 import socket
@@ -12,6 +13,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from config.schema import Config, Setpoints
 from controller.daemon.forecast import (
@@ -28,6 +31,7 @@ from controller.daemon.forecast import (
     fetch_daily,
     forecast_command,
     forecast_date_for,
+    parse_daily,
     run_forecast_cli,
 )
 from tests.ipma_server import EVORA, IpmaServer, Reply, daily_path, fixture_bytes, fixture_json
@@ -57,7 +61,7 @@ def make_config(server: IpmaServer | None, data_dir: Path, **forecast: Any) -> C
 
 def test_fetch_daily_gets_and_validates_the_forecast(ipma_server: IpmaServer) -> None:
     ipma_server.daily(fixture_json(CLOUDY))
-    forecast = fetch_daily(ipma_server.base_url, EVORA, 1.0)
+    forecast = asyncio.run(fetch_daily(ipma_server.base_url, EVORA, 1.0))
     assert ipma_server.requests == [daily_path(EVORA)]
     assert forecast.global_id_local == EVORA
     assert forecast.data_update == "2026-01-04T19:31:02"
@@ -74,7 +78,7 @@ def test_fetch_daily_tolerates_extra_and_missing_optional_fields(ipma_server: Ip
     del doc["data"][1]["tMin"]
     doc["data"][1]["tMax"] = 12.8  # a number where IPMA sends a string
     ipma_server.daily(doc)
-    forecast = fetch_daily(ipma_server.base_url + "/", EVORA, 1.0)  # a trailing slash is fine
+    forecast = asyncio.run(fetch_daily(ipma_server.base_url + "/", EVORA, 1.0))  # a trailing slash is fine
     day = forecast.day(NIGHT)
     assert day is not None and day.t_min is None and day.t_max == "12.8"
     raw = forecast.raw()
@@ -122,7 +126,7 @@ def test_fetch_daily_translates_failures(
 ) -> None:
     ipma_server.daily(reply)
     with pytest.raises(ForecastError) as caught:
-        fetch_daily(ipma_server.base_url, EVORA, 0.15)
+        asyncio.run(fetch_daily(ipma_server.base_url, EVORA, 0.15))
     assert caught.value.kind is kind
     assert fragment in caught.value.reason
     assert caught.value.reason.startswith(f"{kind.value}: ")
@@ -130,24 +134,24 @@ def test_fetch_daily_translates_failures(
 
 def test_fetch_daily_unknown_location_is_an_http_error(ipma_server: IpmaServer) -> None:
     with pytest.raises(ForecastError) as caught:
-        fetch_daily(ipma_server.base_url, 9999999, 1.0)
+        asyncio.run(fetch_daily(ipma_server.base_url, 9999999, 1.0))
     assert caught.value.kind is ForecastErrorKind.HTTP_STATUS and "HTTP 404" in caught.value.reason
 
 
 def test_fetch_daily_network_tls_and_url_errors(ipma_server: IpmaServer) -> None:
     with pytest.raises(ForecastError) as caught:
-        fetch_daily(f"http://127.0.0.1:{_refused_port()}/open-data", EVORA, 0.5)
+        asyncio.run(fetch_daily(f"http://127.0.0.1:{_refused_port()}/open-data", EVORA, 0.5))
     assert caught.value.kind is ForecastErrorKind.NETWORK
     assert isinstance(caught.value.__cause__, Exception)  # raised from the original
 
     ipma_server.daily(fixture_json(CLOUDY))
     with pytest.raises(ForecastError) as caught:  # TLS spoken to a plain-HTTP server
-        fetch_daily(ipma_server.base_url.replace("http://", "https://"), EVORA, 0.5)
+        asyncio.run(fetch_daily(ipma_server.base_url.replace("http://", "https://"), EVORA, 0.5))
     assert caught.value.kind is ForecastErrorKind.TLS
 
     for url in ("ftp://127.0.0.1/open-data", "no scheme at all"):
         with pytest.raises(ForecastError) as caught:
-            fetch_daily(url, EVORA, 0.5)
+            asyncio.run(fetch_daily(url, EVORA, 0.5))
         assert caught.value.kind is ForecastErrorKind.BAD_URL
 
 
@@ -248,7 +252,7 @@ def test_the_coming_night_is_today_until_the_end_time_then_tomorrow() -> None:
 
 def test_forecast_command_prints_the_decision(ipma_server: IpmaServer, tmp_path: Path) -> None:
     ipma_server.daily(fixture_json(CLOUDY))
-    result = forecast_command(make_config(ipma_server, tmp_path), date=NIGHT)
+    result = asyncio.run(forecast_command(make_config(ipma_server, tmp_path), date=NIGHT))
     assert list(result) == ["date", "id_weather_type", "cloudy", "fallback_used", "reason"]
     assert result["date"] == "2026-01-05" and result["id_weather_type"] == 4
     assert result["cloudy"] is True and result["fallback_used"] is False
@@ -259,7 +263,7 @@ def test_forecast_command_prints_the_decision(ipma_server: IpmaServer, tmp_path:
 def test_forecast_command_base_url_override_and_default_date(ipma_server: IpmaServer, tmp_path: Path) -> None:
     ipma_server.daily(fixture_json(CLEAR))
     config = make_config(None, tmp_path)  # its base_url leads nowhere
-    result = forecast_command(config, ipma_server.base_url, clock=lambda: lisbon(2026, 1, 4, 21, 0))
+    result = asyncio.run(forecast_command(config, ipma_server.base_url, clock=lambda: lisbon(2026, 1, 4, 21, 0)))
     assert result["date"] == "2026-01-05" and result["cloudy"] is False and not result["fallback_used"]
 
 
@@ -277,9 +281,9 @@ def test_forecast_command_never_raises_for_network_or_data_problems(
     ipma_server: IpmaServer, tmp_path: Path, reply: Reply, kind: str
 ) -> None:
     ipma_server.daily(reply)
-    result = forecast_command(
+    result = asyncio.run(forecast_command(
         make_config(ipma_server, tmp_path, timeout_s=0.1, fallback="charge"), date=NIGHT
-    )
+    ))
     assert result["fallback_used"] is True and result["cloudy"] is True
     assert result["reason"].startswith(f"{kind}: ") and result["reason"].endswith("fallback charge")
 
@@ -294,7 +298,7 @@ async def test_forecast_command_reads_the_daemons_last_good_forecast(
     saved = (tmp_path / DECISIONS_FILE).read_bytes()
 
     ipma_server.daily(Reply.raw("down", 502))
-    result = forecast_command(config, date=NIGHT)
+    result = await forecast_command(config, date=NIGHT)
     assert result["fallback_used"] is True and result["cloudy"] is True and result["id_weather_type"] == 5
     assert "fallback last-good" in result["reason"]
     assert (tmp_path / DECISIONS_FILE).read_bytes() == saved  # read, never written
@@ -404,7 +408,7 @@ def test_vrfb_ems_forecast_in_a_child_process(ipma_server: IpmaServer, tmp_path:
 
 def test_the_shared_sample_response_validates_and_decides(ipma_server: IpmaServer) -> None:
     ipma_server.daily(Reply(body=fixture_bytes("daily-1070500-example.json")))
-    forecast = fetch_daily(ipma_server.base_url, EVORA, 1.0)
+    forecast = asyncio.run(fetch_daily(ipma_server.base_url, EVORA, 1.0))
     assert forecast.data_update == "2018-01-01T19:31:02" and len(forecast.data) == 5
     by_night = {
         night: decide(forecast, night, SP, NO_CHARGE)
@@ -435,3 +439,76 @@ def test_the_cloudy_set_and_the_no_information_types_match_ipmas_list() -> None:
         "Fog",
         "Snow",
     }
+
+
+# --- every wait has a deadline ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("headers", [False, True], ids=["body", "headers"])
+def test_vrfb_ems_forecast_returns_within_its_deadline_from_a_server_that_trickles(
+    ipma_server: IpmaServer, tmp_path: Path, headers: bool
+) -> None:
+    # 2 bytes/s: the 2 kB forecast would take about 20 minutes; each read gets bytes well within its timeout
+    ipma_server.daily(Reply.trickle(fixture_json(CLOUDY), 2.0, headers=headers))
+    cfg = _write_config(
+        tmp_path / "site.yaml",
+        f"forecast:\n  timeout_s: 1.0\n  fallback: charge\ndaemon:\n  data_dir: {tmp_path / 'data'}\n",
+    )
+    # the limit: the 1 s deadline plus the start of a Python process on a loaded machine
+    done = subprocess.run(
+        [sys.executable, "-m", "controller.cli", "forecast", "--config", cfg,
+         "--ipma-base-url", ipma_server.base_url, "--date", "2026-01-05"],
+        capture_output=True, text=True, timeout=40, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    line = json.loads(done.stdout)
+    assert line["fallback_used"] is True and line["cloudy"] is True
+    assert line["reason"].startswith("timeout: ") and "within 1 s" in line["reason"]
+
+
+# --- the parser raises only its own error, whatever the JSON ---------------------------------------------
+
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=12), inner, max_size=4),
+    max_leaves=30,
+)
+_KEYS = ["owner", "country", "data", "globalIdLocal", "dataUpdate"]
+_DAY_KEYS = ["forecastDate", "idWeatherType", "precipitaProb", "tMin", "tMax", "classWindSpeed", "latitude"]
+
+
+@st.composite
+def _ipma_like(draw: st.DrawFn) -> Any:
+    """The real forecast with some of its fields (top level and per day) replaced by arbitrary JSON."""
+    doc = fixture_json(CLOUDY)
+    for key in draw(st.lists(st.sampled_from(_KEYS), max_size=2)):
+        doc[key] = draw(_JSON)
+    if isinstance(doc.get("data"), list) and doc["data"] and isinstance(doc["data"][0], dict):
+        day = doc["data"][0]
+        for key in draw(st.lists(st.sampled_from(_DAY_KEYS), min_size=1, max_size=3)):
+            day[key] = draw(_JSON | st.sampled_from(["2026-13-45", "0000-01-01", "9999-12-31", "-99", "1e400"]))
+    return doc
+
+
+@settings(max_examples=300, deadline=None)
+@given(doc=_JSON | _ipma_like())
+def test_parse_daily_raises_only_forecast_error_for_any_json(doc: Any) -> None:
+    body = json.dumps(doc).encode()
+    try:
+        daily = parse_daily(200, "OK", "application/json", body, "http://ipma.test/x.json", EVORA)
+    except ForecastError as exc:
+        assert len(exc.reason) < 300 and "\n" not in exc.reason
+    else:
+        assert daily.global_id_local == EVORA
+
+
+@pytest.mark.parametrize(
+    "body",
+    [b"[" * 100_000 + b"]" * 100_000, b'{"a":' * 50_000 + b"1" + b"}" * 50_000, b"9" * 10_000,
+     b'"' + b"x" * 500_000 + b'"', bytes(range(256))],
+    ids=["deep-lists", "deep-objects", "huge-number", "huge-string", "binary"],
+)
+def test_parse_daily_refuses_hostile_bodies_in_one_bounded_line(body: bytes) -> None:
+    with pytest.raises(ForecastError) as caught:
+        parse_daily(200, "OK", "application/json", body, "http://ipma.test/x.json", EVORA)
+    assert len(caught.value.reason) < 300

@@ -2,15 +2,16 @@
 
 Three layers, each usable alone:
 
-- `fetch_daily` (sync, requests): one GET of IPMA's daily city forecast, validated with pydantic; every
+- `fetch_daily` (async): one GET of IPMA's daily city forecast under one total deadline (connection,
+  headers and body, however slowly they come), validated with pydantic (`parse_daily`, pure); every
   failure becomes a `ForecastError` whose `kind` says what went wrong (timeout, TLS, network, HTTP status,
   non-JSON body, schema mismatch, empty data).
 - `decide` (pure): the night-charge decision for one night from a forecast or an error, the setpoints and
   the fallback policy. It takes the entry whose ``forecastDate`` is the local date being prepared for, never
   "the first entry"; ``idWeatherType`` -99 and 0 mean "no information".
-- `ForecastService` (async): fetches off the event loop (`asyncio.to_thread`), retries with exponential
-  backoff until the charge start, decides, logs one event and persists the decision atomically in the data
-  folder, so that a daemon restarted during the night resumes an armed charge.
+- `ForecastService` (async): fetches on the event loop (cancelled at once on shutdown), retries with
+  exponential backoff until the charge start, decides, logs one event and persists the decision
+  atomically in the data folder, so that a daemon restarted during the night resumes an armed charge.
 
 Dates. A *night* is named by the local date of its decision time (`controller.decision.night_date`), and
 the service keys its decisions by that date: ``cloudy_for(night_date(t_local_s, sp))`` is what the control
@@ -51,9 +52,9 @@ import enum
 import json
 import os
 import re
+import ssl
 import sys
 import tempfile
-import time
 import zoneinfo
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, replace
@@ -61,9 +62,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 from urllib.parse import urlsplit
 
-import requests
 import structlog
-import urllib3.exceptions
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from config.loader import ConfigError, load_config
@@ -172,46 +171,37 @@ def daily_url(base_url: str, location_id: int) -> str:
     return base_url.rstrip("/") + DAILY_PATH.format(location_id=location_id)
 
 
-def fetch_daily(base_url: str, location_id: int, timeout_s: float) -> IpmaDaily:
-    """GET and validate the daily city forecast of `location_id` (blocking; at most about `timeout_s`).
+async def fetch_daily(base_url: str, location_id: int, timeout_s: float) -> IpmaDaily:
+    """GET and validate the daily city forecast of `location_id`, all within `timeout_s` [s].
 
-    `timeout_s` bounds the connection, each read and the download of the whole body [s].
-    Raises ForecastError on every failure, raised from the original exception where there is one.
+    `timeout_s` is one deadline for the whole exchange: the connection (name lookup, TCP, TLS), the
+    status line and headers, and the body, however slowly a server sends them. Raises ForecastError on
+    every failure, raised from the original exception where there is one.
     """
     url = daily_url(base_url, location_id)
-    give_up = time.monotonic() + timeout_s
     try:
-        with requests.get(url, headers=_HEADERS, timeout=(timeout_s, timeout_s), stream=True) as resp:
-            status, phrase = resp.status_code, resp.reason
-            content_type = resp.headers.get("Content-Type", "")
-            body = _read_body(resp, give_up, url, timeout_s)
-    except requests.exceptions.SSLError as exc:
-        raise ForecastError(ForecastErrorKind.TLS, f"TLS failure with {url}: {_cause(exc)}") from exc
-    except requests.exceptions.Timeout as exc:
+        async with asyncio.timeout(timeout_s):
+            status, phrase, headers, body = await http_get(url, _HEADERS, MAX_BODY_BYTES)
+    except TimeoutError as exc:
         raise ForecastError(
-            ForecastErrorKind.TIMEOUT, f"no answer from {url} within {timeout_s:g} s"
+            ForecastErrorKind.TIMEOUT, f"no complete answer from {url} within {timeout_s:g} s"
         ) from exc
-    except (requests.exceptions.InvalidURL, requests.exceptions.MissingSchema) as exc:
-        raise ForecastError(ForecastErrorKind.BAD_URL, f"{url!r}: {_cause(exc)}") from exc
-    except requests.exceptions.InvalidSchema as exc:
-        raise ForecastError(ForecastErrorKind.BAD_URL, f"{url!r}: {_cause(exc)}") from exc
-    except requests.exceptions.ConnectionError as exc:
-        if _is_read_timeout(exc):  # a read timeout while streaming the body surfaces as a ConnectionError
-            raise ForecastError(
-                ForecastErrorKind.TIMEOUT, f"{url} stalled for {timeout_s:g} s while sending"
-            ) from exc
-        raise ForecastError(ForecastErrorKind.NETWORK, f"cannot reach {url}: {_cause(exc)}") from exc
-    except requests.exceptions.RequestException as exc:
-        raise ForecastError(ForecastErrorKind.NETWORK, f"request to {url} failed: {_cause(exc)}") from exc
+    return parse_daily(status, phrase, headers.get("content-type", ""), body, url, location_id)
 
+
+def parse_daily(
+    status: int, phrase: str, content_type: str, body: bytes, url: str, location_id: int
+) -> IpmaDaily:
+    """Validate an answer of the daily city forecast; ForecastError (and nothing else) when it is not one."""
     if not 200 <= status < 300:
         raise ForecastError(
-            ForecastErrorKind.HTTP_STATUS, f"HTTP {status} {phrase} from {url}{_snippet(body, ': ')}"
+            ForecastErrorKind.HTTP_STATUS,
+            f"HTTP {status} {_short(phrase, 40)} from {url}{_snippet(body, ': ')}",
         )
     try:
         payload = json.loads(body)
-    except ValueError as exc:
-        what = f" ({content_type})" if content_type else ""
+    except (ValueError, RecursionError) as exc:  # RecursionError: JSON nested thousands deep
+        what = f" ({_short(content_type, 60)})" if content_type else ""
         raise ForecastError(
             ForecastErrorKind.NOT_JSON, f"the body{what} from {url} is not JSON{_snippet(body, ': ')}"
         ) from exc
@@ -223,44 +213,137 @@ def fetch_daily(base_url: str, location_id: int, timeout_s: float) -> IpmaDaily:
         daily = IpmaDaily.model_validate(payload)
     except ValidationError as exc:
         raise ForecastError(ForecastErrorKind.SCHEMA, _validation_detail(exc)) from exc
+    except (ValueError, TypeError, RecursionError) as exc:  # a validator that failed in an unforeseen way
+        raise ForecastError(ForecastErrorKind.SCHEMA, f"cannot be validated: {type(exc).__name__}") from exc
     if daily.global_id_local != location_id:
         raise ForecastError(
             ForecastErrorKind.SCHEMA,
             f"globalIdLocal {daily.global_id_local} is not the requested {location_id}",
         )
     if not daily.data:
-        raise ForecastError(ForecastErrorKind.EMPTY, f"the forecast of {daily.data_update} has no days")
+        raise ForecastError(
+            ForecastErrorKind.EMPTY, f"the forecast of {_short(daily.data_update, 40)} has no days"
+        )
     return daily
 
 
-def _read_body(resp: requests.Response, give_up: float, url: str, timeout_s: float) -> bytes:
-    chunks: list[bytes] = []
-    size = 0
-    for chunk in resp.iter_content(chunk_size=16384):
-        chunks.append(chunk)
-        size += len(chunk)
-        if size > MAX_BODY_BYTES:
-            raise ForecastError(
-                ForecastErrorKind.NOT_JSON, f"the body from {url} exceeds {MAX_BODY_BYTES} bytes"
-            )
-        if time.monotonic() > give_up:
-            raise ForecastError(ForecastErrorKind.TIMEOUT, f"{url} took longer than {timeout_s:g} s to send")
-    return b"".join(chunks)
+MAX_HEADER_LINE = 8192
+MAX_HEADERS = 100
 
 
-def _is_read_timeout(exc: BaseException) -> bool:
-    return any(isinstance(arg, urllib3.exceptions.ReadTimeoutError) for arg in exc.args)
+async def http_get(
+    url: str, headers: dict[str, str], max_body: int
+) -> tuple[int, str, dict[str, str], bytes]:
+    """One HTTP/1.1 GET on a fresh connection: (status, reason phrase, headers lower-cased, body).
+
+    Small on purpose, so that a caller's asyncio deadline covers every step and cancels it cleanly (a
+    blocking client in a thread cannot be stopped): no redirects, no proxies, no compression. The body is
+    read by Content-Length, chunks, or up to the end of the connection, and at most `max_body` bytes.
+    Raises ForecastError (bad-url, network, tls, not-json for a body too large).
+    """
+    parts = urlsplit(url)
+    try:
+        port = parts.port
+    except ValueError as exc:
+        raise ForecastError(ForecastErrorKind.BAD_URL, f"{_short(url)!r}: {exc}") from exc
+    host = parts.hostname
+    if parts.scheme not in ("http", "https") or not host:
+        raise ForecastError(ForecastErrorKind.BAD_URL, f"{_short(url)!r}: not an http:// or https:// URL")
+    tls = ssl.create_default_context() if parts.scheme == "https" else None
+    target = (parts.path or "/") + (f"?{parts.query}" if parts.query else "")
+    lines = [f"GET {target} HTTP/1.1", f"Host: {parts.netloc}", *(f"{k}: {v}" for k, v in headers.items()),
+             "Accept-Encoding: identity", "Connection: close"]  # fmt: skip
+    try:
+        request = ("\r\n".join(lines) + "\r\n\r\n").encode("ascii")
+    except UnicodeEncodeError as exc:
+        raise ForecastError(ForecastErrorKind.BAD_URL, f"{_short(url)!r}: not an ASCII URL") from exc
+    try:
+        reader, writer = await asyncio.open_connection(
+            host, port or (443 if tls else 80), ssl=tls, server_hostname=host if tls else None,
+            limit=MAX_HEADER_LINE,
+        )  # fmt: skip
+    except ssl.SSLError as exc:
+        raise ForecastError(ForecastErrorKind.TLS, f"TLS failure with {url}: {_short(str(exc), 99)}") from exc
+    except OSError as exc:  # refused, unreachable, name lookup failed
+        raise ForecastError(ForecastErrorKind.NETWORK, f"cannot reach {url}: {_os_error(exc)}") from exc
+    try:
+        writer.write(request)
+        await writer.drain()
+        status, phrase = _status_line(await reader.readline(), url)
+        fields: dict[str, str] = {}
+        for _ in range(MAX_HEADERS + 1):
+            line = await reader.readline()
+            if line in (b"\r\n", b"\n", b""):
+                break
+            name, sep, value = line.decode("latin-1").partition(":")
+            if sep:
+                fields[name.strip().lower()] = value.strip()
+        else:
+            raise ForecastError(ForecastErrorKind.NETWORK, f"{url} sent more than {MAX_HEADERS} headers")
+        body = await _read_body(reader, fields, max_body, url)
+    except ForecastError:
+        raise
+    except ssl.SSLError as exc:
+        raise ForecastError(ForecastErrorKind.TLS, f"TLS failure with {url}: {_short(str(exc), 99)}") from exc
+    except (OSError, EOFError, ValueError) as exc:  # reset, a truncated answer, a line over the limit
+        raise ForecastError(
+            ForecastErrorKind.NETWORK, f"bad or broken answer from {url}: {_os_error(exc)}"
+        ) from exc
+    finally:
+        writer.close()
+    return status, phrase, fields, body
 
 
-def _cause(exc: BaseException) -> str:
-    """The innermost useful message of a requests/urllib3 exception chain."""
-    inner: object = exc.args[0] if exc.args else exc
-    reason = getattr(inner, "reason", None)  # urllib3 MaxRetryError wraps the real cause
-    if isinstance(reason, BaseException):
-        inner = reason
-    text = str(inner)
-    text = re.sub(r"^<[^>]+>: ", "", text)  # "<urllib3.connection.HTTPConnection object at 0x..>: "
-    return text[:200]
+def _status_line(line: bytes, url: str) -> tuple[int, str]:
+    parts = line.decode("latin-1").split(None, 2)
+    if len(parts) < 2 or not parts[0].startswith("HTTP/") or not parts[1].isdigit() or len(parts[1]) != 3:
+        raise ForecastError(ForecastErrorKind.NETWORK, f"{url} did not answer HTTP: {_short(repr(line), 60)}")
+    return int(parts[1]), parts[2].strip() if len(parts) > 2 else ""
+
+
+async def _read_body(reader: asyncio.StreamReader, fields: dict[str, str], max_body: int, url: str) -> bytes:
+    too_large = ForecastError(ForecastErrorKind.NOT_JSON, f"the body from {url} exceeds {max_body} bytes")
+    encoding = fields.get("content-encoding", "identity").lower()
+    if encoding not in ("identity", ""):
+        raise ForecastError(ForecastErrorKind.NOT_JSON, f"{url} sent content-encoding {_short(encoding, 30)}")
+    if "chunked" in fields.get("transfer-encoding", "").lower():
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            n = int((await reader.readline()).split(b";", 1)[0].strip() or b"x", 16)  # ValueError if not hex
+            if n == 0:
+                while (await reader.readline()) not in (b"\r\n", b"\n", b""):  # trailers
+                    pass
+                return b"".join(chunks)
+            size += n
+            if n < 0 or size > max_body:
+                raise too_large
+            chunks.append(await reader.readexactly(n))
+            await reader.readexactly(2)  # the CRLF after each chunk
+    length = fields.get("content-length")
+    if length is not None:
+        n = int(length)
+        if n < 0 or n > max_body:
+            raise too_large
+        return await reader.readexactly(n)
+    body = await reader.read(max_body + 1)
+    while len(body) <= max_body:
+        more = await reader.read(max_body + 1 - len(body))
+        if not more:
+            return body
+        body += more
+    raise too_large
+
+
+def _os_error(exc: BaseException) -> str:
+    if isinstance(exc, asyncio.IncompleteReadError):
+        return f"connection closed after {len(exc.partial)} of {exc.expected} bytes"
+    return _short(str(exc) or type(exc).__name__, 120)
+
+
+def _short(text: str, limit: int = 80) -> str:
+    one = " ".join(str(text).split())
+    return one if len(one) <= limit else one[: limit - 5] + "[...]"
 
 
 def _snippet(body: bytes, lead: str) -> str:
@@ -273,7 +356,7 @@ def _validation_detail(exc: ValidationError) -> str:
     first = errors[0]
     where = ".".join(str(p) for p in first["loc"]) or "<top level>"
     more = f" [and {len(errors) - 1} more]" if len(errors) > 1 else ""
-    return f"{where}: {first['msg']}{more}"
+    return f"{_short(where, 60)}: {_short(str(first['msg']), 120)}{more}"
 
 
 # --- local time of the night ---------------------------------------------------------------------------
@@ -747,19 +830,13 @@ class ForecastService:
 
     async def _fetch(self) -> IpmaDaily | ForecastError:
         fc = self._forecast
-        try:
-            # requests bounds each phase; the outer guard also covers a hanging name lookup.
-            return await asyncio.wait_for(
-                asyncio.to_thread(fetch_daily, fc.base_url, fc.location_id, fc.timeout_s),
-                timeout=3 * fc.timeout_s + 1.0,
-            )
+        try:  # on the event loop, under one deadline: cancelled at once when the daemon stops
+            return await fetch_daily(fc.base_url, fc.location_id, fc.timeout_s)
         except ForecastError as exc:
             return exc
-        except TimeoutError:
-            return ForecastError(ForecastErrorKind.TIMEOUT, f"no answer within {3 * fc.timeout_s + 1.0:g} s")
         except Exception as exc:  # a bug must not cost the night its decision: fall back, loudly
             log.exception("forecast.fetch_crashed")
-            return ForecastError(ForecastErrorKind.INTERNAL, f"{type(exc).__name__}: {exc}")
+            return ForecastError(ForecastErrorKind.INTERNAL, f"{type(exc).__name__}: {_short(str(exc))}")
 
     def _remember(self, good: GoodForecast) -> None:
         # the same issue fetched again (a retry) replaces its copy rather than pushing older issues out
@@ -794,7 +871,7 @@ def _check_base_url(url: str, origin: str) -> None:
         raise ConfigError(origin, "forecast.base_url", f"expected an http:// or https:// URL, got {url!r}")
 
 
-def forecast_command(
+async def forecast_command(
     config: Config,
     base_url: str | None = None,
     date: dt.date | None = None,
@@ -831,7 +908,7 @@ def forecast_command(
         recent = ()
     source: IpmaDaily | ForecastError
     try:
-        source = fetch_daily(fc.base_url, fc.location_id, fc.timeout_s)
+        source = await fetch_daily(fc.base_url, fc.location_id, fc.timeout_s)
     except ForecastError as exc:
         source = exc
     decision = decide(source, night, config.setpoints, FallbackState(fc.fallback, recent), fetched_at=clock())
@@ -843,7 +920,7 @@ def run_forecast_cli(config_path: str | None, ipma_base_url: str | None, date: s
     try:
         config = load_config(config_path)
         night = _parse_date(date)
-        result = forecast_command(config, ipma_base_url, night)
+        result = asyncio.run(forecast_command(config, ipma_base_url, night))
     except ConfigError as exc:
         print(f"vrfb-ems forecast: {exc}", file=sys.stderr)
         return 2
