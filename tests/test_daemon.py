@@ -568,3 +568,44 @@ async def test_live_edits_that_cannot_be_read_are_refused_and_the_daemon_runs_on
     assert [e["file"] for e in refused] == [str(cfg)] * 3
     assert "UTF-8" in refused[0]["reason"] and "empty" in refused[1]["reason"]
     assert not d.events("config_applied")
+
+
+# --- every wait has a deadline ----------------------------------------------------------------------------
+
+
+async def test_sigterm_ends_the_daemon_in_time_while_its_forecast_worker_is_stuck(
+    tmp_path: Path, ipma_server: IpmaServer
+) -> None:
+    from tests.ipma_server import Reply
+
+    ipma_server.daily(Reply.trickle(ipma_document(), 2.0))  # the whole deadline long, and more
+    with socket.socket() as refused:  # bound, never listening: the devices refuse (the fallback covers it)
+        refused.bind(("127.0.0.1", 0))
+        port = refused.getsockname()[1]
+        doc = config_doc(PlantPorts(port, port, port), tmp_path / "data", ipma_server.base_url, "scm-rr-wf")
+        doc["devices"]["battery_inverter"]["device_id"] = 3  # one port for all: each its own id
+        doc["forecast"]["timeout_s"] = 120.0  # the request alone would outlive the test
+        cfg = write_yaml(tmp_path / "site.yaml", doc)
+        log_path = tmp_path / "daemon.log"
+        fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            proc = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "controller.cli", "run", "--config", str(cfg),
+                "--clock", "accelerated:1", "--start", "2018-01-03T01:40:00+00:00",
+                stdout=fd, stderr=asyncio.subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"),
+            )  # fmt: skip
+        finally:
+            os.close(fd)
+        d = DaemonProcess(proc, log_path)
+        try:
+            await wait_for("the forecast request", lambda: ipma_server.hits() >= 1, d)
+            await wait_for("3 cycles", lambda: len(d.events("fault_started")) >= 1, d)
+            proc.send_signal(signal.SIGTERM)
+            async with asyncio.timeout(30.0):  # the unit's TimeoutStopSec
+                code = await proc.wait()
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+                await proc.wait()
+    assert code == 0, d.log_text()
+    assert d.events("daemon_stopped"), d.log_text()

@@ -20,9 +20,11 @@ import contextlib
 import datetime as dt
 import inspect
 import json
+import os
 import signal
 import sys
-from collections.abc import Awaitable, Callable
+import threading
+from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,6 +42,8 @@ from controller.timeutil import parse_instant
 log = structlog.get_logger("vrfb_ems.daemon")
 
 SUMMARY_FILE = "run-summary.json"
+STOP_DEADLINE_S = 25.0  # the process ends this long after a stop request at the latest (TimeoutStopSec=30)
+STOP_TASKS_TIMEOUT_S = 2.0
 
 
 class ClockSpecError(ValueError):
@@ -160,6 +164,8 @@ class Daemon:
         self.data_dir = Path(config.daemon.data_dir)
         self._closers: list[Callable[[], object]] = []  # closed in reverse order; may return awaitables
         self.loop: ControlLoop | None = None
+        self._tasks: set[asyncio.Task[object]] = set()  # background jobs (forecast), cancelled at stop
+        self._stop_timer: threading.Timer | None = None
 
     def utc_now(self) -> dt.datetime:
         return dt.datetime.fromtimestamp(self.clock.time(), tz=dt.UTC)
@@ -253,17 +259,18 @@ class Daemon:
         self._install_signals(watcher)
 
         scheduler = None
-        missed: asyncio.Task[object] | None = None
         if isinstance(self.clock, SystemClock):
             from controller.daemon.scheduler import make_scheduler, start_forecast_schedule
 
             # A missed decision retries IPMA until the charge start: in the background, never in the way
             # of the control loop (which passes "not decided yet" to the core meanwhile).
-            missed = asyncio.create_task(forecast.run_missed(self.utc_now()), name="forecast-missed-run")
+            self._background(forecast.run_missed(self.utc_now()), "forecast-missed-run")
             scheduler = make_scheduler(cfg)
             start_forecast_schedule(scheduler, forecast, cfg)
-        else:  # a simulated clock does not move while this runs: deterministic, and the loop waits anyway
-            await forecast.run_missed(self.utc_now())
+        elif self._stepped:  # the plant's clock does not move while this runs: deterministic
+            await self._until_stopped(forecast.run_missed(self.utc_now()))
+        else:  # accelerated: time runs on while IPMA answers, so in the background as in production
+            self._background(forecast.run_missed(self.utc_now()), "forecast-missed-run")
 
         sp = cfg.setpoints
         log.info(
@@ -278,12 +285,11 @@ class Daemon:
         try:
             await loop.run(self.stop, self.options.max_cycles)
         finally:
+            self._arm_stop_deadline()
             notifier.stopping("stopping: commanding the shutdown setpoint")
             if scheduler is not None:
                 scheduler.shutdown(wait=False)
-            if missed is not None and not missed.done():
-                missed.cancel()
-                await asyncio.gather(missed, return_exceptions=True)
+            await self._cancel_background()
             await self._shutdown(loop)
             self._write_summary(loop)
             for close in reversed(self._closers):
@@ -305,16 +311,64 @@ class Daemon:
 
     def _clock_driven_jobs(self, forecast: ForecastService) -> Callable[[], Awaitable[None]]:
         """Under a simulated clock the wall-clock scheduler would fire at the wrong time: run the decision
-        from the loop instead, at the first cycle at or after the night's decision time."""
+        from the loop instead, at the first cycle at or after the night's decision time (inline on the
+        plant's stepped clock, in the background on an accelerated one)."""
 
         async def jobs() -> None:
             now = self.utc_now()
             date = forecast.night_date(now)
             window = forecast.window(date)
             if window.decision <= now < window.end and forecast.decision_for(date) is None:
-                await forecast.run(date)
+                if self._stepped:
+                    await self._until_stopped(forecast.run(date))
+                elif not any(t.get_name() == f"forecast-{date}" for t in self._tasks):
+                    self._background(forecast.run(date), f"forecast-{date}")
 
         return jobs
+
+    @property
+    def _stepped(self) -> bool:
+        return isinstance(self.clock, PlantSteppedClock)
+
+    def _background(self, job: Coroutine[Any, Any, object], name: str) -> None:
+        task = asyncio.create_task(job, name=name)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _until_stopped(self, job: Awaitable[object]) -> None:
+        """Await `job`, but no longer than until a stop is requested (then it is cancelled)."""
+        task = asyncio.ensure_future(job)
+        stopper = asyncio.ensure_future(self.stop.wait())
+        try:
+            await asyncio.wait({task, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for t in (task, stopper):
+                t.cancel()
+            await asyncio.gather(task, stopper, return_exceptions=True)
+
+    async def _cancel_background(self) -> None:
+        tasks = list(self._tasks)
+        for task in tasks:
+            task.cancel()
+        if tasks:  # each is an asyncio wait (IPMA under its deadline): cancelled at once
+            await asyncio.wait(tasks, timeout=STOP_TASKS_TIMEOUT_S)
+
+    def _arm_stop_deadline(self) -> None:
+        """From the stop request on, the process ends within STOP_DEADLINE_S whatever its parts do: a last
+        resort (below systemd's TimeoutStopSec) for a thread stuck in the kernel, e.g. on a dead disk."""
+        if self._stop_timer is not None:
+            return
+
+        def force_exit() -> None:
+            log.error("stop_deadline_exceeded", after_s=STOP_DEADLINE_S, detail="exit without a clean stop")
+            with contextlib.suppress(Exception):
+                sys.stdout.flush()
+                sys.stderr.flush()
+            os._exit(1)
+
+        self._stop_timer = threading.Timer(STOP_DEADLINE_S, force_exit)
+        self._stop_timer.daemon = True
+        self._stop_timer.start()
 
     def _install_signals(self, watcher: ConfigWatcher | None) -> None:
         loop = asyncio.get_running_loop()
@@ -328,6 +382,7 @@ class Daemon:
     def _on_stop_signal(self, sig: signal.Signals) -> None:
         log.info("stop_requested", signal=sig.name)
         self.stop.set()
+        self._arm_stop_deadline()
 
     def _on_reload_signal(self, watcher: ConfigWatcher) -> None:
         log.info("reload_requested", signal="SIGHUP")
