@@ -266,6 +266,12 @@ class Limits(_Strict):
         gt=0,
         description="highest plausible |battery power| [x limit]",
     )
+    grid_response_w: float = Field(
+        150.0,
+        ge=0,
+        description="a grid reading that stays exactly unchanged while the battery's own measured power "
+        "moves by more than this is not trusted (the meter does not answer) [W]; 0 = off",
+    )
 
 
 class Daemon(_Strict):

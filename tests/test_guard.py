@@ -12,7 +12,7 @@ from structlog.testing import capture_logs
 from config import Config
 from controller.daemon.guard import ClampRule, CommandLimits, GuardedInverter, clamp_command
 from tests.fakes import FakeClock, FakeInverter
-from tests.test_loop import make_loop, run_cycles
+from tests.test_loop import make_loop, run_cycles, still_fakes
 
 LIMITS = CommandLimits(charge_max_w=3000.0, discharge_max_w=1000.0, soc_min=0.2, soc_max=0.7)
 
@@ -55,7 +55,7 @@ def _out_of_limits(fallback_w: float, shutdown_w: float = 0.0) -> Config:
     """A configuration in memory that escaped validation (model_copy does not validate)."""
     base = Config()
     battery = base.battery.model_copy(update={"discharge_power_max_w": 1000.0})
-    daemon = base.daemon.model_copy(update={"stale_after_s": 1e9, "shutdown_power_w": shutdown_w})
+    daemon = still_fakes(base).daemon.model_copy(update={"shutdown_power_w": shutdown_w})
     setpoints = base.setpoints.model_copy(update={"fallback_power_w": fallback_w})
     return base.model_copy(update={"battery": battery, "daemon": daemon, "setpoints": setpoints})
 

@@ -25,8 +25,7 @@ class Recorder:
 
 def make_loop(config: Config | None = None) -> tuple[ControlLoop, FakeClock, FakeMeter, FakeMeter, FakeInverter, Recorder]:
     if config is None:  # fakes hold their values still: no frozen-value detection unless a test wants it
-        base = Config()
-        config = base.model_copy(update={"daemon": base.daemon.model_copy(update={"stale_after_s": 1e9})})
+        config = still_fakes(Config())
     clock = FakeClock()
     pv, grid, inv = FakeMeter(clock, 1000.0), FakeMeter(clock, 500.0), FakeInverter(clock)
     rec = Recorder()
@@ -34,6 +33,12 @@ def make_loop(config: Config | None = None) -> tuple[ControlLoop, FakeClock, Fak
         config, pv_meter=pv, grid_meter=grid, inverter=inv, clock=clock, sinks=[rec]
     )
     return loop, clock, pv, grid, inv, rec
+
+
+def still_fakes(base: Config) -> Config:
+    """For fakes whose values do not follow physics: no staleness rule, no grid cross-check."""
+    limits = base.daemon.limits.model_copy(update={"grid_response_w": 0.0})
+    return base.model_copy(update={"daemon": base.daemon.model_copy(update={"stale_after_s": 1e9, "limits": limits})})
 
 
 async def run_cycles(loop: ControlLoop, n: int) -> None:

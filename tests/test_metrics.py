@@ -25,6 +25,7 @@ from controller.daemon.metrics import (
     start_metrics_server,
 )
 from tests.fakes import FakeClock, FakeInverter, FakeMeter
+from tests.test_loop import still_fakes
 
 
 class Clock:
@@ -193,8 +194,7 @@ def test_unknown_paths_are_404_and_head_has_no_body(served: tuple[Metrics, Healt
 
 def test_the_control_loop_feeds_the_metrics_through_the_sink(served: tuple[Metrics, Health, Clock, MetricsServer]) -> None:
     metrics, health, clock, server = served
-    base = Config()
-    config = base.model_copy(update={"daemon": base.daemon.model_copy(update={"stale_after_s": 1e9})})
+    config = still_fakes(Config())
     fake = FakeClock()
     pv, grid, inv = FakeMeter(fake, 1000.0), FakeMeter(fake, 500.0), FakeInverter(fake, soc=0.3)
     loop = ControlLoop(config, pv_meter=pv, grid_meter=grid, inverter=inv, clock=fake,

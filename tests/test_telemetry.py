@@ -34,6 +34,7 @@ from controller.daemon.telemetry import (
 )
 from controller.kpi import KPI_NAMES, compute_kpis
 from tests.fakes import FakeClock, FakeInverter, FakeMeter
+from tests.test_loop import still_fakes
 
 REPO = Path(__file__).resolve().parents[1]
 T0 = 1_514_808_000.0  # 2018-01-01 12:00 UTC
@@ -102,8 +103,7 @@ def row(k: int, **kw: Any) -> CycleRow:
 
 
 def test_rows_equal_cycles_of_the_control_loop_with_every_record_field(tmp_path: Path, writers: list[TelemetryWriter]) -> None:
-    base = Config()
-    config = base.model_copy(update={"daemon": base.daemon.model_copy(update={"stale_after_s": 1e9})})
+    config = still_fakes(Config())
     writer = TelemetryWriter.from_config(config, tmp_path / "data")
     writers.append(writer)
     clock = FakeClock()

@@ -99,6 +99,13 @@ class _Freeze:
 
 
 @dataclass
+class _GridCheck:
+    key: tuple[float | None, ...] | None = None  # the grid reading (power and counters) last seen to move
+    battery_w: float = 0.0  # the battery's measured power when it last moved
+    suspect: bool = False
+
+
+@dataclass
 class LoopStats:
     cycles: int = 0
     overruns: int = 0
@@ -136,6 +143,7 @@ class ControlLoop:
         self.stats = LoopStats()
         self._faults = FaultLog()
         self._freeze: dict[str, _Freeze] = {}
+        self._grid_check = _GridCheck()
         self.config = config
         self.sp = setpoint_vector(config.setpoints, config.battery, config.site)
         self.state = core.new_state(config.setpoints.moving_average_samples)
@@ -313,6 +321,12 @@ class ControlLoop:
         pv_w = self._check("pv-meter", pv_r, lim.pv_w_min, lim.pv_w_max_factor * nameplate, now, faults)
         grid_w = self._check("grid-meter", grid_r, -lim.grid_w_abs_max, lim.grid_w_abs_max, now, faults)
         battery_w = self._check("inverter", bat_r, -bat_abs, bat_abs, now, faults)
+        if (
+            grid_w is not None
+            and battery_w is not None
+            and not self._grid_answers(grid_r, grid_w, battery_w, faults)
+        ):
+            grid_w = None
         soc = _get(bat_r, "soc")
         if soc is not None and not (0.0 <= soc <= 1.0):
             faults["inverter:soc"] = f"implausible SOC {soc!r}"
@@ -382,6 +396,33 @@ class ControlLoop:
         if frozen:
             faults[f"{name}:frozen"] = f"{value!r} unchanged for {age:.0f} s"
         return frozen
+
+    def _grid_answers(
+        self, reading: MeterReading | None, grid_w: float, battery_w: float, faults: dict[str, str]
+    ) -> bool:
+        """Whether the grid reading answers the battery's own power changes (docs/architecture.md).
+
+        The load is derived from the grid reading (grid + PV + battery), so a grid meter that stopped
+        moving would make the command follow the battery's own response, cycle after cycle. The grid meter
+        is not trusted while its reading (power and counters) has not changed at all although the battery's
+        measured power moved by more than `limits.grid_response_w` since the reading last changed: every
+        watt the battery moves goes through the grid meter unless the load or the PV moved by exactly as
+        much. Trusted again as soon as the reading changes.
+        """
+        limit = self.config.daemon.limits.grid_response_w
+        gc = self._grid_check
+        key = (grid_w, _get(reading, "energy_import_wh"), _get(reading, "energy_export_wh"))
+        if key != gc.key:
+            gc.key, gc.battery_w, gc.suspect = key, battery_w, False
+            return True
+        moved = battery_w - gc.battery_w
+        gc.suspect = gc.suspect or (limit > 0 and abs(moved) > limit)
+        if gc.suspect:
+            faults["grid-meter:unresponsive"] = (
+                f"{grid_w:g} W unchanged while the battery moved {moved:+.0f} W"
+            )
+            faults.setdefault("grid-meter", "does not answer the battery's power changes")
+        return not gc.suspect
 
 
 def _get(reading: Any, attr: str) -> float | None:
