@@ -110,6 +110,32 @@ class ProfileError(ValueError):
     """A profile or weather input that cannot be used; the message is one line naming the file."""
 
 
+def _q(value: object, limit: int = 40) -> str:
+    """`repr` of a value from the input, on one line and cut short: a message never echoes a huge input."""
+    text = " ".join(str(value).split())
+    return repr(text if len(text) <= limit else text[: limit - 5] + "[...]")
+
+
+def _names(names: Sequence[object], limit: int = 8) -> str:
+    shown = ", ".join(_q(n, 24)[1:-1] for n in list(names)[:limit])
+    return shown + (f" ... ({len(names)} in all)" if len(names) > limit else "")
+
+
+YEAR_MIN, YEAR_MAX = 1900, 2199
+"""Timestamps of profiles lie in these years (pandas' nanosecond times span 1677..2262)."""
+T_MIN_UTC = dt.datetime(YEAR_MIN, 1, 1, tzinfo=dt.UTC).timestamp()
+T_MAX_UTC = dt.datetime(YEAR_MAX + 1, 1, 1, tzinfo=dt.UTC).timestamp()
+
+PV_W_MIN_FACTOR, PV_W_MAX_FACTOR = -0.2, 2.0
+"""Physically possible AC PV power, as factors of `site.pv.nameplate_w` (night draw; cloud enhancement)."""
+GHI_W_M2_RANGE = (-50.0, 2000.0)
+"""Physically possible irradiance [W/m2] (the solar constant is 1361 W/m2; cloud enhancement ~1800)."""
+TEMP_AIR_C_RANGE = (-90.0, 70.0)
+LOAD_W_RANGE = (-1000.0, 1e7)
+"""A building's load [W]: meter noise below 0, at most 10 MW."""
+ANNUAL_LOAD_KWH_MAX = LOAD_W_RANGE[1] * 8.766  # 10 MW for a year [kWh]
+
+
 # --- the profiles ---------------------------------------------------------------------------------------
 
 
@@ -272,7 +298,7 @@ class _Csv:
         found = self.find(wanted)
         if found is None or found == self.time_column:
             raise ProfileError(
-                f"{self.name}: no column {wanted!r}; columns found: {', '.join(self.frame.columns)}"
+                f"{self.name}: no column {_q(wanted)}; columns found: {_names(self.frame.columns)}"
             )
         return found
 
@@ -288,7 +314,7 @@ class _Csv:
                 return found
         raise ProfileError(
             f"{self.name}: cannot tell which column holds the {what}; name it "
-            f"(columns found: {', '.join(self.frame.columns)})"
+            f"(columns found: {_names(self.frame.columns)})"
         )
 
     def values(self, column: str, *, max_nan_run_s: float, required: bool = True) -> FloatArray:
@@ -310,19 +336,19 @@ class _Csv:
         if len(bad):
             i = int(bad[0])
             raise ProfileError(
-                f"{self.name}: unparsable value {raw.iloc[i]!r} in column {column!r} at line {_line(i)}"
+                f"{self.name}: unparsable value {_q(raw.iloc[i])} in column {_q(column)} at line {_line(i)}"
             )
         inf = np.flatnonzero(np.isinf(num))
         if len(inf):
             i = int(inf[0])
             raise ProfileError(
-                f"{self.name}: non-finite value {raw.iloc[i]!r} in column {column!r} at line {_line(i)}"
+                f"{self.name}: non-finite value {_q(raw.iloc[i])} in column {_q(column)} at line {_line(i)}"
             )
         nan = np.isnan(num)
         if not nan.any():
             return num
         if nan.all():
-            raise ProfileError(f"{self.name}: column {column!r} holds no value")
+            raise ProfileError(f"{self.name}: column {_q(column)} holds no value")
         t = self.t_utc
         edges = np.diff(np.concatenate(([0], nan.astype(np.int8), [0])))
         starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # stop is exclusive
@@ -336,7 +362,7 @@ class _Csv:
                 k = int(long_runs[0])
                 a, b = int(starts[k]), int(stops[k]) - 1
                 raise ProfileError(
-                    f"{self.name}: column {column!r} has {b - a + 1} missing value(s) at lines "
+                    f"{self.name}: column {_q(column)} has {b - a + 1} missing value(s) at lines "
                     f"{_line(a)}..{_line(b)} ({_iso(t[a])} .. {_iso(t[b])}), a hole of {span[k]:g} s, "
                     f"longer than max_nan_run_s={max_nan_run_s:g}"
                 )
@@ -346,6 +372,18 @@ class _Csv:
         out = num.copy()
         out[fill] = np.interp(t[fill], t[valid], num[valid])
         return out
+
+    def check_range(
+        self, column: str, values: FloatArray, lo: float, hi: float, what: str, bound: str
+    ) -> None:
+        """Refuse a value outside [lo, hi] (physically impossible), naming its line; NaN passes."""
+        bad = np.flatnonzero(~np.isnan(values) & ~((values >= lo) & (values <= hi)))
+        if len(bad):
+            i = int(bad[0])
+            raise ProfileError(
+                f"{self.name}: {what} {values[i]:.6g} at line {_line(i)} (column {_q(column)}) is outside "
+                f"the physically possible {lo:g} .. {hi:g} ({bound})"
+            )
 
 
 def _looks_like_data(field: str) -> bool:
@@ -390,11 +428,11 @@ def _open_csv(path: PathLike, *, tz: str | None, max_gap_s: float) -> _Csv:
     header = list(frame.columns)
     if len(header) < 2:
         raise ProfileError(
-            f"{name}: only one column ({header[0]!r}); need a timestamp column and a value column, "
+            f"{name}: only one column ({_q(header[0])}); need a timestamp column and a value column, "
             "comma-separated"
         )
     if all(_looks_like_data(c) for c in header):
-        raise ProfileError(f"{name}: no header row (line 1 looks like data: {','.join(header)!r})")
+        raise ProfileError(f"{name}: no header row (line 1 looks like data: {_q(','.join(header))})")
     blank = (frame.apply(lambda s: s.str.strip()) == "").all(axis=1).to_numpy()
     last = len(blank) - int(np.argmin(blank[::-1])) if not blank.all() else 0
     frame = frame.iloc[:last].reset_index(drop=True)  # trailing blank lines are not data
@@ -414,30 +452,46 @@ def _parse_times(column: pd.Series, name: str, col: str, tz: str | None) -> Floa
     raw = column.astype(str).str.strip()
     empty = np.flatnonzero((raw == "").to_numpy())
     if len(empty):
-        raise ProfileError(f"{name}: empty timestamp in column {col!r} at line {_line(int(empty[0]))}")
+        raise ProfileError(f"{name}: empty timestamp in column {_q(col)} at line {_line(int(empty[0]))}")
     numeric = pd.to_numeric(raw, errors="coerce")
     if not np.isnan(numeric.iloc[0]):  # Unix seconds
         bad = np.flatnonzero(numeric.isna().to_numpy())
         if len(bad):
             i = int(bad[0])
             raise ProfileError(
-                f"{name}: unparsable timestamp {raw.iloc[i]!r} at line {_line(i)} "
+                f"{name}: unparsable timestamp {_q(raw.iloc[i])} at line {_line(i)} "
                 "(the column holds Unix seconds)"
             )
-        return np.asarray(numeric.to_numpy(dtype=np.float64), dtype=np.float64)
+        t = np.asarray(numeric.to_numpy(dtype=np.float64), dtype=np.float64)
+        out = np.flatnonzero(~((t >= T_MIN_UTC) & (t < T_MAX_UTC)))
+        if len(out):
+            i = int(out[0])
+            raise ProfileError(
+                f"{name}: timestamp {_q(raw.iloc[i])} at line {_line(i)} is outside the years "
+                f"{YEAR_MIN}..{YEAR_MAX} (the column holds Unix seconds)"
+            )
+        return t
     iso_like = raw.str.match(r"^\d{4}-\d{2}-\d{2}").to_numpy()
     if not iso_like.all():
         i = int(np.flatnonzero(~iso_like)[0])
         raise ProfileError(
-            f"{name}: unparsable timestamp {raw.iloc[i]!r} in column {col!r} at line {_line(i)} "
+            f"{name}: unparsable timestamp {_q(raw.iloc[i])} in column {_q(col)} at line {_line(i)} "
             "(expected ISO 8601, e.g. 2018-01-01T00:00:00Z, or Unix seconds)"
+        )
+    years = raw.str.slice(0, 4).astype(int).to_numpy()
+    out = np.flatnonzero((years < YEAR_MIN) | (years > YEAR_MAX))
+    if len(out):
+        i = int(out[0])
+        raise ProfileError(
+            f"{name}: timestamp {_q(raw.iloc[i])} at line {_line(i)} is outside the years "
+            f"{YEAR_MIN}..{YEAR_MAX}"
         )
     aware = raw.str.contains(_OFFSET_RE, regex=True).to_numpy()
     if aware.any() and not aware.all():
         i = int(np.flatnonzero(aware != aware[0])[0])
         has = "has" if aware[i] else "has no"
         raise ProfileError(
-            f"{name}: timestamp {raw.iloc[i]!r} at line {_line(i)} {has} UTC offset, unlike line 2; "
+            f"{name}: timestamp {_q(raw.iloc[i])} at line {_line(i)} {has} UTC offset, unlike line 2; "
             "use one form throughout"
         )
     if aware[0]:
@@ -448,7 +502,7 @@ def _parse_times(column: pd.Series, name: str, col: str, tz: str | None) -> Floa
     if len(bad):
         i = int(bad[0])
         raise ProfileError(
-            f"{name}: unparsable timestamp {raw.iloc[i]!r} in column {col!r} at line {_line(i)} "
+            f"{name}: unparsable timestamp {_q(raw.iloc[i])} in column {_q(col)} at line {_line(i)} "
             "(expected ISO 8601, e.g. 2018-01-01T00:00:00Z, or Unix seconds)"
         )
     index = pd.DatetimeIndex(parsed)
@@ -461,7 +515,7 @@ def _parse_times(column: pd.Series, name: str, col: str, tz: str | None) -> Floa
             holes = np.flatnonzero(probe.isna())
             i = int(holes[0]) if len(holes) else 0
             raise ProfileError(
-                f"{name}: local time {raw.iloc[i]!r} at line {_line(i)} does not exist or is ambiguous in "
+                f"{name}: local time {_q(raw.iloc[i])} at line {_line(i)} does not exist or is ambiguous in "
                 f"{zone} (daylight-saving change); give timestamps with a UTC offset"
             ) from None
     return np.asarray(index.as_unit("ns").asi8, dtype=np.float64) / 1e9
@@ -474,12 +528,12 @@ def _check_steps(t: FloatArray, raw: pd.Series, name: str, max_gap_s: float) -> 
         i = int(bad[0]) + 1
         if d[i - 1] == 0:
             raise ProfileError(
-                f"{name}: duplicated timestamp {raw.iloc[i].strip()!r} at line {_line(i)} "
+                f"{name}: duplicated timestamp {_q(raw.iloc[i])} at line {_line(i)} "
                 f"(same instant as line {_line(i - 1)})"
             )
         raise ProfileError(
-            f"{name}: timestamps not sorted: line {_line(i)} ({raw.iloc[i].strip()!r}) is earlier than "
-            f"line {_line(i - 1)} ({raw.iloc[i - 1].strip()!r})"
+            f"{name}: timestamps not sorted: line {_line(i)} ({_q(raw.iloc[i])}) is earlier than "
+            f"line {_line(i - 1)} ({_q(raw.iloc[i - 1])})"
         )
     step = float(np.median(d))
     if not (MIN_STEP_S - 1e-6 <= step <= MAX_STEP_S + 1e-6):
@@ -497,8 +551,8 @@ def _check_steps(t: FloatArray, raw: pd.Series, name: str, max_gap_s: float) -> 
     if len(gaps):
         i = int(gaps[0]) + 1
         raise ProfileError(
-            f"{name}: gap of {d[i - 1]:g} s between line {_line(i - 1)} ({raw.iloc[i - 1].strip()!r}) and "
-            f"line {_line(i)} ({raw.iloc[i].strip()!r}), longer than max_gap_s={max_gap_s:g}"
+            f"{name}: gap of {d[i - 1]:g} s between line {_line(i - 1)} ({_q(raw.iloc[i - 1])}) and "
+            f"line {_line(i)} ({_q(raw.iloc[i])}), longer than max_gap_s={max_gap_s:g}"
         )
     return step
 
@@ -1097,12 +1151,15 @@ def read_weather_file(path: PathLike) -> dict[dt.date, int]:
     name = str(path)
     p = Path(path)
     _check_text(p, name)
-    with p.open(encoding="utf-8-sig", newline="") as fh:
-        rows = list(csv.reader(fh))
+    try:
+        with p.open(encoding="utf-8-sig", newline="") as fh:
+            rows = list(csv.reader(fh))
+    except (csv.Error, UnicodeDecodeError, OSError) as exc:  # a field over csv's 128 kB limit, bad bytes
+        raise ProfileError(f"{name}: not a readable CSV file ({_q(exc, 80)[1:-1]})") from exc
     header = [h.strip() for h in rows[0]]
     lower = [h.lower() for h in header]
     if "date" not in lower or "idweathertype" not in lower:
-        raise ProfileError(f"{name}: need the columns date,idWeatherType; header is {','.join(header)!r}")
+        raise ProfileError(f"{name}: need the columns date,idWeatherType; header is {_q(','.join(header))}")
     di, wi = lower.index("date"), lower.index("idweathertype")
     out: dict[dt.date, int] = {}
     for n, row in enumerate(rows[1:], start=2):
@@ -1115,12 +1172,12 @@ def read_weather_file(path: PathLike) -> dict[dt.date, int]:
             day = dt.date.fromisoformat(text_d)
         except ValueError:
             raise ProfileError(
-                f"{name}: unparsable date {text_d!r} at line {n} (expected YYYY-MM-DD)"
+                f"{name}: unparsable date {_q(text_d)} at line {n} (expected YYYY-MM-DD)"
             ) from None
         try:
             kind = int(text_w)
         except ValueError:
-            raise ProfileError(f"{name}: weather type {text_w!r} at line {n} is not an integer") from None
+            raise ProfileError(f"{name}: weather type {_q(text_w)} at line {n} is not an integer") from None
         if kind not in IPMA_WEATHER_TYPES:
             raise ProfileError(f"{name}: unknown IPMA weather type {kind} at line {n} (known: -99, 0..30)")
         if day in out:
@@ -1302,8 +1359,8 @@ def build_profiles(
         raise ProfileError(f"the control period must be positive, got {period_s}")
     if pv_kind not in ("power", "irradiance"):
         raise ProfileError(f"pv_kind must be 'power' or 'irradiance', got {pv_kind!r}")
-    if pv_nameplate_w is not None and not pv_nameplate_w > 0:
-        raise ProfileError(f"the PV nameplate must be positive, got {pv_nameplate_w} W")
+    if pv_nameplate_w is not None and not 0 < pv_nameplate_w < math.inf:
+        raise ProfileError(f"the PV nameplate must be positive and finite, got {pv_nameplate_w} W")
     if load_path is not None and annual_load_kwh is not None:
         raise ProfileError("give either a load file or an annual consumption, not both")
     zone = site.tz
@@ -1326,6 +1383,9 @@ def build_profiles(
         if pv_kind == "power":
             column = table.pick(pv_column, _PV_POWER_NAMES, "PV power")
             pv = table.values(column, max_nan_run_s=MAX_NAN_RUN_S)
+            p_n = site.pv.nameplate_w
+            bound = f"{PV_W_MIN_FACTOR:g} .. {PV_W_MAX_FACTOR:g} x site.pv.nameplate_w"
+            table.check_range(column, pv, PV_W_MIN_FACTOR * p_n, PV_W_MAX_FACTOR * p_n, "PV power [W]", bound)
             pv_source = f"{Path(pv_path).name} column {column!r} (AC power [W], step {step:g} s)"
             if pv_nameplate_w is not None and not math.isclose(pv_nameplate_w, site.pv.nameplate_w):
                 pv = pv * (pv_nameplate_w / site.pv.nameplate_w)
@@ -1333,6 +1393,7 @@ def build_profiles(
         else:
             column = table.pick(pv_column, _GHI_NAMES, "GHI")
             ghi = table.values(column, max_nan_run_s=MAX_NAN_RUN_S)
+            table.check_range(column, ghi, *GHI_W_M2_RANGE, "irradiance [W/m2]", "on Earth")
             array = site
             if pv_nameplate_w is not None:
                 array = site.model_copy(
@@ -1344,10 +1405,15 @@ def build_profiles(
             if b_col is not None and d_col is not None:
                 extra["dni"] = table.values(b_col, max_nan_run_s=MAX_NAN_RUN_S, required=False)
                 extra["dhi"] = table.values(d_col, max_nan_run_s=MAX_NAN_RUN_S, required=False)
+                table.check_range(b_col, extra["dni"], *GHI_W_M2_RANGE, "irradiance [W/m2]", "on Earth")
+                table.check_range(d_col, extra["dhi"], *GHI_W_M2_RANGE, "irradiance [W/m2]", "on Earth")
                 used += [repr(b_col), repr(d_col)]
             temp_col = next((c for c in map(table.find, _TEMP_NAMES) if c is not None), None)
             if temp_col is not None:
                 extra["temp_air"] = table.values(temp_col, max_nan_run_s=MAX_NAN_RUN_S, required=False)
+                table.check_range(
+                    temp_col, extra["temp_air"], *TEMP_AIR_C_RANGE, "air temperature [C]", "on Earth"
+                )
                 used.append(repr(temp_col))
             pv = pv_from_irradiance(
                 t_pv, ghi, array, dni=extra.get("dni"), dhi=extra.get("dhi"), temp_air=extra.get("temp_air")
@@ -1367,14 +1433,18 @@ def build_profiles(
 
     if load_path is None:
         annual = DEFAULT_ANNUAL_LOAD_KWH if annual_load_kwh is None else annual_load_kwh
-        if not annual > 0:
-            raise ProfileError(f"the annual load must be positive, got {annual} kWh")
+        if not 0 < annual <= ANNUAL_LOAD_KWH_MAX:
+            raise ProfileError(
+                f"the annual load must be positive and at most {ANNUAL_LOAD_KWH_MAX:g} kWh "
+                f"(a building's 10 MW all year), got {annual:g} kWh"
+            )
         load = standard_load(grid, annual, site.timezone)
         load_source = _load_source(annual, site.timezone)
     else:
         ltable = _open_csv(load_path, tz=None, max_gap_s=MAX_GAP_S)
         lcol = ltable.pick(load_column, _LOAD_NAMES, "load power")
         lvals = ltable.values(lcol, max_nan_run_s=MAX_NAN_RUN_S)
+        ltable.check_range(lcol, lvals, *LOAD_W_RANGE, "load [W]", "a building's load")
         _covered(str(load_path), ltable.t_utc, ltable.step_s, lo, hi, period_s)
         _, load = resample(ltable.t_utc, lvals, period_s, lo, hi)
         load_source = (

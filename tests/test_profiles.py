@@ -501,3 +501,64 @@ def test_the_cli_exits_non_zero_with_one_line(tmp_path: Path, capsys: pytest.Cap
     assert code != 0
     assert len(err.splitlines()) == 1
     assert "duplicated timestamp" in err and str(path) in err
+
+
+# --- hostile and physically absurd input: refused with the line, in one bounded line ----------------------
+
+
+def _minutes(n: int, values: dict[int, str], column: str = "pv_w", base: str = "1000") -> str:
+    return f"timestamp,{column}\n" + "".join(f"{t},{values.get(i, base)}\n" for i, t in enumerate(stamps(n)))
+
+
+@pytest.mark.parametrize(
+    ("kind", "content", "expected"),
+    [
+        pytest.param("pv", _minutes(60, {50: "1e30"}), "line 52", id="pv-1e30"),
+        pytest.param("pv", _minutes(60, {10: "-1e9"}), "line 12", id="pv-negative"),
+        pytest.param("pv", _minutes(60, {3: "20000"}), "2 x site.pv.nameplate_w", id="pv-three-times-nameplate"),
+        pytest.param("ghi", _minutes(60, {7: "1e6"}, "ghi", "500"), "line 9", id="ghi-1e6"),
+        pytest.param("load", _minutes(60 * 24 * 8, {40: "1e12"}, "load_w", "800"), "line 42", id="load-1e12"),
+        pytest.param("pv", "timestamp,pv_w\n0001-01-01T00:00:00Z,1\n0001-01-01T00:01:00Z,2\n", "years 1900", id="year-1"),
+        pytest.param("pv", "timestamp,pv_w\n-99999999999,1\n-99999999940,2\n", "years 1900", id="unix-ancient"),
+        pytest.param("pv", "timestamp,pv_w\n1e300,1\n2e300,2\n", "years 1900", id="unix-1e300"),
+        pytest.param("pv", _minutes(5, {2: "9" * 100_000}), "unparsable value", id="huge-value"),
+        pytest.param("pv", "timestamp,pv_w\n" + "2018-01-01T00:00:00Z" + "0" * 100_000 + ",1\n2018-01-01T00:01:00Z,2\n",
+                     "timestamp", id="huge-timestamp"),
+        pytest.param("pv", "timestamp," + ",".join(f"c{i}" for i in range(20_000)) + "\n" + "2018-01-01T00:00:00Z,1\n2018-01-01T00:01:00Z,1\n",
+                     "no column 'pv_w'", id="huge-header"),
+    ],
+)
+def test_absurd_or_hostile_profiles_are_refused_with_the_line(
+    tmp_path: Path, kind: str, content: str, expected: str
+) -> None:
+    path = write(tmp_path / "in.csv", content)
+    with pytest.raises(ProfileError) as exc:
+        if kind == "load":
+            P.build_profiles(EVORA, 2.0, load_path=path, load_column="load_w")
+        elif kind == "ghi":
+            P.build_profiles(EVORA, 2.0, pv_path=path, pv_column="ghi", pv_kind="irradiance")
+        else:
+            P.build_profiles(EVORA, 2.0, pv_path=path, pv_column="pv_w")
+    text = reason(exc)
+    assert expected in text, text
+    assert len(text) < 300, text
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "expected"),
+    [
+        ({"pv_nameplate_w": math.inf}, "positive and finite"),
+        ({"annual_load_kwh": 1e300}, "at most"),
+    ],
+)
+def test_absurd_arguments_are_refused(kwargs: dict[str, float], expected: str) -> None:
+    with pytest.raises(ProfileError) as exc:
+        P.build_profiles(EVORA, 2.0, **kwargs)  # type: ignore[arg-type]
+    assert expected in reason(exc)
+
+
+def test_a_weather_file_with_a_huge_field_is_refused_in_one_line(tmp_path: Path) -> None:
+    path = write(tmp_path / "weather.csv", "date,idWeatherType\n2018-01-01," + "4" * 200_000 + "\n")
+    with pytest.raises(ProfileError) as exc:
+        P.read_weather_file(path)
+    assert "not a readable CSV file" in reason(exc) and len(reason(exc)) < 300
