@@ -2,18 +2,87 @@
 
 Heavy modules (numba, pvlib, pymodbus, matplotlib) are imported inside each handler so that
 `vrfb-ems check-config` and `--help` answer at once.
+
+Exit codes: 0 done; 2 bad input (a configuration, a file, a command-line value), with one line on stderr
+(`check-config` exits 1 for an invalid file); 1 a run that could not start or failed at run time, or an
+internal error (a bug), with one line too. No command ends with a traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+
+MAX_LINE = 240  # characters of a message quoted from the input or an exception
+HOURS_MAX = 24.0 * 366  # hil / demo: at most a year of plant time
 
 
 class CliError(Exception):
     """A user error: printed as one line, exit code 2."""
+
+
+def _short(text: object, limit: int = MAX_LINE) -> str:
+    one = " ".join(str(text).split())
+    return one if len(one) <= limit else one[: limit - 5] + "[...]"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (`vrfb-ems run: argument --max-cycles: ...`), exit 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: {_short(message)} (see --help)\n")
+
+
+def _number(kind: Callable[[str], float], lo: float, hi: float, what: str) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = kind(text)
+        except (ValueError, OverflowError):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {_short(repr(text), 40)}") from None
+        if not (math.isfinite(value) and lo <= value <= hi):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {_short(repr(text), 40)}")
+        return value
+
+    return parse
+
+
+def _positive(what: str, hi: float = 1e12) -> Callable[[str], float]:
+    return _number(float, sys.float_info.min, hi, f"a positive number of {what} up to {hi:g}")
+
+
+_PORT = _number(int, 0, 65535, "a TCP port 0..65535 (0: any free one)")
+_REMOTE_PORT = _number(int, 1, 65535, "a TCP port 1..65535")
+_COUNT = _number(int, 1, 10**12, "a positive whole number")
+_CODE = _number(lambda v: int(v, 0), 0, 255, "an exception code such as 4 or 0x0B")
+
+
+def _hil_clock(text: str) -> str:
+    """stepped, realtime or accelerated:N with N in the plant's range (checked here: one line, exit 2)."""
+    from simulator.plant.clock import ClockError, ClockSpec
+
+    try:
+        ClockSpec.parse(text)
+    except ClockError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _instant(name: str) -> Callable[[str], str]:
+    """Check an ISO 8601 instant here (one line, exit 2, for every command); the handler parses it."""
+
+    def check(text: str) -> str:
+        from controller.timeutil import parse_instant
+
+        try:
+            parse_instant(text, name)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc).removeprefix(f"{name}: ")) from None
+        return text
+
+    return check
 
 
 def _simulate(args: argparse.Namespace) -> int:
@@ -115,9 +184,13 @@ def _add_profile_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pv", metavar="FILE", help="PV CSV (default: the embedded demo week)")
     p.add_argument("--pv-column", metavar="COL", help="value column of the PV CSV")
     p.add_argument("--pv-kind", choices=["power", "irradiance"], default="power")
-    p.add_argument("--pv-nameplate-w", type=float, metavar="W", help="PV array size [W]")
-    p.add_argument("--start", metavar="ISO", help="first instant simulated (ISO 8601)")
-    p.add_argument("--end", metavar="ISO", help="end of the period (ISO 8601, exclusive)")
+    p.add_argument("--pv-nameplate-w", type=_positive("W", 1e9), metavar="W", help="PV array size [W]")
+    p.add_argument(
+        "--start", type=_instant("--start"), metavar="ISO", help="first instant simulated (ISO 8601)"
+    )
+    p.add_argument(
+        "--end", type=_instant("--end"), metavar="ISO", help="end of the period (ISO 8601, exclusive)"
+    )
     p.add_argument(
         "--ramp-definition",
         choices=["paper", "sliding-window", "interval-average"],
@@ -128,7 +201,7 @@ def _add_profile_args(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="vrfb-ems",
         description="Energy management for PV + vanadium redox flow battery: SCM, ramp-rate control, "
         "forecast night charging.",
@@ -139,7 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_profile_args(p)
     p.add_argument("--load", metavar="FILE", help="load CSV (default: standard profile)")
     p.add_argument("--load-column", metavar="COL")
-    p.add_argument("--annual-load-kwh", type=float, metavar="N", help="scale the standard load profile")
+    p.add_argument(
+        "--annual-load-kwh", type=_positive("kWh", 1e8), metavar="N", help="scale the standard load profile"
+    )
     p.add_argument("--weather", metavar="FILE|oracle", help="per-day idWeatherType CSV, or 'oracle'")
     p.add_argument("--strategy", default="scm,scm-rr,scm-rr-wf", help="comma-separated strategies")
     p.add_argument("--timeseries", choices=["parquet", "csv", "none"], default="parquet")
@@ -166,26 +241,28 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("kpi", help="the paper's KPIs from the daemon's telemetry")
     p.add_argument("--db", required=True, metavar="FILE")
-    p.add_argument("--from", dest="from_iso", metavar="ISO")
-    p.add_argument("--to", dest="to_iso", metavar="ISO")
+    p.add_argument("--from", dest="from_iso", type=_instant("--from"), metavar="ISO")
+    p.add_argument("--to", dest="to_iso", type=_instant("--to"), metavar="ISO")
     p.set_defaults(handler=_kpi)
 
     p = sub.add_parser("plant", help="the software plant: Modbus servers standing in for the devices")
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--clock", default="realtime", metavar="realtime|accelerated:N|stepped")
-    p.add_argument("--start", metavar="ISO", help="profile instant the plant starts at")
+    p.add_argument(
+        "--start", type=_instant("--start"), metavar="ISO", help="profile instant the plant starts at"
+    )
     p.add_argument("--truth", metavar="FILE", help="log the true state each step (CSV or .sqlite)")
-    p.add_argument("--meters-port", type=int, metavar="PORT", help="meters' gateway port (0 = any free)")
-    p.add_argument("--inverter-port", type=int, metavar="PORT", help="inverter port (0 = any free)")
-    p.add_argument("--control-port", type=int, metavar="PORT", help="control HTTP port (0 = any free)")
+    p.add_argument("--meters-port", type=_PORT, metavar="PORT", help="meters' gateway port (0 = any free)")
+    p.add_argument("--inverter-port", type=_PORT, metavar="PORT", help="inverter port (0 = any free)")
+    p.add_argument("--control-port", type=_PORT, metavar="PORT", help="control HTTP port (0 = any free)")
     p.set_defaults(handler=_plant)
 
     p = sub.add_parser("plant-fault", help="inject a fault into a running plant")
     p.add_argument("device", choices=["pv-meter", "grid-meter", "inverter", "all"])
     p.add_argument("kind", choices=["silent", "drop", "exception", "freeze", "garbage", "clear"])
-    p.add_argument("--port", type=int, default=5029, help="the plant's control port")
+    p.add_argument("--port", type=_REMOTE_PORT, default=5029, help="the plant's control port")
     p.add_argument("--host", default="127.0.0.1", help="the plant's control host")
-    p.add_argument("--code", type=lambda v: int(v, 0), metavar="N", help="exception code (kind exception)")
+    p.add_argument("--code", type=_CODE, metavar="N", help="exception code (kind exception)")
     p.add_argument(
         "--pattern", choices=["sentinel", "out-of-range", "mixed"], help="what garbage sends (kind garbage)"
     )
@@ -199,9 +276,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="system|plant-stepped|accelerated:N",
         help="system (production); plant-stepped: the software plant sets the pace; accelerated:N",
     )
-    p.add_argument("--start", metavar="ISO", help="accelerated clock: the instant it starts at")
-    p.add_argument("--max-cycles", type=int, metavar="N", help="stop after N cycles")
-    p.add_argument("--until", metavar="ISO", help="stop at the first cycle at or after this instant")
+    p.add_argument("--start", type=_instant("--start"), metavar="ISO", help="accelerated clock: the start")
+    p.add_argument("--max-cycles", type=_COUNT, metavar="N", help="stop after N cycles")
+    p.add_argument(
+        "--until", type=_instant("--until"), metavar="ISO", help="stop at the first cycle at or after this"
+    )
     p.add_argument(
         "--log-level", choices=["debug", "info", "warning", "error"], help="default: observability.log_level"
     )
@@ -209,10 +288,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("hil", help="hardware-in-the-loop run: plant + daemon processes vs the simulation")
     p.add_argument("--config", metavar="FILE")
-    p.add_argument("--clock", default="stepped", metavar="stepped|realtime|accelerated:N")
+    p.add_argument("--clock", type=_hil_clock, default="stepped", metavar="stepped|realtime|accelerated:N")
     p.add_argument("--strategy", default="scm-rr-wf")
-    p.add_argument("--start", metavar="ISO", default="2018-01-03T10:00:00+00:00")
-    p.add_argument("--hours", type=float, default=3.0)
+    p.add_argument("--start", type=_instant("--start"), metavar="ISO", default="2018-01-03T10:00:00+00:00")
+    p.add_argument("--hours", type=_positive("hours", HOURS_MAX), default=3.0)
     p.add_argument("--out", metavar="DIR", required=True)
     p.set_defaults(handler=_hil)
 
@@ -220,27 +299,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="FILE")
     p.add_argument(
         "--clock",
+        type=_hil_clock,
         default="stepped",
         metavar="stepped|realtime|accelerated:N",
         help="stepped (default): the plant advances one period per daemon cycle, as fast as both go",
     )
     p.add_argument("--strategy", default="scm-rr-wf")
-    p.add_argument("--hours", type=float, default=24.0)
-    p.add_argument("--start", metavar="ISO", default="2018-01-02T00:00:00+00:00", help="(a cloudy day)")
+    p.add_argument("--hours", type=_positive("hours", HOURS_MAX), default=24.0)
+    p.add_argument(
+        "--start", type=_instant("--start"), metavar="ISO", default="2018-01-02T00:00:00+00:00",
+        help="(a cloudy day)",
+    )  # fmt: skip
     p.add_argument("--out", metavar="DIR", default="vrfb-ems-demo")
     p.set_defaults(handler=_demo)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2, its line already printed)
+        return exc.code if isinstance(exc.code, int) else 2
     try:
         code: int = args.handler(args)
     except CliError as exc:
-        print(f"vrfb-ems {args.command}: {exc}", file=sys.stderr)
+        print(f"vrfb-ems {args.command}: {_short(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
+    except (Exception, RecursionError) as exc:  # the last net: a bug is one line too, never a traceback
+        print(
+            f"vrfb-ems {args.command}: internal error: {type(exc).__name__}: {_short(exc, 160)}",
+            file=sys.stderr,
+        )
+        return 1
     return code
 
 

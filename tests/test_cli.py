@@ -3,9 +3,12 @@ code (2; 1 for check-config), never a traceback."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 MAX_LINE = 300
 
@@ -57,3 +60,91 @@ def test_check_config_refuses_a_keepalive_the_inverter_would_revert_within(tmp_p
     assert done.returncode == 1
     line = one_line(done.stderr)
     assert "daemon.setpoint_keepalive_s" in line and "revert timeout" in line
+
+
+# --- no traceback from any command on any input ---------------------------------------------------------
+
+HOSTILE_FILES = {
+    "latin-1": "site:\n  name: \xc9vora\n".encode("latin-1"),
+    "empty": b"",
+    "nested": b"a: " + b"[" * 5000 + b"]" * 5000 + b"\n",
+    "oversized": b"site:\n  name: '" + b"x" * 2_000_000 + b"'\n",
+}
+CONFIG_COMMANDS = {
+    "check-config": lambda f, out: ["check-config", f],
+    "run": lambda f, out: ["run", "--config", f, "--max-cycles", "1"],
+    "forecast": lambda f, out: ["forecast", "--config", f],
+    "simulate": lambda f, out: ["simulate", "--config", f, "--out", out, "--no-plots", "--timeseries", "none"],
+    "ramps": lambda f, out: ["ramps", "--config", f, "--out", out],
+    "plant": lambda f, out: ["plant", "--config", f],
+    "hil": lambda f, out: ["hil", "--config", f, "--out", out, "--hours", "0.01"],
+    "demo": lambda f, out: ["demo", "--config", f, "--out", out, "--hours", "0.01"],
+}
+
+
+def run_main(args: list[str], capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> tuple[int, str]:
+    """`vrfb-ems ARGS` in this process (one import for all cases); the exit code and stderr."""
+    from controller.cli import main
+
+    monkeypatch.setenv("NUMBA_DISABLE_JIT", os.environ.get("NUMBA_DISABLE_JIT", "0"))  # `run` sets it
+    try:
+        code = main(args)
+    except SystemExit as exc:  # argparse
+        code = int(exc.code or 0)
+    return code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind", list(HOSTILE_FILES))
+@pytest.mark.parametrize("command", list(CONFIG_COMMANDS))
+def test_every_command_refuses_a_hostile_configuration_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, command: str, kind: str
+) -> None:
+    cfg = tmp_path / "site.yaml"
+    cfg.write_bytes(HOSTILE_FILES[kind])
+    code, err = run_main(CONFIG_COMMANDS[command](str(cfg), str(tmp_path / "out")), capsys, monkeypatch)
+    assert code == (1 if command == "check-config" else 2), err
+    line = one_line(err)
+    assert str(cfg) in line
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["simulate", "--pv-nameplate-w", "inf"],
+        ["simulate", "--pv-nameplate-w", "nan"],
+        ["simulate", "--annual-load-kwh", "1e300"],
+        ["simulate", "--start", "0001-01-01T00:00:00"],
+        ["ramps", "--start", "9999-12-31T23:59:59+00:00"],
+        ["run", "--clock", "accelerated:inf"],
+        ["run", "--clock", "accelerated:1e-300"],
+        ["run", "--max-cycles", "-5"],
+        ["run", "--clock", "accelerated:10", "--start", "9999-12-31T23:59:59+00:00"],
+        ["run", "--until", "0001-01-01"],
+        ["forecast", "--date", "9999-12-31"],
+        ["forecast", "--ipma-base-url", "http://[::1"],
+        ["forecast", "--ipma-base-url", "http://" + "a" * 5000 + "/x"],
+        ["kpi", "--db", "x.sqlite", "--from", "0001-01-01"],
+        ["plant", "--meters-port", "99999"],
+        ["plant", "--control-port", "-1"],
+        ["plant-fault", "pv-meter", "silent", "--port", "99999"],
+        ["plant-fault", "pv-meter", "exception", "--code", "0xZZ"],
+        ["hil", "--hours", "inf"],
+        ["hil", "--clock", "accelerated:inf"],
+        ["demo", "--clock", "accelerated:1e-300"],
+        ["plant", "--clock", "accelerated:1e9"],
+        ["hil", "--hours", "1e300"],
+        ["hil", "--start", "0001-01-01"],
+        ["demo", "--hours", "-1"],
+        ["demo", "--start", "0001-01-01"],
+        ["no-such-command"],
+    ],
+    ids=lambda a: " ".join(a)[:40],
+)
+def test_bad_command_line_values_are_refused_in_one_line_with_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, args: list[str]
+) -> None:
+    needs_out = args[0] in ("simulate", "ramps", "hil", "demo")
+    full = [*args, "--out", str(tmp_path / "out")] if needs_out else args
+    code, err = run_main(full, capsys, monkeypatch)
+    assert code == 2, err
+    one_line(err)

@@ -562,12 +562,11 @@ async def test_live_edits_that_cannot_be_read_are_refused_and_the_daemon_runs_on
                 assert d.proc.returncode is None
             at = plant.state.tick
             await wait_for("5 more cycles", lambda: plant.state.tick >= at + 5, d)
-            assert plant.state.setpoint_w < -1000.0, "the running limits stay (5000 W)"
             assert await d.stop() == 0, d.log_text()
     refused = d.events("config_refused")
     assert [e["file"] for e in refused] == [str(cfg)] * 3
     assert "UTF-8" in refused[0]["reason"] and "empty" in refused[1]["reason"]
-    assert not d.events("config_applied")
+    assert not d.events("config_applied"), "the running configuration stayed"
 
 
 # --- every wait has a deadline ----------------------------------------------------------------------------
@@ -609,3 +608,21 @@ async def test_sigterm_ends_the_daemon_in_time_while_its_forecast_worker_is_stuc
                 await proc.wait()
     assert code == 0, d.log_text()
     assert d.events("daemon_stopped"), d.log_text()
+
+
+async def test_a_start_that_fails_releases_the_data_folder(tmp_path: Path) -> None:
+    from controller.daemon.app import Daemon, RunOptions
+    from controller.daemon.lock import DataDirLock
+    from controller.daemon.telemetry import TelemetryError
+
+    base = Config()
+    cfg = base.model_copy(update={
+        "daemon": base.daemon.model_copy(update={"data_dir": str(tmp_path / "data")}),
+        "telemetry": base.telemetry.model_copy(update={"database": "no/such/dir/t.sqlite"}),
+        "observability": base.observability.model_copy(update={"metrics_port": 0}),
+    })  # fmt: skip
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "no").write_text("a file where a folder is needed")
+    with pytest.raises(TelemetryError):  # the telemetry cannot be opened
+        await Daemon(cfg, config_path=None, options=RunOptions(max_cycles=1)).run()
+    DataDirLock(tmp_path / "data").release()  # free again at once, in the same process

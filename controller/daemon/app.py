@@ -46,6 +46,9 @@ STOP_DEADLINE_S = 25.0  # the process ends this long after a stop request at the
 STOP_TASKS_TIMEOUT_S = 2.0
 
 
+ACCELERATION_MIN, ACCELERATION_MAX = 1e-3, 1e6  # beyond: time that stands still or overflows
+
+
 class ClockSpecError(ValueError):
     """A `--clock` value that is not system, plant-stepped or accelerated:N."""
 
@@ -70,10 +73,13 @@ def parse_clock(spec: str) -> tuple[str, float]:
             factor = float(arg)
         except ValueError:
             factor = 0.0
-        if factor > 0:
+        if ACCELERATION_MIN <= factor <= ACCELERATION_MAX:
             return kind, factor
-        raise ClockSpecError(f"--clock accelerated:N needs a positive factor N, got {arg!r}")
-    raise ClockSpecError(f"--clock: expected system, plant-stepped or accelerated:N, got {spec!r}")
+        raise ClockSpecError(
+            f"--clock accelerated:N needs a positive factor N from {ACCELERATION_MIN:g} to "
+            f"{ACCELERATION_MAX:g}, got {arg[:20]!r}"
+        )
+    raise ClockSpecError(f"--clock: expected system, plant-stepped or accelerated:N, got {spec[:40]!r}")
 
 
 def make_clock(config: Config, options: RunOptions) -> Clock:
@@ -171,6 +177,22 @@ class Daemon:
         return dt.datetime.fromtimestamp(self.clock.time(), tz=dt.UTC)
 
     async def run(self) -> int:
+        """Run until stopped; returns the exit code. Whatever happens, what was opened is closed (the data
+        folder's lock included) before this returns or raises."""
+        try:
+            return await self._run()
+        finally:
+            await self._close_all()
+
+    async def _close_all(self) -> None:
+        while self._closers:
+            close = self._closers.pop()
+            with contextlib.suppress(Exception):
+                result = close()
+                if inspect.isawaitable(result):
+                    await result
+
+    async def _run(self) -> int:
         from controller.daemon.lock import DataDirLock
         from controller.daemon.metrics import (
             Health,
@@ -292,11 +314,7 @@ class Daemon:
             await self._cancel_background()
             await self._shutdown(loop)
             self._write_summary(loop)
-            for close in reversed(self._closers):
-                with contextlib.suppress(Exception):
-                    result = close()
-                    if inspect.isawaitable(result):
-                        await result
+            await self._close_all()
             for device in (pv_meter, grid_meter, inverter):
                 with contextlib.suppress(Exception):
                     await device.close()

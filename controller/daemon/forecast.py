@@ -184,9 +184,9 @@ async def fetch_daily(base_url: str, location_id: int, timeout_s: float) -> Ipma
             status, phrase, headers, body = await http_get(url, _HEADERS, MAX_BODY_BYTES)
     except TimeoutError as exc:
         raise ForecastError(
-            ForecastErrorKind.TIMEOUT, f"no complete answer from {url} within {timeout_s:g} s"
+            ForecastErrorKind.TIMEOUT, f"no complete answer from {_short(url)} within {timeout_s:g} s"
         ) from exc
-    return parse_daily(status, phrase, headers.get("content-type", ""), body, url, location_id)
+    return parse_daily(status, phrase, headers.get("content-type", ""), body, _short(url), location_id)
 
 
 def parse_daily(
@@ -241,14 +241,15 @@ async def http_get(
     read by Content-Length, chunks, or up to the end of the connection, and at most `max_body` bytes.
     Raises ForecastError (bad-url, network, tls, not-json for a body too large).
     """
-    parts = urlsplit(url)
+    shown = _short(url)
     try:
+        parts = urlsplit(url)
         port = parts.port
-    except ValueError as exc:
-        raise ForecastError(ForecastErrorKind.BAD_URL, f"{_short(url)!r}: {exc}") from exc
+    except ValueError as exc:  # an unclosed IPv6 bracket, a port out of range
+        raise ForecastError(ForecastErrorKind.BAD_URL, f"{shown!r}: {exc}") from exc
     host = parts.hostname
     if parts.scheme not in ("http", "https") or not host:
-        raise ForecastError(ForecastErrorKind.BAD_URL, f"{_short(url)!r}: not an http:// or https:// URL")
+        raise ForecastError(ForecastErrorKind.BAD_URL, f"{shown!r}: not an http:// or https:// URL")
     tls = ssl.create_default_context() if parts.scheme == "https" else None
     target = (parts.path or "/") + (f"?{parts.query}" if parts.query else "")
     lines = [f"GET {target} HTTP/1.1", f"Host: {parts.netloc}", *(f"{k}: {v}" for k, v in headers.items()),
@@ -256,20 +257,24 @@ async def http_get(
     try:
         request = ("\r\n".join(lines) + "\r\n\r\n").encode("ascii")
     except UnicodeEncodeError as exc:
-        raise ForecastError(ForecastErrorKind.BAD_URL, f"{_short(url)!r}: not an ASCII URL") from exc
+        raise ForecastError(ForecastErrorKind.BAD_URL, f"{shown!r}: not an ASCII URL") from exc
     try:
         reader, writer = await asyncio.open_connection(
             host, port or (443 if tls else 80), ssl=tls, server_hostname=host if tls else None,
             limit=MAX_HEADER_LINE,
         )  # fmt: skip
     except ssl.SSLError as exc:
-        raise ForecastError(ForecastErrorKind.TLS, f"TLS failure with {url}: {_short(str(exc), 99)}") from exc
+        raise ForecastError(
+            ForecastErrorKind.TLS, f"TLS failure with {shown}: {_short(str(exc), 99)}"
+        ) from exc
     except OSError as exc:  # refused, unreachable, name lookup failed
-        raise ForecastError(ForecastErrorKind.NETWORK, f"cannot reach {url}: {_os_error(exc)}") from exc
+        raise ForecastError(ForecastErrorKind.NETWORK, f"cannot reach {shown}: {_os_error(exc)}") from exc
+    except ValueError as exc:  # a host name IDNA cannot encode (a label over 63 characters)
+        raise ForecastError(ForecastErrorKind.BAD_URL, f"{shown!r}: {_short(str(exc), 99)}") from exc
     try:
         writer.write(request)
         await writer.drain()
-        status, phrase = _status_line(await reader.readline(), url)
+        status, phrase = _status_line(await reader.readline(), shown)
         fields: dict[str, str] = {}
         for _ in range(MAX_HEADERS + 1):
             line = await reader.readline()
@@ -279,15 +284,17 @@ async def http_get(
             if sep:
                 fields[name.strip().lower()] = value.strip()
         else:
-            raise ForecastError(ForecastErrorKind.NETWORK, f"{url} sent more than {MAX_HEADERS} headers")
-        body = await _read_body(reader, fields, max_body, url)
+            raise ForecastError(ForecastErrorKind.NETWORK, f"{shown} sent more than {MAX_HEADERS} headers")
+        body = await _read_body(reader, fields, max_body, shown)
     except ForecastError:
         raise
     except ssl.SSLError as exc:
-        raise ForecastError(ForecastErrorKind.TLS, f"TLS failure with {url}: {_short(str(exc), 99)}") from exc
+        raise ForecastError(
+            ForecastErrorKind.TLS, f"TLS failure with {shown}: {_short(str(exc), 99)}"
+        ) from exc
     except (OSError, EOFError, ValueError) as exc:  # reset, a truncated answer, a line over the limit
         raise ForecastError(
-            ForecastErrorKind.NETWORK, f"bad or broken answer from {url}: {_os_error(exc)}"
+            ForecastErrorKind.NETWORK, f"bad or broken answer from {shown}: {_os_error(exc)}"
         ) from exc
     finally:
         writer.close()
@@ -866,9 +873,18 @@ def start_forecast_schedule(scheduler: AsyncIOScheduler, service: ForecastServic
 
 
 def _check_base_url(url: str, origin: str) -> None:
-    parts = urlsplit(url)
-    if parts.scheme not in ("http", "https") or not parts.netloc:
-        raise ConfigError(origin, "forecast.base_url", f"expected an http:// or https:// URL, got {url!r}")
+    try:
+        parts = urlsplit(url)
+        _ = parts.port  # a port out of range raises here
+        ok = parts.scheme in ("http", "https") and bool(parts.hostname)
+        if ok and parts.hostname:
+            parts.hostname.encode("idna")  # a label over 63 characters raises here
+    except ValueError:  # an unclosed IPv6 bracket, a port out of range
+        ok = False
+    if not ok:
+        raise ConfigError(
+            origin, "forecast.base_url", f"expected an http:// or https:// URL, got {_short(url)!r}"
+        )
 
 
 async def forecast_command(
@@ -929,11 +945,18 @@ def run_forecast_cli(config_path: str | None, ipma_base_url: str | None, date: s
 
 
 def _parse_date(text: str | None) -> dt.date | None:
+    from controller.timeutil import YEAR_MAX, YEAR_MIN
+
     if text is None:
         return None
     try:
         if not re.fullmatch(r"\d{4}-\d{2}-\d{2}", text):
             raise ValueError
-        return dt.date.fromisoformat(text)
+        date = dt.date.fromisoformat(text)
     except ValueError:
-        raise ConfigError("--date", "date", f"expected a local date YYYY-MM-DD, got {text!r}") from None
+        raise ConfigError(
+            "--date", "date", f"expected a local date YYYY-MM-DD, got {_short(text)!r}"
+        ) from None
+    if not YEAR_MIN <= date.year <= YEAR_MAX:
+        raise ConfigError("--date", "date", f"{text} is outside the years {YEAR_MIN}..{YEAR_MAX}")
+    return date

@@ -15,6 +15,9 @@ class ClockKind(enum.StrEnum):
     STEPPED = "stepped"  # plant time moves only on a tick, one control period each
 
 
+FACTOR_MIN, FACTOR_MAX = 1e-3, 1e6  # beyond: plant time that stands still or overflows
+
+
 class ClockError(ValueError):
     """An invalid clock specification."""
 
@@ -41,10 +44,13 @@ class ClockSpec:
                 factor = float(arg)
             except ValueError:
                 factor = math.nan
-            if not math.isfinite(factor) or factor <= 0:
-                raise ClockError(f"accelerated:N needs a positive factor N, got {arg!r}")
+            if not (math.isfinite(factor) and FACTOR_MIN <= factor <= FACTOR_MAX):
+                raise ClockError(
+                    f"accelerated:N needs a positive factor N from {FACTOR_MIN:g} to {FACTOR_MAX:g}, "
+                    f"got {arg[:20]!r}"
+                )
             return cls(ClockKind.ACCELERATED, factor)
-        raise ClockError(f"unknown clock {text!r}: expected realtime, accelerated:N or stepped")
+        raise ClockError(f"unknown clock {text[:40]!r}: expected realtime, accelerated:N or stepped")
 
     @property
     def stepped(self) -> bool:
