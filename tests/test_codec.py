@@ -211,3 +211,43 @@ def test_float32_matches_struct() -> None:
         struct.unpack(">f", bytes([words[0] >> 8, words[0] & 0xFF, words[1] >> 8, words[1] & 0xFF]))[0]
         == 230.5
     )
+
+
+# --- every register of every shipped map round-trips --------------------------------------------------
+
+from drivers.registermap import load_register_map, map_names  # noqa: E402
+
+SHIPPED = [(name, r) for name in map_names() for r in load_register_map(name).registers if r.constant is None]
+
+
+@given(data=st.data())
+def test_every_register_of_every_map_round_trips_whatever_the_words(data: st.DataObject) -> None:
+    """Any words a device may send decode to a value that encodes back to the same words, or are refused
+    as InvalidValue (an error pattern, out of the plausible bounds): never another exception."""
+    name, r = data.draw(st.sampled_from(SHIPPED), label="register")
+    words = data.draw(st.lists(st.integers(0, 0xFFFF), min_size=r.count, max_size=r.count), label="words")
+    sf = data.draw(st.integers(-4, 4), label="scale factor") if r.scale_register is not None else None
+    try:
+        value = decode(words, r, sf)
+    except InvalidValue:
+        return
+    if r.type == "float32" and value == 0.0:
+        words = encode(value, r, sf)  # -0.0 and +0.0 may both encode to +0.0: compare the values
+    assert encode(value, r, sf) == words, f"{name}.{r.name}"
+    assert decode(encode(value, r, sf), r, sf) == value
+
+
+@given(data=st.data())
+def test_every_writable_register_takes_any_value_within_its_bounds(data: st.DataObject) -> None:
+    name, r = data.draw(st.sampled_from([(n, r) for n, r in SHIPPED if r.writable]), label="register")
+    lo = r.min if r.min is not None else -1e4
+    hi = r.max if r.max is not None else 1e4
+    value = data.draw(st.floats(lo, hi, allow_nan=False), label="value")
+    sf = data.draw(st.integers(-2, 2), label="scale factor") if r.scale_register is not None else None
+    try:
+        words = encode(value, r, sf)
+    except InvalidValue:  # only a value that would read back as the error pattern, or past the type
+        return
+    back = decode(words, r, sf)
+    step = abs(r.scale) * 10.0 ** (sf or 0)
+    assert abs(back - value) <= step / 2 + 1e-9 * max(1.0, abs(value)), f"{name}.{r.name}"
