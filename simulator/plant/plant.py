@@ -54,6 +54,8 @@ log = logging.getLogger(__name__)
 
 METER_MAP = "circutor-cvm-1d"
 WALL_TICK_S = 0.05  # realtime / accelerated: the plant advances (and republishes) this often, wall time
+PUBLISH_PER_PERIOD = 4  # ... and at least this often per control period of plant time (accelerated)
+WALL_TICK_MIN_S = 0.001
 
 
 class PlantError(RuntimeError):
@@ -474,6 +476,11 @@ class Plant:
     async def _run_wall_clock(self) -> None:
         wall = WallClock(self.clock.factor)
         behind_logged = False
+        # A real meter refreshes its registers many times per control period; so must an accelerated
+        # plant, or a reading would hold still across cycles and look frozen to the daemon.
+        tick_s = max(
+            WALL_TICK_MIN_S, min(WALL_TICK_S, self.period_s / (PUBLISH_PER_PERIOD * self.clock.factor))
+        )
         while True:
             target = wall.plant_time()
             dt_s = target - self.physics.t_s
@@ -488,7 +495,7 @@ class Plant:
                     dt_s = budget
                 self._advance(dt_s)
                 self._publish_all()
-            await asyncio.sleep(WALL_TICK_S)
+            await asyncio.sleep(tick_s)
 
     def _publish_all(self) -> None:
         snapshot = self.physics.snapshot
