@@ -373,6 +373,7 @@ class Soak:
             control = ControlClient("127.0.0.1", ports["control"], timeout_s=2.0)
             span = self.days * 86400.0
             next_sample = 0.0
+            finished = False
             try:
                 while True:
                     now = time.monotonic()
@@ -381,7 +382,8 @@ class Soak:
                         next_sample = now + 1.0
                     if daemon.poll() is not None:
                         if self.sim_s() >= span - 1.0 and daemon.returncode == 0:
-                            break  # stopped by itself at --until
+                            finished = True  # stopped by itself at --until
+                            break
                         self.crashes += 1
                         print(f"soak: the daemon exited ({daemon.returncode}); restarted", file=sys.stderr)
                         daemon = self.start_daemon(first=False)
@@ -393,9 +395,7 @@ class Soak:
                     ev = events.pop(0)
                     if ev.t_sim_s < span:
                         plant = self.do(ev, plant, ports, control, good_doc, daemon)
-            finally:
-                with contextlib.suppress(Exception):
-                    daemon.wait(timeout=60)
+            finally:  # after an error or ^C: stop both at once (SIGTERM: the truth log is flushed)
                 for proc in (daemon, plant):
                     if proc.poll() is None:
                         proc.send_signal(signal.SIGTERM)
@@ -404,6 +404,8 @@ class Soak:
                         except subprocess.TimeoutExpired:
                             proc.kill()
             wall = time.monotonic() - self.wall0
+            if not finished:
+                raise SoakError("the run was cut short")
             return self.result(wall, ipma)
 
     def do(
