@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -148,3 +149,46 @@ def test_bad_command_line_values_are_refused_in_one_line_with_exit_2(
     code, err = run_main(full, capsys, monkeypatch)
     assert code == 2, err
     one_line(err)
+
+
+def _db(path: Path, *sql: str) -> Path:
+    import sqlite3
+
+    with sqlite3.connect(path) as conn:
+        for q in sql:
+            conn.execute(q)
+    return path
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda p: p.write_bytes(b""),
+        lambda p: p.write_bytes(b"SQLite format 3\x00" + bytes(range(256)) * 20),
+        lambda p: p.write_bytes("\xe9t\xe9".encode("latin-1")),
+        lambda p: _db(p, "CREATE TABLE cycles (id INTEGER, t_utc REAL)"),  # no meta table
+        lambda p: _db(p, "CREATE TABLE meta (key TEXT, value TEXT)", "CREATE TABLE cycles (id INTEGER)"),
+    ],
+    ids=["empty", "garbage", "latin-1", "no-meta", "no-columns"],
+)
+def test_kpi_refuses_a_hostile_database_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, make: Any
+) -> None:
+    db = tmp_path / "t.sqlite"
+    make(db)
+    code, err = run_main(["kpi", "--db", str(db)], capsys, monkeypatch)
+    assert code == 2, err
+    assert "internal error" not in one_line(err)
+
+
+def test_kpi_refuses_a_value_of_another_type_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from controller.daemon.telemetry import TelemetryWriter
+
+    writer = TelemetryWriter(tmp_path / "t.sqlite")
+    writer.close()
+    _db(tmp_path / "t.sqlite", "INSERT INTO cycles (t_utc, load_w, mode, reason) VALUES (1.0, 'abc', 'scm', 'none')")
+    code, err = run_main(["kpi", "--db", str(tmp_path / "t.sqlite")], capsys, monkeypatch)
+    assert code == 2, err
+    assert "load_w" in one_line(err)

@@ -285,10 +285,21 @@ async def test_the_file_keeps_the_last_nights_and_one_copy_per_forecast(
     assert service.cloudy_for(nights[0]) is None and service.cloudy_for(nights[-1]) is not None
 
 
-async def test_a_damaged_file_is_reported_and_replaced(ipma_server: IpmaServer, tmp_path: Path) -> None:
-    (tmp_path / DECISIONS_FILE).write_text(
-        '{"version": 1, "decisions": [{"date": "2026-01-0', encoding="utf-8"
-    )
+@pytest.mark.parametrize(
+    "damage",
+    [
+        b'{"version": 1, "decisions": [{"date": "2026-01-0',
+        b"[" * 100_000 + b"]" * 100_000,  # RecursionError in json
+        b"\xff\xfe not UTF-8",
+        b'{"version": 1, "decisions": [{"date": "99999-01-01", "cloudy": true}], "recent_forecasts": 5}',
+        b'{"version": 1, "decisions": {"a": 1}, "recent_forecasts": [{"fetched_at": 3, "forecast": []}]}',
+    ],
+    ids=["truncated", "nested", "not-utf-8", "bad-date", "wrong-types"],
+)
+async def test_a_damaged_file_is_reported_and_replaced(
+    ipma_server: IpmaServer, tmp_path: Path, damage: bytes
+) -> None:
+    (tmp_path / DECISIONS_FILE).write_bytes(damage)
     ipma_server.daily(fixture_json(CLOUDY))
     with structlog.testing.capture_logs() as logs:
         service, _ = service_at(make_config(ipma_server, tmp_path), lisbon(2026, 1, 5, 1, 30))

@@ -622,13 +622,13 @@ class PersistedState:
 def load_state(path: Path) -> PersistedState:
     """Read the decisions file; a missing file is an empty state, an unreadable one raises ValueError."""
     try:
-        text = path.read_text(encoding="utf-8")
+        data = path.read_bytes()
     except FileNotFoundError:
         return PersistedState({}, ())
     except OSError as exc:
         raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from exc
     try:
-        obj = json.loads(text)
+        obj = json.loads(data.decode("utf-8"))
         if not isinstance(obj, dict) or obj.get("version") != STATE_VERSION:
             raise ValueError(f"not a version {STATE_VERSION} decisions file")
         decisions = {d.date: d for d in (ForecastDecision.from_json(o) for o in obj.get("decisions", []))}
@@ -636,8 +636,9 @@ def load_state(path: Path) -> PersistedState:
             GoodForecast(_from_iso(o["fetched_at"]) or utc_now(), IpmaDaily.model_validate(o["forecast"]))
             for o in obj.get("recent_forecasts", [])
         )
-    except (ValueError, KeyError, TypeError, ValidationError) as exc:
-        raise ValueError(f"{path} is damaged: {exc}") from exc
+    except (ValueError, KeyError, TypeError, AttributeError, RecursionError, ValidationError) as exc:
+        # any shape of damage (truncated, not UTF-8, nested 100000 deep, wrong types): start afresh
+        raise ValueError(f"{path} is damaged: {type(exc).__name__}: {_short(str(exc))}") from exc
     return PersistedState(decisions, recent)
 
 

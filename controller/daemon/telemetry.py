@@ -765,6 +765,10 @@ def _connect_readonly(db: str | Path) -> sqlite3.Connection:
     return conn
 
 
+def _as_text(v: object) -> str | None:
+    return v if v is None or isinstance(v, str) else str(v)
+
+
 def _utc_seconds(t: float | dt.datetime | None) -> float | None:
     if t is None or isinstance(t, float | int):
         return t
@@ -778,6 +782,8 @@ def read_meta(db: str | Path | sqlite3.Connection) -> dict[str, str]:
     conn = db if isinstance(db, sqlite3.Connection) else _connect_readonly(db)
     try:
         return {str(k): str(v) for k, v in conn.execute("SELECT key, value FROM meta")}
+    except sqlite3.Error as exc:
+        raise TelemetryError(f"not a readable telemetry database: {exc}") from exc
     finally:
         if conn is not db:
             conn.close()
@@ -842,12 +848,19 @@ def read_cycles(
             k = min(len(rows), n - i)
             for j, values in enumerate(zip(*rows[:k], strict=True)):
                 c = wanted[j]
-                if c in _REAL_COLUMNS:
-                    out[c][i : i + k] = np.array(values, dtype=np.float64)
-                elif c in _FLAG_COLUMNS:
-                    out[c][i : i + k] = np.array(values, dtype=np.int64) != 0
-                else:
-                    out[c][i : i + k] = [interned.setdefault(v, v) if v is not None else "" for v in values]
+                try:
+                    if c in _REAL_COLUMNS:
+                        out[c][i : i + k] = np.array(values, dtype=np.float64)
+                    elif c in _FLAG_COLUMNS:
+                        out[c][i : i + k] = np.array(values, dtype=np.int64) != 0
+                    else:
+                        out[c][i : i + k] = [
+                            interned.setdefault(v, v) if v is not None else "" for v in map(_as_text, values)
+                        ]
+                except (TypeError, ValueError, OverflowError) as exc:  # a file written by something else
+                    raise TelemetryError(
+                        f"cannot read telemetry: column {c} holds a value of another type"
+                    ) from exc
             i += k
         conn.execute("COMMIT")
     except sqlite3.Error as exc:
