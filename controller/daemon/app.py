@@ -314,10 +314,10 @@ class Daemon:
             await self._cancel_background()
             await self._shutdown(loop)
             self._write_summary(loop)
-            await self._close_all()
             for device in (pv_meter, grid_meter, inverter):
                 with contextlib.suppress(Exception):
                     await device.close()
+            await self._close_all()  # the data folder's lock last
             log.info("daemon_stopped", cycles=loop.stats.cycles, overruns=loop.stats.overruns)
         return 0
 
