@@ -192,3 +192,31 @@ def test_kpi_refuses_a_value_of_another_type_in_one_line(
     code, err = run_main(["kpi", "--db", str(tmp_path / "t.sqlite")], capsys, monkeypatch)
     assert code == 2, err
     assert "load_w" in one_line(err)
+
+
+HOSTILE_DATA = {
+    "latin-1": "time,P\n2018-01-01T00:00:00Z,1\n2018-01-01T00:00:02Z,\xe9\n".encode("latin-1"),
+    "empty": b"",
+    "nested": b"time,P\n" + b"[" * 100_000 + b",1\n" + b"]" * 100_000 + b",2\n",
+    "oversized": b"time,P\n2018-01-01T00:00:00Z," + b"9" * 3_000_000 + b"\n2018-01-01T00:00:02Z,1\n",
+}
+DATA_COMMANDS = {
+    "simulate --pv": lambda f, out: ["simulate", "--pv", f, "--pv-column", "P", "--out", out, "--no-plots"],
+    "simulate --load": lambda f, out: ["simulate", "--load", f, "--load-column", "P", "--out", out, "--no-plots"],
+    "simulate --weather": lambda f, out: ["simulate", "--weather", f, "--out", out, "--no-plots"],
+    "ramps --pv": lambda f, out: ["ramps", "--pv", f, "--pv-column", "P", "--out", out],
+    "kpi --db": lambda f, out: ["kpi", "--db", f],
+}
+
+
+@pytest.mark.parametrize("kind", list(HOSTILE_DATA))
+@pytest.mark.parametrize("command", list(DATA_COMMANDS))
+def test_every_command_refuses_a_hostile_data_file_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, command: str, kind: str
+) -> None:
+    data = tmp_path / "input.csv"
+    data.write_bytes(HOSTILE_DATA[kind])
+    code, err = run_main(DATA_COMMANDS[command](str(data), str(tmp_path / "out")), capsys, monkeypatch)
+    assert code == 2, err
+    line = one_line(err)
+    assert str(data) in line and "internal error" not in line
