@@ -435,6 +435,7 @@ async def test_live_edits_apply_invalid_ones_are_refused_and_sighup_reloads(
             assert plant.state.setpoint_w < -1000.0  # charging the whole surplus (> 1000 W)
 
             doc["battery"]["charge_power_max_w"] = 800.0
+            doc["setpoints"]["night_charge"]["power_w"] = 800.0  # a power setpoint stays within the limits
             write_yaml(cfg, doc)
             await wait_for("config_applied", lambda: bool(d.events("config_applied")), d)
             applied_at = plant.state.tick
@@ -456,7 +457,10 @@ async def test_live_edits_apply_invalid_ones_are_refused_and_sighup_reloads(
 
     applied = d.events("config_applied")
     assert len(applied) == 1
-    assert applied[0]["changed"] == {"battery.charge_power_max_w": "5000.0 -> 800.0"}
+    assert applied[0]["changed"] == {
+        "battery.charge_power_max_w": "5000.0 -> 800.0",
+        "setpoints.night_charge.power_w": "2700.0 -> 800.0",
+    }
     refused = d.events("config_refused")[0]
     assert refused["file"] == str(cfg)
     assert "charge_power_max_w" in refused["field"]
@@ -508,3 +512,121 @@ async def test_no_plant_to_step_the_clock_is_a_one_line_start_error(tmp_path: Pa
     assert proc.returncode == 1
     lines = err.decode().strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("vrfb-ems run: cannot start:")
+
+
+# --- one controller per battery ---------------------------------------------------------------------------
+
+
+async def test_a_second_daemon_on_the_same_data_folder_is_refused_naming_the_holder(
+    tmp_path: Path, ipma: IpmaServer
+) -> None:
+    data = tmp_path / "data"
+    async with sunny_plant() as plant:
+        doc = config_doc(plant, data, ipma.base_url)
+        cfg = write_yaml(tmp_path / "site.yaml", doc)
+        async with daemon(cfg, tmp_path / "first.log") as first:
+            await wait_for("5 cycles", lambda: plant.state.tick >= 5, first)
+            async with daemon(cfg, tmp_path / "second.log") as second:
+                async with asyncio.timeout(WAIT_S):
+                    code = await second.proc.wait()
+            assert code == 1, second.log_text()
+            lines = [ln for ln in second.log_text().splitlines() if ln.startswith("vrfb-ems run:")]
+            assert len(lines) == 1 and len(lines[0]) < 300, second.log_text()
+            assert f"PID {first.proc.pid}" in lines[0] and str(data) in lines[0]
+            assert first.proc.returncode is None, "the first one runs on"
+            first.proc.kill()  # no clean exit: the kernel releases the lock with the process
+            await first.proc.wait()
+        async with daemon(cfg, tmp_path / "third.log", "--max-cycles", "3") as third:
+            async with asyncio.timeout(WAIT_S):
+                assert await third.proc.wait() == 0, third.log_text()
+    t = [r["t_utc"] for r in rows(data / "telemetry.sqlite")]
+    assert len(t) == len(set(t)), "no slot recorded twice"
+
+
+async def test_live_edits_that_cannot_be_read_are_refused_and_the_daemon_runs_on(
+    tmp_path: Path, ipma: IpmaServer
+) -> None:
+    data = tmp_path / "data"
+    async with sunny_plant() as plant:
+        doc = config_doc(plant, data, ipma.base_url)
+        cfg = write_yaml(tmp_path / "site.yaml", doc)
+        good = cfg.read_bytes()
+        async with daemon(cfg, tmp_path / "daemon.log") as d:
+            await wait_for("10 cycles", lambda: plant.state.tick >= 10, d)
+            bad_edits = [
+                good.replace(b"name: ", b"name: \xc9 ", 1),  # an editor saving Latin-1
+                b"",  # truncated to nothing
+                good[: good.index(b"charge_power_max_w: 5000") + len(b"charge_power_max_w: 50")][:-20],  # cut
+            ]
+            for n, bad in enumerate(bad_edits, start=1):
+                tmp = cfg.with_suffix(".tmp")
+                tmp.write_bytes(bad)
+                os.replace(tmp, cfg)
+                await wait_for(f"refusal {n}", lambda n=n: len(d.events("config_refused")) >= n, d)  # type: ignore[misc]
+                assert d.proc.returncode is None
+            at = plant.state.tick
+            await wait_for("5 more cycles", lambda: plant.state.tick >= at + 5, d)
+            assert await d.stop() == 0, d.log_text()
+    refused = d.events("config_refused")
+    assert [e["file"] for e in refused] == [str(cfg)] * 3
+    assert "UTF-8" in refused[0]["reason"] and "empty" in refused[1]["reason"]
+    assert not d.events("config_applied"), "the running configuration stayed"
+
+
+# --- every wait has a deadline ----------------------------------------------------------------------------
+
+
+async def test_sigterm_ends_the_daemon_in_time_while_its_forecast_worker_is_stuck(
+    tmp_path: Path, ipma_server: IpmaServer
+) -> None:
+    from tests.ipma_server import Reply
+
+    ipma_server.daily(Reply.trickle(ipma_document(), 2.0))  # the whole deadline long, and more
+    with socket.socket() as refused:  # bound, never listening: the devices refuse (the fallback covers it)
+        refused.bind(("127.0.0.1", 0))
+        port = refused.getsockname()[1]
+        doc = config_doc(PlantPorts(port, port, port), tmp_path / "data", ipma_server.base_url, "scm-rr-wf")
+        doc["devices"]["battery_inverter"]["device_id"] = 3  # one port for all: each its own id
+        doc["forecast"]["timeout_s"] = 120.0  # the request alone would outlive the test
+        cfg = write_yaml(tmp_path / "site.yaml", doc)
+        log_path = tmp_path / "daemon.log"
+        fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            proc = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "controller.cli", "run", "--config", str(cfg),
+                "--clock", "accelerated:1", "--start", "2018-01-03T01:40:00+00:00",
+                stdout=fd, stderr=asyncio.subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"),
+            )  # fmt: skip
+        finally:
+            os.close(fd)
+        d = DaemonProcess(proc, log_path)
+        try:
+            await wait_for("the forecast request", lambda: ipma_server.hits() >= 1, d)
+            await wait_for("3 cycles", lambda: len(d.events("fault_started")) >= 1, d)
+            proc.send_signal(signal.SIGTERM)
+            async with asyncio.timeout(30.0):  # the unit's TimeoutStopSec
+                code = await proc.wait()
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+                await proc.wait()
+    assert code == 0, d.log_text()
+    assert d.events("daemon_stopped"), d.log_text()
+
+
+async def test_a_start_that_fails_releases_the_data_folder(tmp_path: Path) -> None:
+    from controller.daemon.app import Daemon, RunOptions
+    from controller.daemon.lock import DataDirLock
+    from controller.daemon.telemetry import TelemetryError
+
+    base = Config()
+    cfg = base.model_copy(update={
+        "daemon": base.daemon.model_copy(update={"data_dir": str(tmp_path / "data")}),
+        "telemetry": base.telemetry.model_copy(update={"database": "no/such/dir/t.sqlite"}),
+        "observability": base.observability.model_copy(update={"metrics_port": 0}),
+    })  # fmt: skip
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "no").write_text("a file where a folder is needed")
+    with pytest.raises(TelemetryError):  # the telemetry cannot be opened
+        await Daemon(cfg, config_path=None, options=RunOptions(max_cycles=1)).run()
+    DataDirLock(tmp_path / "data").release()  # free again at once, in the same process

@@ -1,7 +1,8 @@
 """`vrfb-ems run`: the daemon. Wires the configuration, the drivers, the control loop and its sinks, the
 forecast job, live setpoint edits, signals and systemd together, and shuts down safely.
 
-Start-up: load and validate the configuration, open the telemetry database, start the metrics endpoint,
+Start-up: load and validate the configuration, lock the data folder (a second daemon on it is refused
+with the PID of the first; `controller.daemon.lock`), open the telemetry database, start the metrics endpoint,
 connect the devices (a device that is down is not fatal: the loop's fallback covers it), restore the
 persisted forecast decisions and run tonight's decision if it was missed, schedule the daily job, send
 READY=1. Each cycle: take a valid live edit, run the forecast job when a simulated clock passes its time,
@@ -19,9 +20,11 @@ import contextlib
 import datetime as dt
 import inspect
 import json
+import os
 import signal
 import sys
-from collections.abc import Awaitable, Callable
+import threading
+from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,8 +41,12 @@ from controller.timeutil import parse_instant
 
 log = structlog.get_logger("vrfb_ems.daemon")
 
-SHUTDOWN_WRITE_TIMEOUT_S = 3.0
 SUMMARY_FILE = "run-summary.json"
+STOP_DEADLINE_S = 25.0  # the process ends this long after a stop request at the latest (TimeoutStopSec=30)
+STOP_TASKS_TIMEOUT_S = 2.0
+
+
+ACCELERATION_MIN, ACCELERATION_MAX = 1e-3, 1e6  # beyond: time that stands still or overflows
 
 
 class ClockSpecError(ValueError):
@@ -66,10 +73,13 @@ def parse_clock(spec: str) -> tuple[str, float]:
             factor = float(arg)
         except ValueError:
             factor = 0.0
-        if factor > 0:
+        if ACCELERATION_MIN <= factor <= ACCELERATION_MAX:
             return kind, factor
-        raise ClockSpecError(f"--clock accelerated:N needs a positive factor N, got {arg!r}")
-    raise ClockSpecError(f"--clock: expected system, plant-stepped or accelerated:N, got {spec!r}")
+        raise ClockSpecError(
+            f"--clock accelerated:N needs a positive factor N from {ACCELERATION_MIN:g} to "
+            f"{ACCELERATION_MAX:g}, got {arg[:20]!r}"
+        )
+    raise ClockSpecError(f"--clock: expected system, plant-stepped or accelerated:N, got {spec[:40]!r}")
 
 
 def make_clock(config: Config, options: RunOptions) -> Clock:
@@ -81,6 +91,60 @@ def make_clock(config: Config, options: RunOptions) -> Clock:
         origin = options.origin_utc if options.origin_utc is not None else dt.datetime.now(dt.UTC).timestamp()
         return AcceleratedClock(factor, origin)
     return SystemClock()
+
+
+DEVICE_ROLES = ("pv_meter", "grid_meter", "battery_inverter")
+
+
+def _make_device(config: Config, role: str, kw: dict[str, Any], *, revert: bool = True) -> Any:
+    from drivers.devices import make_inverter, make_meter
+
+    endpoint = getattr(config.devices, role)
+    if role != "battery_inverter":
+        return make_meter(endpoint, **kw)
+    return make_inverter(
+        endpoint,
+        revert_s=config.plant.setpoint_timeout_s if revert else None,
+        setpoint_keepalive_s=config.daemon.setpoint_keepalive_s,
+        **kw,
+    )
+
+
+def make_devices(config: Config, monotonic: Callable[[], float] | None = None) -> list[Any]:
+    """The PV meter, the grid meter and the battery inverter of `config` (no I/O yet).
+
+    The PV and the grid meter share one gateway: one connection pool, so one connection and one lock.
+    Raises DeviceMisconfigured for a map that cannot be found or used; `check_devices` lists them all.
+    """
+    from drivers.modbus import ConnectionPool
+
+    kw: dict[str, Any] = {"pool": ConnectionPool()}
+    if monotonic is not None:
+        kw["clock"] = monotonic
+    return [_make_device(config, role, kw) for role in DEVICE_ROLES]
+
+
+def check_devices(config: Config, file: str) -> None:
+    """What `run` checks before it starts, for `check-config` too: the keep-alive below the inverter's
+    revert timeout, every device's register map found and valid with the registers of its role.
+    ConfigError lists every fault."""
+    from config.loader import ConfigIssue
+    from drivers.errors import DeviceMisconfigured
+    from drivers.modbus import ConnectionPool
+
+    issues = []
+    keepalive, revert = config.daemon.setpoint_keepalive_s, config.plant.setpoint_timeout_s
+    if keepalive >= revert:
+        why = f"{keepalive:g} s must be below the inverter's revert timeout plant.setpoint_timeout_s"
+        issues.append(ConfigIssue("daemon.setpoint_keepalive_s", f"{why} ({revert:g} s)"))
+    for role in DEVICE_ROLES:
+        try:
+            _make_device(config, role, {"pool": ConnectionPool()}, revert=False)
+        except DeviceMisconfigured as exc:
+            issues.append(ConfigIssue(f"devices.{role}.map", exc.message))
+    if issues:
+        first = issues[0]
+        raise ConfigError(file, first.field, first.reason, more=issues[1:])
 
 
 class _StopAt:
@@ -106,11 +170,30 @@ class Daemon:
         self.data_dir = Path(config.daemon.data_dir)
         self._closers: list[Callable[[], object]] = []  # closed in reverse order; may return awaitables
         self.loop: ControlLoop | None = None
+        self._tasks: set[asyncio.Task[object]] = set()  # background jobs (forecast), cancelled at stop
+        self._stop_timer: threading.Timer | None = None
 
     def utc_now(self) -> dt.datetime:
         return dt.datetime.fromtimestamp(self.clock.time(), tz=dt.UTC)
 
     async def run(self) -> int:
+        """Run until stopped; returns the exit code. Whatever happens, what was opened is closed (the data
+        folder's lock included) before this returns or raises."""
+        try:
+            return await self._run()
+        finally:
+            await self._close_all()
+
+    async def _close_all(self) -> None:
+        while self._closers:
+            close = self._closers.pop()
+            with contextlib.suppress(Exception):
+                result = close()
+                if inspect.isawaitable(result):
+                    await result
+
+    async def _run(self) -> int:
+        from controller.daemon.lock import DataDirLock
         from controller.daemon.metrics import (
             Health,
             Metrics,
@@ -123,6 +206,8 @@ class Daemon:
 
         cfg = self.config
         self.data_dir.mkdir(parents=True, exist_ok=True)
+        lock = DataDirLock(self.data_dir)  # before anything that commands or records: one controller
+        self._closers.append(lock.release)
         notifier = Notifier()
         self._closers.append(notifier.close)
         if isinstance(self.clock, PlantSteppedClock):
@@ -196,17 +281,18 @@ class Daemon:
         self._install_signals(watcher)
 
         scheduler = None
-        missed: asyncio.Task[object] | None = None
         if isinstance(self.clock, SystemClock):
             from controller.daemon.scheduler import make_scheduler, start_forecast_schedule
 
             # A missed decision retries IPMA until the charge start: in the background, never in the way
             # of the control loop (which passes "not decided yet" to the core meanwhile).
-            missed = asyncio.create_task(forecast.run_missed(self.utc_now()), name="forecast-missed-run")
+            self._background(forecast.run_missed(self.utc_now()), "forecast-missed-run")
             scheduler = make_scheduler(cfg)
             start_forecast_schedule(scheduler, forecast, cfg)
-        else:  # a simulated clock does not move while this runs: deterministic, and the loop waits anyway
-            await forecast.run_missed(self.utc_now())
+        elif self._stepped:  # the plant's clock does not move while this runs: deterministic
+            await self._until_stopped(forecast.run_missed(self.utc_now()))
+        else:  # accelerated: time runs on while IPMA answers, so in the background as in production
+            self._background(forecast.run_missed(self.utc_now()), "forecast-missed-run")
 
         sp = cfg.setpoints
         log.info(
@@ -221,57 +307,86 @@ class Daemon:
         try:
             await loop.run(self.stop, self.options.max_cycles)
         finally:
+            self._arm_stop_deadline()
             notifier.stopping("stopping: commanding the shutdown setpoint")
             if scheduler is not None:
                 scheduler.shutdown(wait=False)
-            if missed is not None and not missed.done():
-                missed.cancel()
-                await asyncio.gather(missed, return_exceptions=True)
-            await self._shutdown(loop, inverter)
+            await self._cancel_background()
+            await self._shutdown(loop)
             self._write_summary(loop)
-            for close in reversed(self._closers):
-                with contextlib.suppress(Exception):
-                    result = close()
-                    if inspect.isawaitable(result):
-                        await result
             for device in (pv_meter, grid_meter, inverter):
                 with contextlib.suppress(Exception):
                     await device.close()
+            await self._close_all()  # the data folder's lock last
             log.info("daemon_stopped", cycles=loop.stats.cycles, overruns=loop.stats.overruns)
         return 0
 
     def _devices(self) -> tuple[Any, Any, Any]:
-        from drivers.devices import make_inverter, make_meter
-        from drivers.modbus import ConnectionPool
-
-        cfg = self.config
-        d = cfg.devices
-        pool = ConnectionPool()  # the PV and the grid meter share one gateway: one connection, one lock
         # Request timeouts are per endpoint (devices.*.timeout_s). The keep-alive and the reconnect backoff
         # run on the loop's clock: under a simulated clock the inverter's revert timeout is simulated too.
-        kw: dict[str, Any] = {"pool": pool, "clock": self.clock.monotonic}
-        pv = make_meter(d.pv_meter, **kw)
-        grid = make_meter(d.grid_meter, **kw)
-        inverter = make_inverter(
-            d.battery_inverter,
-            revert_s=cfg.plant.setpoint_timeout_s,
-            setpoint_keepalive_s=cfg.daemon.setpoint_keepalive_s,
-            **kw,
-        )
+        pv, grid, inverter = make_devices(self.config, self.clock.monotonic)
         return pv, grid, inverter
 
     def _clock_driven_jobs(self, forecast: ForecastService) -> Callable[[], Awaitable[None]]:
         """Under a simulated clock the wall-clock scheduler would fire at the wrong time: run the decision
-        from the loop instead, at the first cycle at or after the night's decision time."""
+        from the loop instead, at the first cycle at or after the night's decision time (inline on the
+        plant's stepped clock, in the background on an accelerated one)."""
 
         async def jobs() -> None:
             now = self.utc_now()
             date = forecast.night_date(now)
             window = forecast.window(date)
             if window.decision <= now < window.end and forecast.decision_for(date) is None:
-                await forecast.run(date)
+                if self._stepped:
+                    await self._until_stopped(forecast.run(date))
+                elif not any(t.get_name() == f"forecast-{date}" for t in self._tasks):
+                    self._background(forecast.run(date), f"forecast-{date}")
 
         return jobs
+
+    @property
+    def _stepped(self) -> bool:
+        return isinstance(self.clock, PlantSteppedClock)
+
+    def _background(self, job: Coroutine[Any, Any, object], name: str) -> None:
+        task = asyncio.create_task(job, name=name)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _until_stopped(self, job: Awaitable[object]) -> None:
+        """Await `job`, but no longer than until a stop is requested (then it is cancelled)."""
+        task = asyncio.ensure_future(job)
+        stopper = asyncio.ensure_future(self.stop.wait())
+        try:
+            await asyncio.wait({task, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for t in (task, stopper):
+                t.cancel()
+            await asyncio.gather(task, stopper, return_exceptions=True)
+
+    async def _cancel_background(self) -> None:
+        tasks = list(self._tasks)
+        for task in tasks:
+            task.cancel()
+        if tasks:  # each is an asyncio wait (IPMA under its deadline): cancelled at once
+            await asyncio.wait(tasks, timeout=STOP_TASKS_TIMEOUT_S)
+
+    def _arm_stop_deadline(self) -> None:
+        """From the stop request on, the process ends within STOP_DEADLINE_S whatever its parts do: a last
+        resort (below systemd's TimeoutStopSec) for a thread stuck in the kernel, e.g. on a dead disk."""
+        if self._stop_timer is not None:
+            return
+
+        def force_exit() -> None:
+            log.error("stop_deadline_exceeded", after_s=STOP_DEADLINE_S, detail="exit without a clean stop")
+            with contextlib.suppress(Exception):
+                sys.stdout.flush()
+                sys.stderr.flush()
+            os._exit(1)
+
+        self._stop_timer = threading.Timer(STOP_DEADLINE_S, force_exit)
+        self._stop_timer.daemon = True
+        self._stop_timer.start()
 
     def _install_signals(self, watcher: ConfigWatcher | None) -> None:
         loop = asyncio.get_running_loop()
@@ -285,17 +400,20 @@ class Daemon:
     def _on_stop_signal(self, sig: signal.Signals) -> None:
         log.info("stop_requested", signal=sig.name)
         self.stop.set()
+        self._arm_stop_deadline()
 
     def _on_reload_signal(self, watcher: ConfigWatcher) -> None:
         log.info("reload_requested", signal="SIGHUP")
         watcher.request_reload()
 
-    async def _shutdown(self, loop: ControlLoop, inverter: Any) -> None:
+    async def _shutdown(self, loop: ControlLoop) -> None:
         watts = self.config.daemon.shutdown_power_w
         try:
-            async with asyncio.timeout(SHUTDOWN_WRITE_TIMEOUT_S):
-                await inverter.command_power(watts)
-            log.info("shutdown_setpoint_written", power_w=watts)
+            clamp = await loop.command_shutdown(watts)
+            if clamp.bit:
+                log.warning("shutdown_setpoint_written", power_w=clamp.written_w, clamped=clamp.describe())
+            else:
+                log.info("shutdown_setpoint_written", power_w=clamp.written_w)
         except Exception as exc:  # the inverter reverts to 0 W on its own after its timeout
             log.error("shutdown_setpoint_failed", power_w=watts, error=f"{type(exc).__name__}: {exc}")
 
@@ -319,12 +437,14 @@ def run_daemon_cli(
     until: str | None = None,
     log_level: str | None = None,
 ) -> int:
-    """The `vrfb-ems run` command; exit 0 on a clean stop, 2 on a configuration or usage error."""
+    """The `vrfb-ems run` command; exit 0 on a clean stop, 2 on a configuration or usage error (the
+    checks of `check-config`, register maps included), 1 when it cannot start (data folder, plant clock)."""
     from controller.daemon.logging import configure_logging
 
     configure_logging(log_level or "info", json=True)
     try:
         config = load_config(config_path)
+        check_devices(config, config_path or "embedded defaults")
         if log_level is None and config.observability.log_level != "info":
             configure_logging(config.observability.log_level, json=True)
         parse_clock(clock)

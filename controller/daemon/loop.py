@@ -28,6 +28,7 @@ import structlog
 from config.schema import Config
 from controller import core
 from controller.daemon.clock import Clock
+from controller.daemon.guard import Clamp, CommandLimits, GuardedInverter
 from controller.decision import (
     CoreState,
     Decision,
@@ -44,6 +45,7 @@ log = structlog.get_logger("vrfb_ems.loop")
 
 T = TypeVar("T")
 
+SHUTDOWN_WRITE_TIMEOUT_S = 3.0
 FROZEN_MIN_ABS_W = 50.0  # readings closer to zero than this are never called frozen
 COUNTER_STEP_WH = 2.0  # a meter's energy counter must have moved by this at the power it reports
 
@@ -108,6 +110,13 @@ class _Freeze:
 
 
 @dataclass
+class _GridCheck:
+    key: tuple[float | None, ...] | None = None  # the grid reading (power and counters) last seen to move
+    battery_w: float = 0.0  # the battery's measured power when it last moved
+    suspect: bool = False
+
+
+@dataclass
 class LoopStats:
     cycles: int = 0
     overruns: int = 0
@@ -129,7 +138,14 @@ class ControlLoop:
         before_cycle: Callable[[], Config | None] | None = None,
         on_cycle_start: Callable[[], Awaitable[None]] | None = None,
     ) -> None:
-        self.pv_meter, self.grid_meter, self.inverter = pv_meter, grid_meter, inverter
+        self.pv_meter, self.grid_meter = pv_meter, grid_meter
+        # Every write to the inverter, the shutdown setpoint included, passes this one guard.
+        self.inverter = GuardedInverter(
+            inverter,
+            CommandLimits.from_battery(config.battery),
+            soc_max_age_s=config.daemon.stale_after_s,
+            clock=clock.monotonic,
+        )
         self.clock = clock
         self.forecast: ForecastSource = forecast or NoForecast()
         self.sinks = sinks or []
@@ -138,6 +154,7 @@ class ControlLoop:
         self.stats = LoopStats()
         self._faults = FaultLog()
         self._freeze: dict[str, _Freeze] = {}
+        self._grid_check = _GridCheck()
         self.config = config
         self.sp = core_setpoints(config)
         self.state = CoreState.fresh(config.setpoints.moving_average_samples)
@@ -151,6 +168,8 @@ class ControlLoop:
         old_n = self.config.setpoints.moving_average_samples
         self.config = config
         self.sp = core_setpoints(config)
+        self.inverter.limits = CommandLimits.from_battery(config.battery)
+        self.inverter.soc_max_age_s = config.daemon.stale_after_s
         new_n = config.setpoints.moving_average_samples
         if new_n != old_n:
             self.state = self.state.with_ring(new_n)
@@ -170,9 +189,12 @@ class ControlLoop:
                 except Exception:  # a failing job must not stop the control of the battery
                     log.exception("cycle_start_job_failed")
             if self.before_cycle is not None:
-                changed = self.before_cycle()
-                if changed is not None:
-                    self.apply_config(changed)
+                try:
+                    changed = self.before_cycle()
+                    if changed is not None:
+                        self.apply_config(changed)
+                except Exception:  # a live edit must never stop the control of the battery
+                    log.exception("before_cycle_failed")
             period = self.period_s
             started = self.clock.monotonic()
             await self.run_cycle(started, lateness_s=max(0.0, started - next_start))
@@ -238,9 +260,11 @@ class ControlLoop:
         measured = Measurements(pv_w, load_w, soc, p_ch, p_dis, battery_w)
         decision = decide(measured, self.state, self.sp, t_local, cloudy)
         self.state = decision.state
-        command = decision.command_w
-
-        await self._guard("inverter-write", self.inverter.command_power(command), deadline, faults)
+        await self._guard("inverter-write", self.inverter.command_power(decision.command_w), deadline, faults)
+        clamp = self.inverter.last
+        command = decision.command_w if clamp is None else clamp.written_w  # what the inverter was told
+        if clamp is not None and clamp.bit:
+            faults["inverter:clamped"] = clamp.describe()
         self.last_command_w = command
         self._faults.update(faults)
         for name in faults:
@@ -282,6 +306,13 @@ class ControlLoop:
                 log.exception("sink_failed", sink=type(sink).__name__)
         return record
 
+    async def command_shutdown(self, watts: float, timeout_s: float = SHUTDOWN_WRITE_TIMEOUT_S) -> Clamp:
+        """Write the shutdown setpoint through the guard; raises what the write raises (or TimeoutError)."""
+        async with asyncio.timeout(timeout_s):
+            await self.inverter.command_power(watts)
+        assert self.inverter.last is not None
+        return self.inverter.last
+
     async def _guard(self, name: str, call: Awaitable[T], limit_s: float, faults: dict[str, str]) -> T | None:
         try:
             async with asyncio.timeout(limit_s):
@@ -308,6 +339,12 @@ class ControlLoop:
         pv_w = self._check("pv-meter", pv_r, lim.pv_w_min, lim.pv_w_max_factor * nameplate, now, faults)
         grid_w = self._check("grid-meter", grid_r, -lim.grid_w_abs_max, lim.grid_w_abs_max, now, faults)
         battery_w = self._check("inverter", bat_r, -bat_abs, bat_abs, now, faults)
+        if (
+            grid_w is not None
+            and battery_w is not None
+            and not self._grid_answers(grid_r, grid_w, battery_w, faults)
+        ):
+            grid_w = None
         soc = _get(bat_r, "soc")
         if soc is not None and not (0.0 <= soc <= 1.0):
             faults["inverter:soc"] = f"implausible SOC {soc!r}"
@@ -377,6 +414,33 @@ class ControlLoop:
         if frozen:
             faults[f"{name}:frozen"] = f"{value!r} unchanged for {age:.0f} s"
         return frozen
+
+    def _grid_answers(
+        self, reading: MeterReading | None, grid_w: float, battery_w: float, faults: dict[str, str]
+    ) -> bool:
+        """Whether the grid reading answers the battery's own power changes (docs/architecture.md).
+
+        The load is derived from the grid reading (grid + PV + battery), so a grid meter that stopped
+        moving would make the command follow the battery's own response, cycle after cycle. The grid meter
+        is not trusted while its reading (power and counters) has not changed at all although the battery's
+        measured power moved by more than `limits.grid_response_w` since the reading last changed: every
+        watt the battery moves goes through the grid meter unless the load or the PV moved by exactly as
+        much. Trusted again as soon as the reading changes.
+        """
+        limit = self.config.daemon.limits.grid_response_w
+        gc = self._grid_check
+        key = (grid_w, _get(reading, "energy_import_wh"), _get(reading, "energy_export_wh"))
+        if key != gc.key:
+            gc.key, gc.battery_w, gc.suspect = key, battery_w, False
+            return True
+        moved = battery_w - gc.battery_w
+        gc.suspect = gc.suspect or (limit > 0 and abs(moved) > limit)
+        if gc.suspect:
+            faults["grid-meter:unresponsive"] = (
+                f"{grid_w:g} W unchanged while the battery moved {moved:+.0f} W"
+            )
+            faults.setdefault("grid-meter", "does not answer the battery's power changes")
+        return not gc.suspect
 
 
 def _get(reading: Any, attr: str) -> float | None:
