@@ -2,7 +2,7 @@
 """Set-up and everyday tasks, with nothing but Python 3.11+ installed.
 
     python3 tasks.py demo       # the main job on embedded defaults
-    python3 tasks.py test       # every check CI runs: ruff, mypy --strict, pytest
+    python3 tasks.py test       # every check CI runs: ruff check and format, mypy --strict, pytest
     python3 tasks.py simulate   # the offline simulation of the demo week
     python3 tasks.py bench      # the benchmarks
 
@@ -50,6 +50,7 @@ def ensure_venv() -> None:
 def test(extra: list[str]) -> int:
     steps: list[tuple[str | Path, ...]] = [
         (BIN / "ruff", "check", "."),
+        (BIN / "ruff", "format", "--check", "."),
         (BIN / "mypy"),  # strict, on controller, drivers, config and simulator (pyproject.toml)
         (BIN / "python", "-m", "pytest", "-q", *extra),
     ]

@@ -225,9 +225,7 @@ def _auto_night_power(soc: float, offset_s: float, p_charge_avail: float, sp: Re
 
 
 @njit(cache=True, inline="always")
-def _night(
-    soc: float, forecast_cloudy: int, p_charge_avail: float, t: float, sp: Record, st: Record
-) -> bool:
+def _night(soc: float, forecast_cloudy: int, p_charge_avail: float, t: float, sp: Record, st: Record) -> bool:
     """Advance the night-charge state machine; return True when this cycle must night-charge."""
     since = t - sp.night_decision_s
     night = int(math.floor(since / 86400.0))  # noqa: RUF046 - an int in numba too

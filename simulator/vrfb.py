@@ -436,9 +436,9 @@ def build_tables(p: VrfbParams) -> FloatArray:
     i_shunt = _shunt_current(p, ocv)
 
     k = np.arange(n_pow) / (n_pow - 1)
-    targets = np.concatenate(
-        [k * (p.discharge_power_max_w / eta), -k * (p.charge_power_max_w * eta)]
-    )[None, :]  # DC bus power [W] of each column: the discharge block, then the charge block
+    targets = np.concatenate([k * (p.discharge_power_max_w / eta), -k * (p.charge_power_max_w * eta)])[
+        None, :
+    ]  # DC bus power [W] of each column: the discharge block, then the charge block
     col = (slice(None), None)
     i_stack = _solve_current(
         p, targets, ocv[col], i_lim_dis[col], i_lim_ch[col], -i_lim_ch[col] * (1.0 - 1e-9), i_mpp[col]

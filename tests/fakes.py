@@ -60,8 +60,13 @@ class FakeInverter:
         if self.fail:
             raise DeviceUnavailable("fake inverter: timeout")
         return BatteryReading(
-            self.soc, self.power_w, 0, self.available_charge_w, self.available_discharge_w,
-            self.clock.monotonic(), dt.datetime.now(dt.UTC),
+            self.soc,
+            self.power_w,
+            0,
+            self.available_charge_w,
+            self.available_discharge_w,
+            self.clock.monotonic(),
+            dt.datetime.now(dt.UTC),
         )
 
     async def command_power(self, watts: float) -> None:

@@ -53,7 +53,9 @@ class Reply:
 
     @classmethod
     def trickle(cls, payload: Any, bytes_per_s: float = 2.0, headers: bool = False) -> Reply:
-        return cls(200, json.dumps(payload).encode(), trickle_bytes_per_s=bytes_per_s, trickle_headers=headers)
+        return cls(
+            200, json.dumps(payload).encode(), trickle_bytes_per_s=bytes_per_s, trickle_headers=headers
+        )
 
     @classmethod
     def raw(

@@ -75,7 +75,16 @@ CONFIG_COMMANDS = {
     "check-config": lambda f, out: ["check-config", f],
     "run": lambda f, out: ["run", "--config", f, "--max-cycles", "1"],
     "forecast": lambda f, out: ["forecast", "--config", f],
-    "simulate": lambda f, out: ["simulate", "--config", f, "--out", out, "--no-plots", "--timeseries", "none"],
+    "simulate": lambda f, out: [
+        "simulate",
+        "--config",
+        f,
+        "--out",
+        out,
+        "--no-plots",
+        "--timeseries",
+        "none",
+    ],
     "ramps": lambda f, out: ["ramps", "--config", f, "--out", out],
     "plant": lambda f, out: ["plant", "--config", f],
     "hil": lambda f, out: ["hil", "--config", f, "--out", out, "--hours", "0.01"],
@@ -83,7 +92,9 @@ CONFIG_COMMANDS = {
 }
 
 
-def run_main(args: list[str], capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> tuple[int, str]:
+def run_main(
+    args: list[str], capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> tuple[int, str]:
     """`vrfb-ems ARGS` in this process (one import for all cases); the exit code and stderr."""
     from controller.cli import main
 
@@ -98,7 +109,11 @@ def run_main(args: list[str], capsys: pytest.CaptureFixture[str], monkeypatch: p
 @pytest.mark.parametrize("kind", list(HOSTILE_FILES))
 @pytest.mark.parametrize("command", list(CONFIG_COMMANDS))
 def test_every_command_refuses_a_hostile_configuration_in_one_line(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, command: str, kind: str
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    command: str,
+    kind: str,
 ) -> None:
     cfg = tmp_path / "site.yaml"
     cfg.write_bytes(HOSTILE_FILES[kind])
@@ -188,7 +203,10 @@ def test_kpi_refuses_a_value_of_another_type_in_one_line(
 
     writer = TelemetryWriter(tmp_path / "t.sqlite")
     writer.close()
-    _db(tmp_path / "t.sqlite", "INSERT INTO cycles (t_utc, load_w, mode, reason) VALUES (1.0, 'abc', 'scm', 'none')")
+    _db(
+        tmp_path / "t.sqlite",
+        "INSERT INTO cycles (t_utc, load_w, mode, reason) VALUES (1.0, 'abc', 'scm', 'none')",
+    )
     code, err = run_main(["kpi", "--db", str(tmp_path / "t.sqlite")], capsys, monkeypatch)
     assert code == 2, err
     assert "load_w" in one_line(err)
@@ -202,7 +220,16 @@ HOSTILE_DATA = {
 }
 DATA_COMMANDS = {
     "simulate --pv": lambda f, out: ["simulate", "--pv", f, "--pv-column", "P", "--out", out, "--no-plots"],
-    "simulate --load": lambda f, out: ["simulate", "--load", f, "--load-column", "P", "--out", out, "--no-plots"],
+    "simulate --load": lambda f, out: [
+        "simulate",
+        "--load",
+        f,
+        "--load-column",
+        "P",
+        "--out",
+        out,
+        "--no-plots",
+    ],
     "simulate --weather": lambda f, out: ["simulate", "--weather", f, "--out", out, "--no-plots"],
     "ramps --pv": lambda f, out: ["ramps", "--pv", f, "--pv-column", "P", "--out", out],
     "kpi --db": lambda f, out: ["kpi", "--db", f],
@@ -212,7 +239,11 @@ DATA_COMMANDS = {
 @pytest.mark.parametrize("kind", list(HOSTILE_DATA))
 @pytest.mark.parametrize("command", list(DATA_COMMANDS))
 def test_every_command_refuses_a_hostile_data_file_in_one_line(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, command: str, kind: str
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    command: str,
+    kind: str,
 ) -> None:
     data = tmp_path / "input.csv"
     data.write_bytes(HOSTILE_DATA[kind])

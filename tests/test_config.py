@@ -28,10 +28,20 @@ def test_embedded_defaults_are_the_papers_site() -> None:
 @pytest.mark.parametrize(
     ("text", "field", "line", "words"),
     [
-        ("setpoints:\n  ramp_limit_pct_per_min: -1\n", "setpoints.ramp_limit_pct_per_min", 2, "greater than 0"),
+        (
+            "setpoints:\n  ramp_limit_pct_per_min: -1\n",
+            "setpoints.ramp_limit_pct_per_min",
+            2,
+            "greater than 0",
+        ),
         ("battery:\n  soc_min: 0.2\n  colour: red\n", "battery.colour", 3, "unknown key"),
         ("battery:\n  soc_min: 0.8\n  soc_max: 0.7\n", "battery", 1, "must be below"),
-        ("setpoints:\n  night_charge:\n    start_time: '25:00'\n", "setpoints.night_charge.start_time", 3, "HH:MM"),
+        (
+            "setpoints:\n  night_charge:\n    start_time: '25:00'\n",
+            "setpoints.night_charge.start_time",
+            3,
+            "HH:MM",
+        ),
         ("setpoints:\n  strategy: smart\n", "setpoints.strategy", 2, "scm"),
         ("site:\n  timezone: Mars/Olympus\n", "site.timezone", 2, "unknown IANA"),
         ("site:\n  timezone: Europe\n", "site.timezone", 2, "unknown IANA"),
@@ -145,10 +155,27 @@ def _refused(data: bytes | str, tmp_path: Path) -> ConfigError:
         ("battery:\n  soc_min: 0.2\n  soc_min: 0.3\n", "duplicate key 'soc_min'", 3),
         ("setpoints:\n  night_charge:\n    power_w: 1\n    power_w: 2\n", "duplicate key 'power_w'", 4),
         ("setpoints:\n  " + "k" * 100_000 + ": 1\n", "", None),
-        ("site:\n  name: '" + "y" * 100_000 + "'\n  latitude_deg: '" + "z" * 100_000 + "'\n", "site.latitude_deg", 3),
+        (
+            "site:\n  name: '" + "y" * 100_000 + "'\n  latitude_deg: '" + "z" * 100_000 + "'\n",
+            "site.latitude_deg",
+            3,
+        ),
     ],
-    ids=["latin-1", "binary", "empty", "comment-only", "nested-lists", "nested-maps", "oversized",
-         "huge-integer", "duplicate-top", "duplicate-nested", "duplicate-deep", "huge-key", "huge-value"],
+    ids=[
+        "latin-1",
+        "binary",
+        "empty",
+        "comment-only",
+        "nested-lists",
+        "nested-maps",
+        "oversized",
+        "huge-integer",
+        "duplicate-top",
+        "duplicate-nested",
+        "duplicate-deep",
+        "huge-key",
+        "huge-value",
+    ],
 )
 def test_hostile_files_are_refused_with_one_bounded_line(
     data: bytes | str, words: str, line: int | None, tmp_path: Path
@@ -196,7 +223,9 @@ def _mangled_site_file(draw: st.DrawFn) -> bytes:
     data = bytearray(_SITE_BYTES[: draw(st.integers(0, len(_SITE_BYTES)))])
     for _ in range(draw(st.integers(0, 4))):
         at = draw(st.integers(0, len(data)))
-        data[at:at] = draw(st.binary(max_size=8) | st.sampled_from([b": ", b"\n  ", b"[", b"{", b"&a", b"*a", b"-"]))
+        data[at:at] = draw(
+            st.binary(max_size=8) | st.sampled_from([b": ", b"\n  ", b"[", b"{", b"&a", b"*a", b"-"])
+        )
     return bytes(data)
 
 
@@ -221,22 +250,55 @@ def test_the_loader_raises_only_config_error_for_any_bytes(data: bytes) -> None:
         ("battery:\n  soc_min: .nan\n", "battery.soc_min", "finite"),
         ("setpoints:\n  fallback_power_w: .nan\n", "setpoints.fallback_power_w", "finite"),
         ("setpoints:\n  fallback_power_w: 1.0e+9\n", "setpoints.fallback_power_w", "discharge_power_max_w"),
-        ("battery:\n  discharge_power_max_w: 1000\nsetpoints:\n  fallback_power_w: 5900\n",
-         "setpoints.fallback_power_w", "1000"),
+        (
+            "battery:\n  discharge_power_max_w: 1000\nsetpoints:\n  fallback_power_w: 5900\n",
+            "setpoints.fallback_power_w",
+            "1000",
+        ),
         ("setpoints:\n  fallback_power_w: -5001\n", "setpoints.fallback_power_w", "charge_power_max_w"),
         ("daemon:\n  shutdown_power_w: 5900\n", "daemon.shutdown_power_w", "discharge_power_max_w"),
         ("daemon:\n  shutdown_power_w: -.inf\n", "daemon.shutdown_power_w", "finite"),
-        ("setpoints:\n  night_charge:\n    power_w: 6000\n", "setpoints.night_charge.power_w", "charge_power_max_w"),
-        ("setpoints:\n  night_charge:\n    target_soc: 0.9\n", "setpoints.night_charge.target_soc", "SOC window"),
-        ("setpoints:\n  night_charge:\n    target_soc: 0.1\n", "setpoints.night_charge.target_soc", "SOC window"),
-        ("devices:\n  grid_meter: {map: circutor-cvm-1d, port: 5020, device_id: 1}\n", "devices.grid_meter.device_id",
-         "device id 1"),
-        ("devices:\n  battery_inverter: {map: ingeteam-sun-storage, port: 5020, device_id: 2}\n", "devices.battery_inverter.device_id",
-         "device id 2"),
+        (
+            "setpoints:\n  night_charge:\n    power_w: 6000\n",
+            "setpoints.night_charge.power_w",
+            "charge_power_max_w",
+        ),
+        (
+            "setpoints:\n  night_charge:\n    target_soc: 0.9\n",
+            "setpoints.night_charge.target_soc",
+            "SOC window",
+        ),
+        (
+            "setpoints:\n  night_charge:\n    target_soc: 0.1\n",
+            "setpoints.night_charge.target_soc",
+            "SOC window",
+        ),
+        (
+            "devices:\n  grid_meter: {map: circutor-cvm-1d, port: 5020, device_id: 1}\n",
+            "devices.grid_meter.device_id",
+            "device id 1",
+        ),
+        (
+            "devices:\n  battery_inverter: {map: ingeteam-sun-storage, port: 5020, device_id: 2}\n",
+            "devices.battery_inverter.device_id",
+            "device id 2",
+        ),
     ],
-    ids=["inf-limit", "nan-soc", "nan-fallback", "huge-fallback", "fallback-over-discharge",
-         "fallback-over-charge", "shutdown-over-discharge", "shutdown-inf", "night-over-charge",
-         "target-above-window", "target-below-window", "same-meter-ids", "inverter-on-a-meter-id"],
+    ids=[
+        "inf-limit",
+        "nan-soc",
+        "nan-fallback",
+        "huge-fallback",
+        "fallback-over-discharge",
+        "fallback-over-charge",
+        "shutdown-over-discharge",
+        "shutdown-inf",
+        "night-over-charge",
+        "target-above-window",
+        "target-below-window",
+        "same-meter-ids",
+        "inverter-on-a-meter-id",
+    ],
 )
 def test_power_setpoints_and_cross_field_rules_are_enforced(text: str, field: str, words: str) -> None:
     with pytest.raises(ConfigError) as err:
@@ -286,7 +348,12 @@ def _write_bytes(path: Path, data: bytes) -> None:
 
 @pytest.mark.parametrize(
     "data",
-    [b"battery:\n  charge_power_max_w: 800\nsite:\n  name: \xc9vora\n", b"", b"setpoints: [" * 40, b"\x00\xff" * 50],
+    [
+        b"battery:\n  charge_power_max_w: 800\nsite:\n  name: \xc9vora\n",
+        b"",
+        b"setpoints: [" * 40,
+        b"\x00\xff" * 50,
+    ],
     ids=["latin-1", "empty", "nested", "binary"],
 )
 def test_a_live_edit_that_cannot_be_read_is_refused_in_one_line_and_nothing_changes(
@@ -307,7 +374,11 @@ def test_a_live_edit_that_cannot_be_read_is_refused_in_one_line_and_nothing_chan
 
 def test_a_live_edit_is_applied_only_once_the_file_has_settled(tmp_path: Path) -> None:
     path, watcher, clock = _watched(tmp_path)
-    full = default_config_path().read_text().replace("discharge_power_max_w: 5000", "discharge_power_max_w: 1000")
+    full = (
+        default_config_path()
+        .read_text()
+        .replace("discharge_power_max_w: 5000", "discharge_power_max_w: 1000")
+    )
     cut = full[: full.index("discharge_power_max_w: 1000") + len("discharge_power_max_w: 10")]
     _edit(path, cut)  # a writer half-way: valid YAML, the limit cut from 1000 to 10
     assert watcher.poll() is None
@@ -334,10 +405,13 @@ def test_sighup_rereads_a_settled_file_at_once(tmp_path: Path) -> None:
 
 def test_keys_that_disappear_are_named_when_their_value_goes_back_to_the_default(tmp_path: Path) -> None:
     path, watcher, clock = _watched(
-        tmp_path, "battery:\n  charge_power_max_w: 800\n  soc_max: 0.7\nsetpoints:\n  night_charge:\n    power_w: 800\n"
+        tmp_path,
+        "battery:\n  charge_power_max_w: 800\n  soc_max: 0.7\nsetpoints:\n  night_charge:\n    power_w: 800\n",
     )
     with capture_logs() as logs:
-        _edit(path, "battery:\n  soc_max: 0.7\nsetpoints:\n  fallback_power_w: 0\n")  # the limits' keys are gone
+        _edit(
+            path, "battery:\n  soc_max: 0.7\nsetpoints:\n  fallback_power_w: 0\n"
+        )  # the limits' keys are gone
         watcher.poll()
         clock.t += 1.5
         new = watcher.poll()

@@ -263,7 +263,9 @@ def test_forecast_command_prints_the_decision(ipma_server: IpmaServer, tmp_path:
 def test_forecast_command_base_url_override_and_default_date(ipma_server: IpmaServer, tmp_path: Path) -> None:
     ipma_server.daily(fixture_json(CLEAR))
     config = make_config(None, tmp_path)  # its base_url leads nowhere
-    result = asyncio.run(forecast_command(config, ipma_server.base_url, clock=lambda: lisbon(2026, 1, 4, 21, 0)))
+    result = asyncio.run(
+        forecast_command(config, ipma_server.base_url, clock=lambda: lisbon(2026, 1, 4, 21, 0))
+    )
     assert result["date"] == "2026-01-05" and result["cloudy"] is False and not result["fallback_used"]
 
 
@@ -281,9 +283,9 @@ def test_forecast_command_never_raises_for_network_or_data_problems(
     ipma_server: IpmaServer, tmp_path: Path, reply: Reply, kind: str
 ) -> None:
     ipma_server.daily(reply)
-    result = asyncio.run(forecast_command(
-        make_config(ipma_server, tmp_path, timeout_s=0.1, fallback="charge"), date=NIGHT
-    ))
+    result = asyncio.run(
+        forecast_command(make_config(ipma_server, tmp_path, timeout_s=0.1, fallback="charge"), date=NIGHT)
+    )
     assert result["fallback_used"] is True and result["cloudy"] is True
     assert result["reason"].startswith(f"{kind}: ") and result["reason"].endswith("fallback charge")
 
@@ -486,7 +488,9 @@ def _ipma_like(draw: st.DrawFn) -> Any:
     if isinstance(doc.get("data"), list) and doc["data"] and isinstance(doc["data"][0], dict):
         day = doc["data"][0]
         for key in draw(st.lists(st.sampled_from(_DAY_KEYS), min_size=1, max_size=3)):
-            day[key] = draw(_JSON | st.sampled_from(["2026-13-45", "0000-01-01", "9999-12-31", "-99", "1e400"]))
+            day[key] = draw(
+                _JSON | st.sampled_from(["2026-13-45", "0000-01-01", "9999-12-31", "-99", "1e400"])
+            )
     return doc
 
 
@@ -504,8 +508,13 @@ def test_parse_daily_raises_only_forecast_error_for_any_json(doc: Any) -> None:
 
 @pytest.mark.parametrize(
     "body",
-    [b"[" * 100_000 + b"]" * 100_000, b'{"a":' * 50_000 + b"1" + b"}" * 50_000, b"9" * 10_000,
-     b'"' + b"x" * 500_000 + b'"', bytes(range(256))],
+    [
+        b"[" * 100_000 + b"]" * 100_000,
+        b'{"a":' * 50_000 + b"1" + b"}" * 50_000,
+        b"9" * 10_000,
+        b'"' + b"x" * 500_000 + b'"',
+        bytes(range(256)),
+    ],
     ids=["deep-lists", "deep-objects", "huge-number", "huge-string", "binary"],
 )
 def test_parse_daily_refuses_hostile_bodies_in_one_bounded_line(body: bytes) -> None:

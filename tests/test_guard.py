@@ -95,7 +95,9 @@ async def test_a_live_edit_of_the_limits_moves_the_guard_with_it() -> None:
     inv.soc = None
     await run_cycles(loop, 1)
     cfg = loop.config
-    loop.apply_config(cfg.model_copy(update={"battery": cfg.battery.model_copy(update={"discharge_power_max_w": 400.0})}))
+    loop.apply_config(
+        cfg.model_copy(update={"battery": cfg.battery.model_copy(update={"discharge_power_max_w": 400.0})})
+    )
     await run_cycles(loop, 1)
     assert inv.commands == [900.0, 400.0]
 
@@ -108,6 +110,8 @@ async def test_a_write_that_hangs_is_still_cut_by_the_deadline() -> None:
 
     inv.command_power = hang  # type: ignore[method-assign]
     cfg = loop.config
-    loop.apply_config(cfg.model_copy(update={"daemon": cfg.daemon.model_copy(update={"read_timeout_s": 0.05})}))
+    loop.apply_config(
+        cfg.model_copy(update={"daemon": cfg.daemon.model_copy(update={"read_timeout_s": 0.05})})
+    )
     await run_cycles(loop, 1)
     assert "inverter-write" in rec.records[0].faults

@@ -194,7 +194,13 @@ def test_crr_and_ramps_entry() -> None:
     assert k["CRR"] == pytest.approx(0.75) and k["CRR_commanded"] == pytest.approx(7 / 8)
     assert k["ramps"]["definition"] == "paper"
     r = k["ramps"]
-    assert (r["original"], r["controlled"], r["grid_violations"], r["infeasible"], r["commanded"]) == (8, 6, 3, 1, 7)
+    assert (r["original"], r["controlled"], r["grid_violations"], r["infeasible"], r["commanded"]) == (
+        8,
+        6,
+        3,
+        1,
+        7,
+    )
     none = RampCounts("paper", 0, 0, 0, 0, 0, 0, 10.0, 6740.0, 2.0, None)
     assert kpi.compute_kpis(PV, LOAD, BATTERY, 3600.0, ramps=none)["CRR"] is None
 

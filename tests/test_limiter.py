@@ -194,8 +194,15 @@ def setups(draw: st.DrawFn) -> tuple[core.Record, Battery]:
 @given(
     setup=setups(),
     cycles=st.lists(
-        st.tuples(maybe, maybe, soc_value, avail, avail, st.sampled_from([None, True, False]),
-                  st.sampled_from([DT, DT, DT, 0.5 * DT, 7 * DT, 3600.0])),
+        st.tuples(
+            maybe,
+            maybe,
+            soc_value,
+            avail,
+            avail,
+            st.sampled_from([None, True, False]),
+            st.sampled_from([DT, DT, DT, 0.5 * DT, 7 * DT, 3600.0]),
+        ),
         min_size=1,
         max_size=40,
     ),
@@ -225,8 +232,11 @@ def test_the_command_never_leaves_the_soc_window_or_the_power_limits(
 @settings(max_examples=300, deadline=None)
 @given(
     strategy=st.sampled_from([Strategy.SCM_RR, Strategy.SCM_RR_WF]),
-    series=st.lists(st.tuples(st.floats(0.0, 1100.0), st.floats(0.0, 1100.0), st.floats(0.21, 0.69)),
-                    min_size=2, max_size=60),
+    series=st.lists(
+        st.tuples(st.floats(0.0, 1100.0), st.floats(0.0, 1100.0), st.floats(0.21, 0.69)),
+        min_size=2,
+        max_size=60,
+    ),
     t0=st.floats(17532 * 86400.0, 17532 * 86400.0 + 86400.0),
     cloudy=st.sampled_from([None, True, False]),
 )

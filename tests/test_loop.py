@@ -35,16 +35,16 @@ def make_loop(
     clock = FakeClock()
     pv, grid, inv = FakeMeter(clock, 1000.0), FakeMeter(clock, 500.0), FakeInverter(clock)
     rec = Recorder()
-    loop = ControlLoop(
-        config, pv_meter=pv, grid_meter=grid, inverter=inv, clock=clock, sinks=[rec]
-    )
+    loop = ControlLoop(config, pv_meter=pv, grid_meter=grid, inverter=inv, clock=clock, sinks=[rec])
     return loop, clock, pv, grid, inv, rec
 
 
 def still_fakes(base: Config) -> Config:
     """For fakes whose values do not follow physics: no staleness rule, no grid cross-check."""
     limits = base.daemon.limits.model_copy(update={"grid_response_w": 0.0})
-    return base.model_copy(update={"daemon": base.daemon.model_copy(update={"stale_after_s": 1e9, "limits": limits})})
+    return base.model_copy(
+        update={"daemon": base.daemon.model_copy(update={"stale_after_s": 1e9, "limits": limits})}
+    )
 
 
 async def run_cycles(loop: ControlLoop, n: int) -> None:
@@ -53,7 +53,7 @@ async def run_cycles(loop: ControlLoop, n: int) -> None:
 
 
 async def test_cycles_run_on_a_fixed_grid_without_drift() -> None:
-    loop, clock, pv, *_ , rec = make_loop()
+    loop, clock, pv, *_, rec = make_loop()
     pv.delay_s = 0.3  # every read takes 0.3 s of clock time: the schedule must not slide by it
     await run_cycles(loop, 5)
     assert clock.sleeps == [2.0, 4.0, 6.0, 8.0, 10.0]
@@ -63,7 +63,7 @@ async def test_cycles_run_on_a_fixed_grid_without_drift() -> None:
 
 
 async def test_an_overrun_is_counted_and_the_schedule_skips_ahead() -> None:
-    loop, clock, pv, *_ , rec = make_loop()
+    loop, clock, pv, *_, rec = make_loop()
     await run_cycles(loop, 2)
     pv.delay_s = 5.0  # the third cycle (start 4 s) ends at 9 s: slots 6 and 8 are missed
     await run_cycles(loop, 1)
@@ -179,7 +179,9 @@ async def test_a_new_filter_window_keeps_the_night_state() -> None:
 async def test_every_strategy_runs_in_the_loop(strategy: Strategy) -> None:
     loop, *_, rec = make_loop()
     loop.apply_config(
-        loop.config.model_copy(update={"setpoints": loop.config.setpoints.model_copy(update={"strategy": strategy})})
+        loop.config.model_copy(
+            update={"setpoints": loop.config.setpoints.model_copy(update={"strategy": strategy})}
+        )
     )
     await run_cycles(loop, 3)
     assert len(rec.records) == 3

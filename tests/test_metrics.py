@@ -38,9 +38,20 @@ class Clock:
 
 def record(**kw: Any) -> CycleRecord:
     base: dict[str, Any] = dict(
-        t_utc=1_514_808_000.0, pv_w=1200.0, load_w=800.0, grid_w=-300.0, battery_cmd_w=-100.0,
-        battery_w=-100.0, soc=0.452, mode="scm", reason="none", ramp_violation=False,
-        ramp_controlled=False, faults=(), cycle_ms=1.5, forecast_cloudy=None,
+        t_utc=1_514_808_000.0,
+        pv_w=1200.0,
+        load_w=800.0,
+        grid_w=-300.0,
+        battery_cmd_w=-100.0,
+        battery_w=-100.0,
+        soc=0.452,
+        mode="scm",
+        reason="none",
+        ramp_violation=False,
+        ramp_controlled=False,
+        faults=(),
+        cycle_ms=1.5,
+        forecast_cloudy=None,
     )
     base.update(kw)
     return CycleRecord(**base)
@@ -88,8 +99,17 @@ def test_a_scrape_shows_cycle_times_overruns_powers_soc_mode_and_errors(
     sink = MetricsSink(metrics, health)
     sink.cycle(record(cycle_ms=1.5), None, False)
     sink.cycle(record(cycle_ms=30.0, mode="ramp", ramp_violation=True, ramp_controlled=True), None, True)
-    sink.cycle(record(pv_w=None, load_w=None, faults=("pv-meter", "pv-meter:frozen", "inverter-write"),
-                      forecast_cloudy=True, mode="fallback"), None, False)
+    sink.cycle(
+        record(
+            pv_w=None,
+            load_w=None,
+            faults=("pv-meter", "pv-meter:frozen", "inverter-write"),
+            forecast_cloudy=True,
+            mode="fallback",
+        ),
+        None,
+        False,
+    )
     s = scrape(server)
 
     assert value(s, "vrfb_ems_cycle_duration_seconds_count") == 3
@@ -151,8 +171,14 @@ def test_forecast_decision_and_telemetry_state_are_exported(
 
     metrics.bind_telemetry(Stats())
     metrics.bind_health(health)
-    metrics.set_forecast(date="2026-01-05", cloudy=False, fallback_used=True, id_weather_type=None,
-                         reason="HTTP 500", decided_at_utc=1_767_576_600.0)
+    metrics.set_forecast(
+        date="2026-01-05",
+        cloudy=False,
+        fallback_used=True,
+        id_weather_type=None,
+        reason="HTTP 500",
+        decided_at_utc=1_767_576_600.0,
+    )
     s = scrape(server)
     assert value(s, "vrfb_ems_forecast_cloudy") == 0
     assert value(s, "vrfb_ems_forecast_fallback_used") == 1
@@ -189,7 +215,9 @@ def test_healthz_is_200_while_cycles_are_recent_and_503_otherwise(
     assert get(url)[0] == 200
 
 
-def test_healthz_turns_503_when_a_device_stays_faulty(served: tuple[Metrics, Health, Clock, MetricsServer]) -> None:
+def test_healthz_turns_503_when_a_device_stays_faulty(
+    served: tuple[Metrics, Health, Clock, MetricsServer],
+) -> None:
     metrics, health, clock, server = served
     url = f"{server.url}/healthz"
     health.cycle_done(faults=("grid-meter",))
@@ -205,13 +233,19 @@ def test_healthz_turns_503_when_a_device_stays_faulty(served: tuple[Metrics, Hea
     status, _, body = get(url)
     report = json.loads(body)
     assert status == 503
-    assert report["status"] == "degraded" and report["faults"] == ["grid-meter"] and report["faulty_for_s"] == 12.0
+    assert (
+        report["status"] == "degraded"
+        and report["faults"] == ["grid-meter"]
+        and report["faulty_for_s"] == 12.0
+    )
     clock.t += 2.0
     health.cycle_done()
     assert get(url)[0] == 200
 
 
-def test_unknown_paths_are_404_and_head_has_no_body(served: tuple[Metrics, Health, Clock, MetricsServer]) -> None:
+def test_unknown_paths_are_404_and_head_has_no_body(
+    served: tuple[Metrics, Health, Clock, MetricsServer],
+) -> None:
     _, _, _, server = served
     assert get(f"{server.url}/nope")[0] == 404
     req = urllib.request.Request(f"{server.url}/metrics", method="HEAD")
@@ -219,13 +253,16 @@ def test_unknown_paths_are_404_and_head_has_no_body(served: tuple[Metrics, Healt
         assert resp.status == 200 and resp.read() == b""
 
 
-def test_the_control_loop_feeds_the_metrics_through_the_sink(served: tuple[Metrics, Health, Clock, MetricsServer]) -> None:
+def test_the_control_loop_feeds_the_metrics_through_the_sink(
+    served: tuple[Metrics, Health, Clock, MetricsServer],
+) -> None:
     metrics, health, clock, server = served
     config = still_fakes(Config())
     fake = FakeClock()
     pv, grid, inv = FakeMeter(fake, 1000.0), FakeMeter(fake, 500.0), FakeInverter(fake, soc=0.3)
-    loop = ControlLoop(config, pv_meter=pv, grid_meter=grid, inverter=inv, clock=fake,
-                       sinks=[MetricsSink(metrics, health)])
+    loop = ControlLoop(
+        config, pv_meter=pv, grid_meter=grid, inverter=inv, clock=fake, sinks=[MetricsSink(metrics, health)]
+    )
     asyncio.run(loop.run(asyncio.Event(), max_cycles=12))
     s = scrape(server)
     assert value(s, "vrfb_ems_cycles_total") == 12
@@ -240,9 +277,13 @@ def test_the_control_loop_feeds_the_metrics_through_the_sink(served: tuple[Metri
 def test_device_error_kinds_from_fault_names() -> None:
     assert device_error_kinds(["grid-meter"]) == [("grid-meter", "error")]
     assert device_error_kinds(["pv-meter", "pv-meter:implausible", "pv-meter:frozen"]) == [
-        ("pv-meter", "implausible"), ("pv-meter", "frozen"),
+        ("pv-meter", "implausible"),
+        ("pv-meter", "frozen"),
     ]
-    assert device_error_kinds(["inverter:soc", "inverter-write", ""]) == [("inverter", "soc"), ("inverter", "write")]
+    assert device_error_kinds(["inverter:soc", "inverter-write", ""]) == [
+        ("inverter", "soc"),
+        ("inverter", "write"),
+    ]
 
 
 def test_two_metric_sets_do_not_share_state() -> None:

@@ -515,17 +515,37 @@ def _minutes(n: int, values: dict[int, str], column: str = "pv_w", base: str = "
     [
         pytest.param("pv", _minutes(60, {50: "1e30"}), "line 52", id="pv-1e30"),
         pytest.param("pv", _minutes(60, {10: "-1e9"}), "line 12", id="pv-negative"),
-        pytest.param("pv", _minutes(60, {3: "20000"}), "2 x site.pv.nameplate_w", id="pv-three-times-nameplate"),
+        pytest.param(
+            "pv", _minutes(60, {3: "20000"}), "2 x site.pv.nameplate_w", id="pv-three-times-nameplate"
+        ),
         pytest.param("ghi", _minutes(60, {7: "1e6"}, "ghi", "500"), "line 9", id="ghi-1e6"),
         pytest.param("load", _minutes(60 * 24 * 8, {40: "1e12"}, "load_w", "800"), "line 42", id="load-1e12"),
-        pytest.param("pv", "timestamp,pv_w\n0001-01-01T00:00:00Z,1\n0001-01-01T00:01:00Z,2\n", "years 1900", id="year-1"),
-        pytest.param("pv", "timestamp,pv_w\n-99999999999,1\n-99999999940,2\n", "years 1900", id="unix-ancient"),
+        pytest.param(
+            "pv",
+            "timestamp,pv_w\n0001-01-01T00:00:00Z,1\n0001-01-01T00:01:00Z,2\n",
+            "years 1900",
+            id="year-1",
+        ),
+        pytest.param(
+            "pv", "timestamp,pv_w\n-99999999999,1\n-99999999940,2\n", "years 1900", id="unix-ancient"
+        ),
         pytest.param("pv", "timestamp,pv_w\n1e300,1\n2e300,2\n", "years 1900", id="unix-1e300"),
         pytest.param("pv", _minutes(5, {2: "9" * 100_000}), "unparsable value", id="huge-value"),
-        pytest.param("pv", "timestamp,pv_w\n" + "2018-01-01T00:00:00Z" + "0" * 100_000 + ",1\n2018-01-01T00:01:00Z,2\n",
-                     "timestamp", id="huge-timestamp"),
-        pytest.param("pv", "timestamp," + ",".join(f"c{i}" for i in range(20_000)) + "\n" + "2018-01-01T00:00:00Z,1\n2018-01-01T00:01:00Z,1\n",
-                     "no column 'pv_w'", id="huge-header"),
+        pytest.param(
+            "pv",
+            "timestamp,pv_w\n" + "2018-01-01T00:00:00Z" + "0" * 100_000 + ",1\n2018-01-01T00:01:00Z,2\n",
+            "timestamp",
+            id="huge-timestamp",
+        ),
+        pytest.param(
+            "pv",
+            "timestamp,"
+            + ",".join(f"c{i}" for i in range(20_000))
+            + "\n"
+            + "2018-01-01T00:00:00Z,1\n2018-01-01T00:01:00Z,1\n",
+            "no column 'pv_w'",
+            id="huge-header",
+        ),
     ],
 )
 def test_absurd_or_hostile_profiles_are_refused_with_the_line(

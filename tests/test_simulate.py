@@ -40,7 +40,9 @@ def _check_energy_properties(doc: dict[str, Any]) -> None:
         assert k["GRF"] == pytest.approx(k["FGU"] + k["TGU"], rel=1e-9)
         assert k["EG"] == pytest.approx(k["FGU"] / k["GRF"], rel=1e-9)
         r = k["ramps"]
-        assert r["controlled"] + r["infeasible"] <= r["original"]  # what no battery could hold reached the grid
+        assert (
+            r["controlled"] + r["infeasible"] <= r["original"]
+        )  # what no battery could hold reached the grid
         for name in ("SCR", "SSR", "GRF", "BCR", "EG", "FGU", "TGU", "FBU", "TBU", "CRR", "CRR_commanded"):
             assert -1e-9 <= k[name] <= 1.0 + 1e-9, name  # fractions, up to rounding
 
@@ -65,7 +67,9 @@ def _simulate(out: Path, *args: str) -> dict[str, Any]:
     return _kpis(out)
 
 
-def test_the_demo_week_keeps_the_papers_properties(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_demo_week_keeps_the_papers_properties(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "demo"
     assert main(["simulate", "--out", str(out)]) == 0
     table = capsys.readouterr().out
@@ -117,7 +121,7 @@ def test_real_irradiance_converted_with_pvlib_keeps_the_properties(tmp_path: Pat
     assert "oracle" in meta["weather_source"]
     cloudy = sorted(d for d, index in meta["forecast_detail"].items() if index < 0.75)
     assert meta["nights_charged"] == cloudy  # the oracle calls the dull days cloudy, and only those charge
-    assert (out / "timeseries-scm.csv").read_text(encoding="utf-8").startswith("\"t_utc\"")
+    assert (out / "timeseries-scm.csv").read_text(encoding="utf-8").startswith('"t_utc"')
     ideal = _simulate(tmp_path / "ideal", *inputs, "--response", "ideal", "--ramp-method", "limiter")
     ideal = {("scm" if k == "scm" else f"{k}-limiter"): v for k, v in ideal.items()}
     lagged = _simulate(tmp_path / "lagged", *inputs, "--ramp-definition", "interval-average")

@@ -86,9 +86,19 @@ class Clock:
 
 def record(**kw: Any) -> CycleRecord:
     base: dict[str, Any] = dict(
-        t_utc=1_514_808_000.0, pv_w=1234.4, load_w=800.0, grid_w=-434.0, battery_cmd_w=434.0,
-        battery_w=430.0, soc=0.4521, mode="scm", reason="none", ramp_violation=False,
-        ramp_controlled=False, faults=(), cycle_ms=1.0,
+        t_utc=1_514_808_000.0,
+        pv_w=1234.4,
+        load_w=800.0,
+        grid_w=-434.0,
+        battery_cmd_w=434.0,
+        battery_w=430.0,
+        soc=0.4521,
+        mode="scm",
+        reason="none",
+        ramp_violation=False,
+        ramp_controlled=False,
+        faults=(),
+        cycle_ms=1.0,
     )
     base.update(kw)
     return CycleRecord(**base)
@@ -97,7 +107,9 @@ def record(**kw: Any) -> CycleRecord:
 # --- sd_notify -----------------------------------------------------------------------------------------
 
 
-def test_ready_status_watchdog_and_stopping_reach_a_path_socket(path_socket: tuple[dict[str, str], Listener]) -> None:
+def test_ready_status_watchdog_and_stopping_reach_a_path_socket(
+    path_socket: tuple[dict[str, str], Listener],
+) -> None:
     env, listener = path_socket
     n = Notifier(env)
     assert n.enabled
@@ -137,12 +149,16 @@ def test_watchdog_interval_from_the_environment() -> None:
     assert watchdog_interval_s({}) is None
     assert watchdog_interval_s({"WATCHDOG_USEC": "30000000"}) == 30.0
     assert watchdog_interval_s({"WATCHDOG_USEC": "30000000", "WATCHDOG_PID": str(pid)}) == 30.0
-    assert watchdog_interval_s({"WATCHDOG_USEC": "30000000", "WATCHDOG_PID": str(pid + 1)}) is None  # inherited
+    assert (
+        watchdog_interval_s({"WATCHDOG_USEC": "30000000", "WATCHDOG_PID": str(pid + 1)}) is None
+    )  # inherited
     assert watchdog_interval_s({"WATCHDOG_USEC": "soon"}) is None
     assert watchdog_interval_s({"WATCHDOG_USEC": "0"}) is None
 
 
-def test_the_watchdog_is_fed_on_healthy_cycles_at_half_the_interval(path_socket: tuple[dict[str, str], Listener]) -> None:
+def test_the_watchdog_is_fed_on_healthy_cycles_at_half_the_interval(
+    path_socket: tuple[dict[str, str], Listener],
+) -> None:
     env, listener = path_socket
     n = Notifier(env)
     pacer = WatchdogPacer(n, 10.0)  # WATCHDOG_USEC=10 s: a ping at most every 5 s
@@ -180,7 +196,9 @@ def test_the_sink_sends_ready_then_status_on_changes_and_paces_the_watchdog(
     assert ["STATUS=mode ramp, SOC 45.2 %, PV 1234 W, load 800 W, battery +434 W"] in got
     clock.t += 2.0
     sink.cycle(record(mode="ramp", pv_w=None, faults=("pv-meter",)), None, True)  # late: not healthy
-    assert listener.pending() == [["STATUS=mode ramp, SOC 45.2 %, PV n/a, load 800 W, battery +434 W; faults: pv-meter"]]
+    assert listener.pending() == [
+        ["STATUS=mode ramp, SOC 45.2 %, PV n/a, load 800 W, battery +434 W; faults: pv-meter"]
+    ]
     clock.t += 10.0
     sink.cycle(record(mode="ramp", pv_w=None, faults=("pv-meter",)), None, False)  # healthy again; status due
     got = listener.pending()
@@ -322,7 +340,8 @@ def test_the_unit_passes_systemd_analyze_verify(tmp_path: Path) -> None:
     # Not installed here: the venv's entry point; in a container without systemd units, the targets.
     tolerated = (f"Command {entry_point} is not executable", "sysinit.target not found")
     problems = [
-        line for line in (done.stdout + done.stderr).splitlines()
+        line
+        for line in (done.stdout + done.stderr).splitlines()
         if line.strip() and not any(t in line for t in tolerated)
     ]
     assert not problems, done.stdout + done.stderr
@@ -350,22 +369,39 @@ def test_the_install_script_is_valid_shell_and_changes_nothing_in_dry_run(tmp_pa
     before = sorted(p.name for p in Path("/etc").iterdir())
     env = {**os.environ, "PYTHON": sys.executable}
     done = subprocess.run(
-        ["bash", str(script), "--dry-run"], capture_output=True, text=True, timeout=60, check=False,
-        cwd=tmp_path, env=env,
+        ["bash", str(script), "--dry-run"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+        cwd=tmp_path,
+        env=env,
     )
     assert done.returncode == 0, done.stderr
     out = done.stdout
     assert "+ useradd --system" in out or "user vrfb-ems exists" in out
     assert "-m venv /opt/vrfb-ems/venv" in out or "venv /opt/vrfb-ems/venv exists" in out
-    for step in (f"pip install --quiet --upgrade {REPO}", "/etc/vrfb-ems/site.yaml", "check-config",
-                 "install -m 0644", "systemctl daemon-reload", "systemctl enable vrfb-ems.service"):
+    for step in (
+        f"pip install --quiet --upgrade {REPO}",
+        "/etc/vrfb-ems/site.yaml",
+        "check-config",
+        "install -m 0644",
+        "systemctl daemon-reload",
+        "systemctl enable vrfb-ems.service",
+    ):
         assert step in out, step
     assert all(line[:2] in ("+ ", "= ") for line in out.split("\n\ndry run")[0].splitlines())
     uninstall = subprocess.run(
-        ["bash", str(script), "--dry-run", "--uninstall"], capture_output=True, text=True, timeout=60, check=False,
+        ["bash", str(script), "--dry-run", "--uninstall"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
     )
     assert uninstall.returncode == 0 and "rm -rf /opt/vrfb-ems/venv" in uninstall.stdout
     assert "kept /etc/vrfb-ems" in uninstall.stdout
     assert sorted(p.name for p in Path("/etc").iterdir()) == before
-    bad = subprocess.run(["bash", str(script), "--nope"], capture_output=True, text=True, timeout=60, check=False)
+    bad = subprocess.run(
+        ["bash", str(script), "--nope"], capture_output=True, text=True, timeout=60, check=False
+    )
     assert bad.returncode == 2 and "--nope" in bad.stderr

@@ -92,8 +92,16 @@ def writers() -> Iterator[list[TelemetryWriter]]:
 
 def row(k: int, **kw: Any) -> CycleRow:
     base: dict[str, Any] = dict(
-        t_utc=T0 + 2.0 * k, pv_w=1000.0 + k, load_w=800.0, grid_w=-200.0, battery_cmd_w=0.0,
-        battery_w=0.0, soc=0.5, mode="scm", reason="none", faults=(),
+        t_utc=T0 + 2.0 * k,
+        pv_w=1000.0 + k,
+        load_w=800.0,
+        grid_w=-200.0,
+        battery_cmd_w=0.0,
+        battery_w=0.0,
+        soc=0.5,
+        mode="scm",
+        reason="none",
+        faults=(),
     )
     base.update(kw)
     return CycleRow(**base)
@@ -102,14 +110,18 @@ def row(k: int, **kw: Any) -> CycleRow:
 # --- the writer ----------------------------------------------------------------------------------------
 
 
-def test_rows_equal_cycles_of_the_control_loop_with_every_record_field(tmp_path: Path, writers: list[TelemetryWriter]) -> None:
+def test_rows_equal_cycles_of_the_control_loop_with_every_record_field(
+    tmp_path: Path, writers: list[TelemetryWriter]
+) -> None:
     config = still_fakes(Config())
     writer = TelemetryWriter.from_config(config, tmp_path / "data")
     writers.append(writer)
     clock = FakeClock()
     pv, grid, inv = FakeMeter(clock, 1000.0), FakeMeter(clock, 500.0), FakeInverter(clock, soc=0.45)
     inv.available_charge_w, inv.available_discharge_w = 4000.0, 4500.0
-    loop = ControlLoop(config, pv_meter=pv, grid_meter=grid, inverter=inv, clock=clock, sinks=[TelemetrySink(writer)])
+    loop = ControlLoop(
+        config, pv_meter=pv, grid_meter=grid, inverter=inv, clock=clock, sinks=[TelemetrySink(writer)]
+    )
     asyncio.run(loop.run(asyncio.Event(), max_cycles=25))
     grid.fail = True  # a faulty cycle is a row too, with its faults
     asyncio.run(loop.run(asyncio.Event(), max_cycles=30))
@@ -164,7 +176,9 @@ def test_rows_are_batched_and_close_writes_everything(tmp_path: Path) -> None:
     assert writer.dropped_rows == 1
 
 
-def test_a_full_batch_is_written_without_waiting_for_the_interval(tmp_path: Path, writers: list[TelemetryWriter]) -> None:
+def test_a_full_batch_is_written_without_waiting_for_the_interval(
+    tmp_path: Path, writers: list[TelemetryWriter]
+) -> None:
     path = tmp_path / "t.sqlite"
     writer = TelemetryWriter(path, flush_interval_s=3600.0, batch_rows=100)
     writers.append(writer)
@@ -174,11 +188,18 @@ def test_a_full_batch_is_written_without_waiting_for_the_interval(tmp_path: Path
     assert count_rows(path) == 100
 
 
-def test_a_locked_database_keeps_rows_queued_and_writes_them_after(tmp_path: Path, writers: list[TelemetryWriter]) -> None:
+def test_a_locked_database_keeps_rows_queued_and_writes_them_after(
+    tmp_path: Path, writers: list[TelemetryWriter]
+) -> None:
     path = tmp_path / "t.sqlite"
     logger = RecordingLogger()
     writer = TelemetryWriter(
-        path, flush_interval_s=0.01, busy_timeout_s=0.05, retry_initial_s=0.02, retry_max_s=0.05, logger=logger
+        path,
+        flush_interval_s=0.01,
+        busy_timeout_s=0.05,
+        retry_initial_s=0.02,
+        retry_max_s=0.05,
+        logger=logger,
     )
     writers.append(writer)
     other = sqlite3.connect(path, isolation_level=None)
@@ -190,8 +211,19 @@ def test_a_locked_database_keeps_rows_queued_and_writes_them_after(tmp_path: Pat
         assert wait_until(lambda: writer.failing)
         assert not writer.flush(timeout_s=0.3)  # cannot be written now: False, the rows stay queued
         record = CycleRecord(
-            t_utc=T0 + 20.0, pv_w=1.0, load_w=2.0, grid_w=1.0, battery_cmd_w=0.0, battery_w=0.0, soc=0.5,
-            mode="scm", reason="none", ramp_violation=False, ramp_controlled=False, faults=(), cycle_ms=1.0,
+            t_utc=T0 + 20.0,
+            pv_w=1.0,
+            load_w=2.0,
+            grid_w=1.0,
+            battery_cmd_w=0.0,
+            battery_w=0.0,
+            soc=0.5,
+            mode="scm",
+            reason="none",
+            ramp_violation=False,
+            ramp_controlled=False,
+            faults=(),
+            cycle_ms=1.0,
         )
         sink.cycle(record, None, False)  # what the loop calls: queued, nothing raised
         assert writer.queue_length == 11
@@ -210,8 +242,13 @@ def test_the_queue_is_bounded_while_the_disk_fails(tmp_path: Path, writers: list
     path = tmp_path / "t.sqlite"
     logger = RecordingLogger()
     writer = TelemetryWriter(
-        path, flush_interval_s=0.01, busy_timeout_s=0.05, retry_initial_s=0.02, retry_max_s=0.05,
-        max_queue_rows=5, logger=logger,
+        path,
+        flush_interval_s=0.01,
+        busy_timeout_s=0.05,
+        retry_initial_s=0.02,
+        retry_max_s=0.05,
+        max_queue_rows=5,
+        logger=logger,
     )
     writers.append(writer)
     other = sqlite3.connect(path, isolation_level=None)
@@ -237,7 +274,9 @@ def test_a_database_that_cannot_be_opened_fails_at_start(tmp_path: Path) -> None
         TelemetryWriter(tmp_path / "junk.sqlite")
 
 
-def test_a_non_finite_timestamp_is_refused_with_a_clear_error(tmp_path: Path, writers: list[TelemetryWriter]) -> None:
+def test_a_non_finite_timestamp_is_refused_with_a_clear_error(
+    tmp_path: Path, writers: list[TelemetryWriter]
+) -> None:
     writer = TelemetryWriter(tmp_path / "t.sqlite")
     writers.append(writer)
     with pytest.raises(ValueError, match="t_utc"):
@@ -275,7 +314,9 @@ def test_retention_comes_from_the_configuration(tmp_path: Path, writers: list[Te
     assert read_meta(tmp_path / "telemetry.sqlite")["retention_days"] == "2.0"
 
 
-def test_retention_measures_age_from_the_newest_row_on_a_simulated_clock(tmp_path: Path, writers: list[TelemetryWriter]) -> None:
+def test_retention_measures_age_from_the_newest_row_on_a_simulated_clock(
+    tmp_path: Path, writers: list[TelemetryWriter]
+) -> None:
     """A HIL run replaying 2018 keeps its rows; only rows older than the newest by the retention go."""
     path = tmp_path / "t.sqlite"
     writer = TelemetryWriter(path, retention_days=1.0)  # the real wall clock: years after T0
@@ -317,15 +358,19 @@ def test_step_durations_do_not_bridge_a_gap() -> None:
 
 
 def test_ramp_segments_skip_gaps_and_overruns_and_follow_a_period_edit() -> None:
-    t = np.concatenate([
-        T0 + 2.0 * np.arange(6),                 # rows 0..5 at 2 s
-        T0 + 14.0 + 2.0 * np.arange(3),          # an overrun skipped one slot (10 -> 14 s), rows 6..8
-        T0 + 3600.0 + 2.0 * np.arange(3),        # a gap, rows 9..11
-        T0 + 3604.5 + 0.5 * np.arange(5),        # the period edited to 0.5 s, rows 12..16
-    ])
+    t = np.concatenate(
+        [
+            T0 + 2.0 * np.arange(6),  # rows 0..5 at 2 s
+            T0 + 14.0 + 2.0 * np.arange(3),  # an overrun skipped one slot (10 -> 14 s), rows 6..8
+            T0 + 3600.0 + 2.0 * np.arange(3),  # a gap, rows 9..11
+            T0 + 3604.5 + 0.5 * np.arange(5),  # the period edited to 0.5 s, rows 12..16
+        ]
+    )
     assert ramp_segments(t, 2.0) == [(0, 6, 2.0), (6, 9, 2.0), (9, 12, 2.0), (11, 17, 0.5)]
     assert ramp_segments(t[:1], 2.0) == []
-    assert ramp_segments(T0 + 2.0 * np.arange(4) + np.array([0.0, 0.004, -0.003, 0.001]), 2.0) == [(0, 4, 2.0)]
+    assert ramp_segments(T0 + 2.0 * np.arange(4) + np.array([0.0, 0.004, -0.003, 0.001]), 2.0) == [
+        (0, 4, 2.0)
+    ]
 
 
 # --- the KPI command -----------------------------------------------------------------------------------
@@ -339,27 +384,44 @@ def synthetic(n: int, seed: int) -> dict[str, np.ndarray]:
     bat = np.clip(load - pv + rng.normal(0.0, 50.0, n), -5000.0, 5000.0)
     soc = np.clip(0.4 - np.cumsum(bat) * 2.0 / 3600.0 / 66500.0, 0.0, 1.0)
     return {
-        "pv_w": pv, "load_w": load, "battery_w": bat, "grid_w": load - pv - bat, "soc": soc,
-        "ramp_controlled": rng.random(n) < 0.5, "mode": np.where(rng.random(n) < 0.3, "ramp", "scm"),
+        "pv_w": pv,
+        "load_w": load,
+        "battery_w": bat,
+        "grid_w": load - pv - bat,
+        "soc": soc,
+        "ramp_controlled": rng.random(n) < 0.5,
+        "mode": np.where(rng.random(n) < 0.3, "ramp", "scm"),
     }
 
 
 def write_db(path: Path, t: np.ndarray, d: dict[str, np.ndarray]) -> None:
     with TelemetryWriter(path, meta=config_meta(Config())) as writer:
         for k in range(t.size):
-            writer.append(CycleRow(
-                t_utc=float(t[k]), pv_w=float(d["pv_w"][k]), load_w=float(d["load_w"][k]),
-                grid_w=float(d["grid_w"][k]), battery_cmd_w=float(d["battery_w"][k]),
-                battery_w=float(d["battery_w"][k]), soc=float(d["soc"][k]), mode=str(d["mode"][k]),
-                reason="none", ramp_controlled=bool(d["ramp_controlled"][k]),
-                ramp_violation=False,
-            ))
+            writer.append(
+                CycleRow(
+                    t_utc=float(t[k]),
+                    pv_w=float(d["pv_w"][k]),
+                    load_w=float(d["load_w"][k]),
+                    grid_w=float(d["grid_w"][k]),
+                    battery_cmd_w=float(d["battery_w"][k]),
+                    battery_w=float(d["battery_w"][k]),
+                    soc=float(d["soc"][k]),
+                    mode=str(d["mode"][k]),
+                    reason="none",
+                    ramp_controlled=bool(d["ramp_controlled"][k]),
+                    ramp_violation=False,
+                )
+            )
 
 
 def kpi_cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "controller.cli", "kpi", *args],
-        cwd=REPO, capture_output=True, text=True, timeout=120, check=False,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
     )
 
 
@@ -380,8 +442,13 @@ def counts_of(d: dict[str, np.ndarray], lo: int, hi: int, step_s: float = 2.0) -
     part = slice(lo, hi)
     n = hi - lo
     return ramps.count_ramps(
-        d["pv_w"][part], step_s, cfg.site.pv.nameplate_w, cfg.setpoints.ramp_limit_pct_per_min,
-        grid_w=d["grid_w"][part], battery_w=d["battery_w"][part], load_w=d["load_w"][part],
+        d["pv_w"][part],
+        step_s,
+        cfg.site.pv.nameplate_w,
+        cfg.setpoints.ramp_limit_pct_per_min,
+        grid_w=d["grid_w"][part],
+        battery_w=d["battery_w"][part],
+        load_w=d["load_w"][part],
         charge_avail_w=np.full(n, cfg.battery.charge_power_max_w),
         discharge_avail_w=np.full(n, cfg.battery.discharge_power_max_w),
         standby_w=cfg.battery.standby_w,
@@ -392,7 +459,9 @@ def counts_of(d: dict[str, np.ndarray], lo: int, hi: int, step_s: float = 2.0) -
 def expected_kpis(d: dict[str, np.ndarray], dt_s: Any, counts: ramps.RampCounts) -> dict[str, Any]:
     cfg = Config()
     stored = (float(d["soc"][-1]) - float(d["soc"][0])) * cfg.battery.capacity_wh
-    return compute_kpis(d["pv_w"], d["load_w"], d["battery_w"], dt_s, ramps=counts, stored_energy_change_wh=stored)
+    return compute_kpis(
+        d["pv_w"], d["load_w"], d["battery_w"], dt_s, ramps=counts, stored_energy_change_wh=stored
+    )
 
 
 def test_kpi_cli_gives_the_kpis_of_compute_kpis_on_the_same_arrays(tmp_path: Path) -> None:
@@ -428,7 +497,9 @@ def test_kpi_cli_window_and_a_gap_while_the_daemon_was_down(tmp_path: Path) -> N
     assert done.returncode == 0, done.stderr
     got = json.loads(done.stdout)
     assert_same_kpis(got, expected)
-    assert got["energy_wh"]["E_load"] == pytest.approx(float(np.sum(np.maximum(d["load_w"], 0))) * 2.0 / 3600.0)
+    assert got["energy_wh"]["E_load"] == pytest.approx(
+        float(np.sum(np.maximum(d["load_w"], 0))) * 2.0 / 3600.0
+    )
     assert got["meta"]["gaps"] == 1 and got["meta"]["gap_s"] == pytest.approx(5402.0)
 
     # A window: rows 100 .. 999 only (ISO times, the end excluded).

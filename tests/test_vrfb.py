@@ -88,7 +88,9 @@ def test_stored_energy_is_the_ocv_integral(model: VrfbModel) -> None:
 
 def test_useful_capacity_matches_the_paper(model: VrfbModel) -> None:
     # 2.5 kW DC (half the rated power) over the 85 % depth of discharge the site uses
-    soc, e_ac_wh = _run(model, P.capacity_test_soc_high, P.capacity_test_power_w * ETA, P.capacity_test_soc_low)
+    soc, e_ac_wh = _run(
+        model, P.capacity_test_soc_high, P.capacity_test_power_w * ETA, P.capacity_test_soc_low
+    )
     e_dc_wh = e_ac_wh / ETA
     assert e_dc_wh == pytest.approx(PAPER_CAPACITY_WH, rel=0.02)
     assert P.capacity_test_soc_high - P.capacity_test_soc_low == pytest.approx(0.85)
@@ -375,7 +377,9 @@ def test_an_undeliverable_capacity_test_is_refused() -> None:
         (0.5, 100.0, math.inf, "duration must be a finite number of s >= 0"),
     ],
 )
-def test_bad_model_input_is_refused(model: VrfbModel, soc: float, cmd: float, dt: float, message: str) -> None:
+def test_bad_model_input_is_refused(
+    model: VrfbModel, soc: float, cmd: float, dt: float, message: str
+) -> None:
     with pytest.raises(ValueError, match=re.escape(message)):
         model.advance(soc, cmd, dt)
 
