@@ -61,11 +61,11 @@ _CODE = _number(lambda v: int(v, 0), 0, 255, "an exception code such as 4 or 0x0
 
 def _hil_clock(text: str) -> str:
     """stepped, realtime or accelerated:N with N in the plant's range (checked here: one line, exit 2)."""
-    from simulator.plant.clock import ClockError, ClockSpec
+    from controller.timeutil import ClockKind, ClockSpec, ClockSpecError
 
     try:
-        ClockSpec.parse(text)
-    except ClockError as exc:
+        ClockSpec.parse(text, (ClockKind.STEPPED, ClockKind.REALTIME, ClockKind.ACCELERATED))
+    except ClockSpecError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return text
 
@@ -289,8 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--clock",
         default="system",
-        metavar="system|plant-stepped|accelerated:N",
-        help="system (production); plant-stepped: the software plant sets the pace; accelerated:N",
+        metavar="system|stepped|accelerated:N",
+        help="system (production); stepped: the software plant sets the pace; accelerated:N",
     )
     p.add_argument("--start", type=_instant("--start"), metavar="ISO", help="accelerated clock: the start")
     p.add_argument("--max-cycles", type=_COUNT, metavar="N", help="stop after N cycles")

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import datetime as dt
 import enum
 import math
-import zoneinfo
 from dataclasses import dataclass
 from typing import Any
 
@@ -15,6 +13,7 @@ import numpy.typing as npt
 from config.schema import Battery, Config, Setpoints, Site, Strategy
 from controller import core
 from controller.jit import COMPILED
+from controller.timeutil import seconds_of_day
 
 
 class Mode(enum.IntEnum):
@@ -168,17 +167,13 @@ class Decision:
         return ref if math.isfinite(ref) else None
 
 
-def _seconds(t: dt.time) -> float:
-    return float(t.hour * 3600 + t.minute * 60 + t.second)
-
-
 def setpoint_record(setpoints: Setpoints, battery: Battery, site: Site) -> core.Record:
     """Flatten the validated configuration into the core's setpoint record."""
     sp = core.new_setpoints()
     r = sp[0]
     nc = setpoints.night_charge
     rc = setpoints.ramp_control
-    decision_s = _seconds(nc.decision_time)
+    decision_s = seconds_of_day(nc.decision_time)
     r["strategy"] = STRATEGY_CODES[setpoints.strategy]
     r["ramp_method"] = METHOD_CODES[rc.method]
     r["nameplate_w"] = site.pv.nameplate_w
@@ -194,8 +189,8 @@ def setpoint_record(setpoints: Setpoints, battery: Battery, site: Site) -> core.
     r["night_power_w"] = math.nan if nc.power_w == "auto" else nc.power_w
     r["night_ac_wh_per_soc"] = battery.charge_ac_wh_per_soc
     r["night_decision_s"] = decision_s
-    r["night_start_s"] = (_seconds(nc.start_time) - decision_s) % 86400
-    r["night_end_s"] = (_seconds(nc.end_time) - decision_s) % 86400
+    r["night_start_s"] = (seconds_of_day(nc.start_time) - decision_s) % 86400
+    r["night_end_s"] = (seconds_of_day(nc.end_time) - decision_s) % 86400
     r["night_target_soc"] = nc.target_soc
     r["low_soc_trigger"] = math.nan if nc.low_soc_trigger is None else nc.low_soc_trigger
     r["fallback_w"] = setpoints.fallback_power_w
@@ -252,21 +247,3 @@ def decide(
         clipped=bool(flags & core.FLAG_CLIPPED),
         state=successor,
     )
-
-
-def local_seconds(t: dt.datetime, tz: zoneinfo.ZoneInfo) -> float:
-    """An aware instant as the core's local wall-clock seconds (see `controller.core`)."""
-    if t.tzinfo is None:
-        raise ValueError("local_seconds needs an aware datetime")
-    offset = t.astimezone(tz).utcoffset()
-    assert offset is not None
-    return t.timestamp() + offset.total_seconds()
-
-
-def night_date(t_local_s: float, sp: Any) -> dt.date:
-    """The local date whose decision time opens the night that `t_local_s` belongs to.
-
-    This is the date whose forecast the core's `forecast_cloudy` input must describe.
-    """
-    since = t_local_s - float(sp[0].night_decision_s)
-    return dt.date(1970, 1, 1) + dt.timedelta(days=math.floor(since / 86400.0))

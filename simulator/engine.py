@@ -25,11 +25,12 @@ import numpy.typing as npt
 from config.schema import Config, Strategy
 from controller import core
 from controller.decision import CoreState, setpoint_record
+from controller.timeutil import EPOCH, OFFSET_STEP_S, local_days, night_calendar, offset_calendar
 from simulator import vrfb
 from simulator.profiles import Profiles
 
 F64 = npt.NDArray[np.float64]
-Calendar = tuple[int, npt.NDArray[Any]]  # (first hour or night since the epoch, one value per hour or night)
+Calendar = tuple[int, npt.NDArray[Any]]  # (first quarter hour or night since the epoch, one value each)
 
 CHUNK_STEPS = 43_200  # one simulated day at 2 s: the unit of progress reporting
 
@@ -75,8 +76,8 @@ def _simulate(
     standby = tables[0, vrfb.H_STANDBY_W]
     metered = vrfb.idle_or(p_inverter) - standby  # what the inverter's meter reads at the first step
     for k in range(start, stop):
-        hour = int(math.floor(t_utc[k] / 3600.0))  # noqa: RUF046 - an int index in numba too
-        t_local = t_utc[k] + offset_table[hour - offset_first]
+        quarter = int(math.floor(t_utc[k] / OFFSET_STEP_S))  # noqa: RUF046 - an int index in numba too
+        t_local = t_utc[k] + offset_table[quarter - offset_first]
         night = int(math.floor((t_local - decision_s) / 86400.0))  # noqa: RUF046
         cloudy = night_table[night - night_first]
         p_charge, p_discharge = vrfb.available_power(soc, tables)
@@ -231,46 +232,6 @@ class RunResult:
         return np.asarray((self.flags & core.FLAG_RAMP_CONTROLLED) != 0, dtype=np.bool_)
 
 
-def offset_calendar(t_utc: F64, tz: dt.tzinfo) -> Calendar:
-    """The UTC offset in force [s] for every hour that `t_utc` spans: (first hour since the epoch, table)."""
-    if len(t_utc) == 0:
-        return 0, np.zeros(1)
-    first, last = math.floor(t_utc.min() / 3600.0), math.floor(t_utc.max() / 3600.0)
-    table = np.empty(last - first + 1)
-    for i in range(len(table)):
-        instant = dt.datetime.fromtimestamp((first + i) * 3600.0, tz=dt.UTC)
-        offset = instant.astimezone(tz).utcoffset()
-        table[i] = offset.total_seconds() if offset is not None else 0.0
-    return first, table
-
-
-def night_calendar(t_utc: F64, offsets: Calendar, sp: core.Record, forecast: Forecast) -> Calendar:
-    """The core's `forecast_cloudy` input for every night that `t_utc` spans (named by the local date of
-    its decision time): 1 cloudy, 0 not, -1 no forecast. (first night since the epoch, table)."""
-    if len(t_utc) == 0:
-        return 0, np.full(1, -1, dtype=np.int64)
-    _, table = offsets
-    decision_s = float(sp[0]["night_decision_s"])
-    lo, hi = float(t_utc.min()) + table.min(), float(t_utc.max()) + table.max()
-    first = math.floor((lo - decision_s) / 86400.0)
-    last = math.floor((hi - decision_s) / 86400.0)
-    epoch = dt.date(1970, 1, 1)
-    nights = np.full(last - first + 1, -1, dtype=np.int64)
-    for i in range(len(nights)):
-        cloudy = forecast.cloudy.get(epoch + dt.timedelta(days=first + i))
-        if cloudy is not None:
-            nights[i] = 1 if cloudy else 0
-    return first, nights
-
-
-def local_offsets_s(t_utc: F64, tz: dt.tzinfo) -> F64:
-    """UTC offset in force at each instant [s] (daylight saving safe)."""
-    first, table = offset_calendar(t_utc, tz)
-    if len(t_utc) == 0:
-        return np.zeros(0)
-    return table[(np.floor(t_utc / 3600.0) - first).astype(np.int64)]
-
-
 @functools.lru_cache(maxsize=8)
 def battery_model(params: vrfb.VrfbParams) -> vrfb.VrfbModel:
     """The VRFB model of these parameters; its tables are built once per process (they are read-only)."""
@@ -300,7 +261,7 @@ def simulate(
     n = len(profiles.t_utc)
     t_utc = np.ascontiguousarray(profiles.t_utc, dtype=np.float64)
     offsets = offset_calendar(t_utc, config.site.tz)
-    nights = night_calendar(t_utc, offsets, sp, forecast)
+    nights = night_calendar(t_utc, offsets, float(sp[0].night_decision_s), dict(forecast.cloudy))
     state = CoreState.fresh(setpoints.moving_average_samples)
     out_cmd, out_battery, out_soc = np.empty(n), np.empty(n), np.empty(n)
     out_mode, out_flags = np.empty(n, dtype=np.int8), np.empty(n, dtype=np.int8)
@@ -363,10 +324,8 @@ def nights_charged(result: RunResult, tz: dt.tzinfo) -> list[dt.date]:
     charging = result.mode == core.MODE_NIGHT_CHARGE
     if not charging.any():
         return []
-    t = result.t_utc[charging]
-    t_local = t + local_offsets_s(t, tz)
-    days = np.unique(np.floor(t_local / 86400.0).astype(np.int64))
-    return [dt.date(1970, 1, 1) + dt.timedelta(days=int(d)) for d in days]
+    days = np.unique(local_days(result.t_utc[charging], tz))
+    return [EPOCH + dt.timedelta(days=int(d)) for d in days]
 
 
 def finite_or_none(x: float) -> float | None:

@@ -248,7 +248,7 @@ def _status_line(state: dict[str, Any], tz: dt.tzinfo) -> str:
 def _clock_args(clock: str, start_iso: str) -> tuple[list[str], list[str]]:
     """(plant args, daemon args) for a HIL clock."""
     if clock == "stepped":
-        return ["--clock", "stepped"], ["--clock", "plant-stepped"]
+        return ["--clock", "stepped"], ["--clock", "stepped"]
     if clock == "realtime":
         return ["--clock", "realtime"], ["--clock", "accelerated:1", "--start", start_iso]
     if clock.startswith("accelerated:"):

@@ -18,10 +18,9 @@ from controller.decision import (
     NightPhase,
     Reason,
     decide,
-    local_seconds,
-    night_date,
     setpoint_record,
 )
+from controller.timeutil import night_date
 
 NOON = 17532 * 86400.0 + 12 * 3600.0  # 2018-01-01 12:00 local
 NAMEPLATE = 6740.0
@@ -315,17 +314,7 @@ def test_window_across_midnight() -> None:
     assert d.mode is Mode.NIGHT_CHARGE
     d = decide(Measurements(0.0, 500.0, 0.3), d.state, sp, _night_t(4, 59, day=1), True)
     assert d.mode is Mode.NIGHT_CHARGE
-    assert night_date(_night_t(4, 59, day=1), sp) == dt.date(2018, 1, 1)
-
-
-def test_local_seconds_follow_daylight_saving() -> None:
-    tz = Site().tz
-    winter = dt.datetime(2026, 1, 5, 1, 30, tzinfo=dt.UTC)
-    summer = dt.datetime(2026, 7, 5, 0, 30, tzinfo=dt.UTC)  # 01:30 local (UTC+1)
-    assert local_seconds(winter, tz) % 86400 == 5400
-    assert local_seconds(summer, tz) % 86400 == 5400
-    with pytest.raises(ValueError):
-        local_seconds(dt.datetime(2026, 1, 5), tz)
+    assert night_date(_night_t(4, 59, day=1), float(sp[0].night_decision_s)) == dt.date(2018, 1, 1)
 
 
 def test_garbage_numbers_are_not_trusted() -> None:

@@ -112,7 +112,7 @@ async def daemon(
     try:
         proc = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "controller.cli", "run", "--config", str(config_path),
-            "--clock", "plant-stepped", *args,
+            "--clock", "stepped", *args,
             stdout=log_fd, stderr=asyncio.subprocess.STDOUT, env=environ,
         )  # fmt: skip
     finally:
@@ -505,7 +505,7 @@ async def test_no_plant_to_step_the_clock_is_a_one_line_start_error(tmp_path: Pa
         encoding="utf-8",
     )
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "controller.cli", "run", "--config", str(cfg), "--clock", "plant-stepped",
+        sys.executable, "-m", "controller.cli", "run", "--config", str(cfg), "--clock", "stepped",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
     )  # fmt: skip
     _, err = await proc.communicate()

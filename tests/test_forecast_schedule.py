@@ -19,6 +19,7 @@ from apscheduler.triggers.cron import CronTrigger
 
 from config.schema import Config
 from controller import decision as core_api
+from controller import timeutil
 from controller.daemon.forecast import (
     DECISIONS_FILE,
     KEEP_DECISIONS,
@@ -231,8 +232,8 @@ async def test_restart_during_a_night_charge_resumes_it(ipma_server: IpmaServer,
     assert [e["event"] for e in logs] == ["forecast.restored"]
 
     sp = core_api.config_setpoint_record(config)
-    t_local = core_api.local_seconds(now, LISBON)
-    night = core_api.night_date(t_local, sp)
+    t_local = timeutil.local_seconds(now, LISBON)
+    night = timeutil.night_date(t_local, float(sp[0].night_decision_s))
     assert night == NIGHT and second.cloudy_for(night) is True
     # the core starts afresh after the restart, too; at 03:00 it charges straight away
     fresh = core_api.CoreState.fresh(config.setpoints.moving_average_samples)

@@ -23,7 +23,7 @@ from controller.daemon.clock import PlantSteppedClock
 from drivers.codec import decode, decode_scale_factor, encode
 from drivers.registermap import Register, load_register_map, map_names
 from simulator.plant import ControlClient, ControlError, Plant, PlantError
-from simulator.plant.clock import ClockError, ClockSpec
+from simulator.plant.clock import ClockSpecError, plant_clock
 from simulator.plant.devices import DeviceRegisters
 from simulator.plant.testing import flat_profiles, ramp_profiles
 from simulator.plant.truth import COLUMNS, read_truth
@@ -394,8 +394,8 @@ async def test_tick_needs_the_stepped_clock() -> None:
 @pytest.mark.parametrize(("clock", "message"), [("fast", "unknown clock"), ("accelerated:-2", "positive"),
                                                 ("accelerated:x", "positive")])  # fmt: skip
 def test_bad_clock_is_refused(clock: str, message: str) -> None:
-    with pytest.raises(ClockError, match=message):
-        ClockSpec.parse(clock)
+    with pytest.raises(ClockSpecError, match=message):
+        plant_clock(clock)
 
 
 def test_start_outside_the_profiles_is_refused() -> None:

@@ -13,7 +13,7 @@ import pytest
 from config.schema import Setpoints, Site
 from controller import ramps
 from simulator import profiles as P
-from simulator.profiles import ProfileError, Profiles
+from simulator.profiles import ProfileError, Profiles, demo
 
 DATA = Path(__file__).parent / "data"
 HOPE = DATA / "hope_melpitz_2013-09-08_1s_ghi.csv"
@@ -283,7 +283,7 @@ def test_demo_week_is_seven_days_at_2_s_within_the_nameplate() -> None:
     assert week.tz == "Europe/Lisbon"
     assert week.load_w.min() > 0
     assert week.load_kwh / week.pv_kwh == pytest.approx(2.7, abs=0.1)  # the paper's SCR / SSR
-    assert P.DEMO_PV_FILE.stat().st_size < 300_000
+    assert demo.DEMO_PV_FILE.stat().st_size < 300_000
 
 
 def test_demo_week_ramp_variability_is_of_the_papers_order() -> None:

@@ -3,7 +3,6 @@ embedded demo week and on real measured irradiance, and the files each run write
 
 from __future__ import annotations
 
-import datetime as dt
 import json
 from pathlib import Path
 from typing import Any
@@ -15,7 +14,7 @@ import pytest
 from config import Strategy, load_config
 from controller import core, ramps
 from controller.cli import main
-from simulator.engine import Forecast, local_offsets_s, simulate
+from simulator.engine import Forecast, simulate
 from simulator.profiles import Profiles, demo_weather_path, read_weather_file
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -171,13 +170,6 @@ def test_the_simulator_runs_the_cores_decision_step_by_step() -> None:
     assert r.battery_cmd_w[0] == pytest.approx(3000.0)
     assert np.all(np.diff(r.soc) <= 0.0)  # discharging only
     assert r.soc[-1] < r.soc[0]
-
-
-def test_local_offsets_follow_daylight_saving() -> None:
-    tz = load_config().site.tz  # Europe/Lisbon: UTC+0 in winter, UTC+1 from the last Sunday of March
-    before = dt.datetime(2018, 3, 25, 0, 30, tzinfo=dt.UTC).timestamp()
-    after = dt.datetime(2018, 3, 25, 1, 30, tzinfo=dt.UTC).timestamp()
-    assert local_offsets_s(np.array([before, after]), tz).tolist() == [0.0, 3600.0]
 
 
 def test_a_changed_core_or_model_drops_the_simulators_cached_machine_code(tmp_path: Path) -> None:

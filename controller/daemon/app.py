@@ -9,7 +9,7 @@ READY=1. Each cycle: take a valid live edit, run the forecast job when a simulat
 read-decide-write, record. SIGTERM or SIGINT: finish the cycle, command the shutdown setpoint, flush the
 telemetry, close everything, send STOPPING=1, exit 0. SIGHUP: re-read the configuration file now.
 
-The clock is the system clock in production; `--clock plant-stepped` lets the software plant set the pace
+The clock is the system clock in production; `--clock stepped` lets the software plant set the pace
 (deterministic hardware-in-the-loop runs) and `--clock accelerated:N` runs time N times faster.
 """
 
@@ -37,7 +37,7 @@ from controller.daemon.config_watch import ConfigWatcher
 from controller.daemon.forecast import ForecastDecision, ForecastService
 from controller.daemon.loop import ControlLoop, CycleRecord, Sink
 from controller.decision import Decision
-from controller.timeutil import parse_instant
+from controller.timeutil import ClockKind, ClockSpec, ClockSpecError, parse_instant
 
 log = structlog.get_logger("vrfb_ems.daemon")
 
@@ -46,50 +46,36 @@ STOP_DEADLINE_S = 25.0  # the process ends this long after a stop request at the
 STOP_TASKS_TIMEOUT_S = 2.0
 
 
-ACCELERATION_MIN, ACCELERATION_MAX = 1e-3, 1e6  # beyond: time that stands still or overflows
-
-
-class ClockSpecError(ValueError):
-    """A `--clock` value that is not system, plant-stepped or accelerated:N."""
+DAEMON_CLOCKS = (ClockKind.SYSTEM, ClockKind.ACCELERATED, ClockKind.STEPPED)
 
 
 @dataclass(frozen=True)
 class RunOptions:
     """How this run is driven: which clock, and when to stop on its own (tests, HIL, demo)."""
 
-    clock: str = "system"  # system | plant-stepped | accelerated:N
+    clock: str = "system"  # system | stepped (the plant's ticks) | accelerated:N
     origin_utc: float | None = None  # accelerated: the instant the clock starts at (default: now)
     max_cycles: int | None = None
     until_utc: float | None = None  # stop at the first cycle at or after this instant
 
 
-def parse_clock(spec: str) -> tuple[str, float]:
-    """`system`, `plant-stepped` or `accelerated:N` -> (kind, factor)."""
-    kind, _, arg = spec.partition(":")
-    if kind in ("system", "plant-stepped") and not arg:
-        return kind, 1.0
-    if kind == "accelerated":
-        try:
-            factor = float(arg)
-        except ValueError:
-            factor = 0.0
-        if ACCELERATION_MIN <= factor <= ACCELERATION_MAX:
-            return kind, factor
-        raise ClockSpecError(
-            f"--clock accelerated:N needs a positive factor N from {ACCELERATION_MIN:g} to "
-            f"{ACCELERATION_MAX:g}, got {arg[:20]!r}"
-        )
-    raise ClockSpecError(f"--clock: expected system, plant-stepped or accelerated:N, got {spec[:40]!r}")
+def parse_clock(spec: str) -> ClockSpec:
+    """The daemon's `--clock`: ``system``, ``stepped`` (the software plant's ticks; ``plant-stepped`` is
+    accepted too) or ``accelerated:N``."""
+    try:
+        return ClockSpec.parse(spec, DAEMON_CLOCKS)
+    except ClockSpecError as exc:
+        raise ClockSpecError(f"--clock: {exc}") from None
 
 
 def make_clock(config: Config, options: RunOptions) -> Clock:
-    kind, factor = parse_clock(options.clock)
-    if kind == "plant-stepped":
+    spec = parse_clock(options.clock)
+    if spec.kind is ClockKind.STEPPED:
         plant = config.plant
         return PlantSteppedClock(plant.gateway_host, plant.control_port, config.setpoints.control_period_s)
-    if kind == "accelerated":
+    if spec.kind is ClockKind.ACCELERATED:
         origin = options.origin_utc if options.origin_utc is not None else dt.datetime.now(dt.UTC).timestamp()
-        return AcceleratedClock(factor, origin)
+        return AcceleratedClock(spec.factor, origin)
     return SystemClock()
 
 

@@ -1,4 +1,4 @@
-"""Clocks for the control loop: the system clock, an accelerated clock, and a plant-stepped clock.
+"""Clocks for the control loop: the system clock, an accelerated clock, and the plant's stepped clock.
 
 The loop schedules its cycles on `monotonic()` and stamps them with `time()` (UTC seconds); tests, the
 demo and hardware-in-the-loop runs give it another clock instead of patching time.

@@ -35,10 +35,9 @@ from controller.decision import (
     Measurements,
     core_setpoints,
     decide,
-    local_seconds,
-    night_date,
 )
 from controller.ramps import RampWatch
+from controller.timeutil import night_date, seconds_of_day, utc_offset_s
 from drivers.protocols import BatteryInverter, BatteryReading, MeterReading, PowerMeter
 
 log = structlog.get_logger("vrfb_ems.loop")
@@ -157,6 +156,7 @@ class ControlLoop:
         self._grid_check = _GridCheck()
         self.config = config
         self.sp = core_setpoints(config)
+        self._decision_s = seconds_of_day(config.setpoints.night_charge.decision_time)
         self.state = CoreState.fresh(config.setpoints.moving_average_samples)
         self.last_command_w: float = 0.0
         self._clock_failing = False
@@ -168,6 +168,7 @@ class ControlLoop:
         old_n = self.config.setpoints.moving_average_samples
         self.config = config
         self.sp = core_setpoints(config)
+        self._decision_s = seconds_of_day(config.setpoints.night_charge.decision_time)
         self.inverter.limits = CommandLimits.from_battery(config.battery)
         self.inverter.soc_max_age_s = config.daemon.stale_after_s
         new_n = config.setpoints.moving_average_samples
@@ -255,8 +256,8 @@ class ControlLoop:
         if pv_w is not None and grid_w is not None and battery_w is not None:
             load_w = grid_w + pv_w + battery_w
 
-        t_local = local_seconds(dt.datetime.fromtimestamp(t_utc, tz=dt.UTC), self.config.site.tz)
-        cloudy = self.forecast.cloudy_for(night_date(t_local, self.sp))
+        t_local = t_utc + utc_offset_s(t_utc, self.config.site.tz)
+        cloudy = self.forecast.cloudy_for(night_date(t_local, self._decision_s))
         measured = Measurements(pv_w, load_w, soc, p_ch, p_dis, battery_w)
         decision = decide(measured, self.state, self.sp, t_local, cloudy)
         self.state = decision.state

@@ -53,7 +53,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from config.schema import Site
-from simulator import profiles as P
+from simulator.profiles import csv_reader, demo
+from simulator.profiles import pv as pv_model
 
 FloatArray = NDArray[np.float64]
 
@@ -97,7 +98,7 @@ def _equation_of_time_min(day: dt.date) -> float:
 
 
 def _kstar(t: FloatArray, ghi: FloatArray, coords: dict[str, float], min_clear: float = 50.0) -> FloatArray:
-    clear, _, _ = P.clear_sky_irradiance(t, _site(coords))
+    clear, _, _ = pv_model.clear_sky_irradiance(t, _site(coords))
     with np.errstate(divide="ignore", invalid="ignore"):
         k = np.where(clear > min_clear, ghi / clear, np.nan)
     return k
@@ -113,7 +114,7 @@ def _variability(k: FloatArray, window: int = VARIABILITY_WINDOW_MIN) -> FloatAr
 
 def payerne_minutes(sources: Path) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Payerne: minute centres [s], k*, its local variability, and GHI [W/m2]."""
-    t, ghi = P.read_series_csv(sources / BSRN_FILE, "ghi")
+    t, ghi = csv_reader.read_series_csv(sources / BSRN_FILE, "ghi")
     centres = t + 30.0  # BSRN 1-min means, taken as centred in their minute
     k = _kstar(centres, ghi, PAYERNE)
     valid = np.isfinite(k)
@@ -123,7 +124,7 @@ def payerne_minutes(sources: Path) -> tuple[FloatArray, FloatArray, FloatArray, 
 
 def hope_residuals(sources: Path) -> tuple[dict[str, FloatArray], float, list[str]]:
     """HOPE: the 1-s residual of each sound sensor, the reference variability, the faulty sensors."""
-    table = P._open_csv(sources / HOPE_FILE, tz=None, max_gap_s=900.0)
+    table = csv_reader.open_csv(sources / HOPE_FILE, tz=None, max_gap_s=900.0)
     t = table.t_utc[:3600]
     minute_centres = t[::60] + 29.5
     residuals: dict[str, FloatArray] = {}
@@ -183,8 +184,8 @@ def build(
     """The demo week's AC PV power at 2 s [W] (int16) and its metadata."""
     source_days = SOURCE_DAYS if source_days is None else source_days
     site = Site.model_validate({})  # the reference site: Évora, 6.74 kWp, 35 deg, south
-    assert site.pv.nameplate_w == P.DEMO_NAMEPLATE_W
-    t = P.DEMO_START_UTC + np.arange(P.DEMO_SAMPLES, dtype=np.float64) * P.DEMO_PERIOD_S
+    assert site.pv.nameplate_w == demo.DEMO_NAMEPLATE_W
+    t = demo.DEMO_START_UTC + np.arange(demo.DEMO_SAMPLES, dtype=np.float64) * demo.DEMO_PERIOD_S
 
     centres, k_pay, v_pay, _ = payerne_minutes(sources)
     residuals, v_ref, faulty = hope_residuals(sources)
@@ -193,37 +194,37 @@ def build(
     # minute scale: Payerne k* and weight at the instant of equal true solar time
     k_min = np.empty_like(t)
     w = np.empty_like(t)
-    seconds_per_day = round(86400 / P.DEMO_PERIOD_S)
+    seconds_per_day = round(86400 / demo.DEMO_PERIOD_S)
     lon_shift_s = (site.longitude_deg - PAYERNE["longitude_deg"]) / 15.0 * 3600.0
     for day, source in source_days.items():
         evora = dt.date(2018, 1, day)
         src = dt.date.fromisoformat(source)
         eot_shift_s = (_equation_of_time_min(evora) - _equation_of_time_min(src)) * 60.0
         sl = slice((day - 1) * seconds_per_day, day * seconds_per_day)
-        since_midnight = t[sl] - P.DEMO_START_UTC - (day - 1) * 86400.0
+        since_midnight = t[sl] - demo.DEMO_START_UTC - (day - 1) * 86400.0
         src_midnight = dt.datetime(src.year, src.month, src.day, tzinfo=dt.UTC).timestamp()
         src_t = src_midnight + since_midnight + lon_shift_s + eot_shift_s
         k_min[sl] = np.interp(src_t, centres, k_pay)
         w[sl] = np.interp(src_t, centres, weight)
 
     # second scale: HOPE residuals, averaged over each 2-s step as the site's power meter reports it
-    timeline, order = residual_timeline(residuals, P.DEMO_DAYS * 86400, seed)
-    r = timeline.reshape(-1, round(P.DEMO_PERIOD_S)).mean(axis=1)
+    timeline, order = residual_timeline(residuals, demo.DEMO_DAYS * 86400, seed)
+    r = timeline.reshape(-1, round(demo.DEMO_PERIOD_S)).mean(axis=1)
     kstar = np.clip(k_min * (1.0 + w * (r - 1.0)), 0.0, None)
 
     # clear sky of Évora on a 60-s grid, interpolated to 2 s
-    coarse = P.DEMO_START_UTC + np.arange(0, P.DEMO_DAYS * 86400 + 60, 60, dtype=np.float64)
-    clear_coarse, _, _ = P.clear_sky_irradiance(coarse, site)
+    coarse = demo.DEMO_START_UTC + np.arange(0, demo.DEMO_DAYS * 86400 + 60, 60, dtype=np.float64)
+    clear_coarse, _, _ = pv_model.clear_sky_irradiance(coarse, site)
     ghi = kstar * np.interp(t, coarse, clear_coarse)
 
-    pv = P.pv_from_irradiance(t, ghi, site, temp_air=air_temperature(t))
+    pv = pv_model.pv_from_irradiance(t, ghi, site, temp_air=air_temperature(t))
     pv_int = np.round(pv).astype(np.int16)
     import pvlib
 
     meta: dict[str, object] = {
         "start": "2018-01-01T00:00:00Z",
-        "period_s": P.DEMO_PERIOD_S,
-        "nameplate_w": P.DEMO_NAMEPLATE_W,
+        "period_s": demo.DEMO_PERIOD_S,
+        "nameplate_w": demo.DEMO_NAMEPLATE_W,
         "unit": "W (AC, rounded)",
         "source_days": source_days,
         "weather_types": WEATHER_TYPES,
@@ -237,14 +238,14 @@ def build(
     return pv_int, meta
 
 
-def day_statistics(pv_w: FloatArray, period_s: float = P.DEMO_PERIOD_S) -> list[dict[str, float]]:
+def day_statistics(pv_w: FloatArray, period_s: float = demo.DEMO_PERIOD_S) -> list[dict[str, float]]:
     """Per demo day: energy [kWh], ramp violations (paper's definition, 10 %/min), sum of |dP| [kW]."""
     per_day = round(86400 / period_s)
     out = []
-    for d in range(P.DEMO_DAYS):
+    for d in range(demo.DEMO_DAYS):
         p = pv_w[d * per_day : (d + 1) * per_day]
         dp = np.diff(p)
-        rr = np.abs(dp) / P.DEMO_NAMEPLATE_W / (period_s / 60.0) * 100.0
+        rr = np.abs(dp) / demo.DEMO_NAMEPLATE_W / (period_s / 60.0) * 100.0
         out.append(
             {
                 "kwh": float(np.clip(p, 0, None).sum() * period_s / 3.6e6),
@@ -269,7 +270,7 @@ def list_days(sources: Path) -> None:
             - float(pvlib.solarposition.equation_of_time_spencer71(date.timetuple().tm_yday)) * 60.0
         )
         sel = np.abs(centres - noon) < CENTRAL_HOURS / 2 * 3600.0
-        clear, _, _ = P.clear_sky_irradiance(centres[sel], _site(PAYERNE))
+        clear, _, _ = pv_model.clear_sky_irradiance(centres[sel], _site(PAYERNE))
         index = np.nansum(ghi[sel]) / clear.sum()
         dk = np.diff(k[sel])
         print(f"{date}  {index:9.3f}  {np.sqrt(np.mean(dk**2)):6.3f}  {int(np.sum(np.abs(dk) > 0.1)):11d}")
@@ -285,9 +286,9 @@ def averaging_counts(pv_w: FloatArray) -> dict[int, int]:
 
     out = {}
     for window in PAPER_AVERAGING_COUNTS:
-        n = round(window / P.DEMO_PERIOD_S)
+        n = round(window / demo.DEMO_PERIOD_S)
         series = pv_w if n == 1 else ramps.moving_average(pv_w, n)
-        out[window] = ramps.count_violations(series, P.DEMO_PERIOD_S, P.DEMO_NAMEPLATE_W, 10.0, "paper")
+        out[window] = ramps.count_violations(series, demo.DEMO_PERIOD_S, demo.DEMO_NAMEPLATE_W, 10.0, "paper")
     return out
 
 
@@ -301,9 +302,9 @@ def weather_csv() -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sources", type=Path, default=SOURCES, help="folder of the source CSV files")
-    parser.add_argument("--out", type=Path, default=P.DEMO_PV_FILE, help="output .npz file")
+    parser.add_argument("--out", type=Path, default=demo.DEMO_PV_FILE, help="output .npz file")
     parser.add_argument(
-        "--weather-out", type=Path, default=P.DEMO_WEATHER_FILE, help="output weather-type CSV file"
+        "--weather-out", type=Path, default=demo.DEMO_WEATHER_FILE, help="output weather-type CSV file"
     )
     parser.add_argument("--seed", type=int, default=SEED)
     parser.add_argument("--list-days", action="store_true", help="print Payerne day statistics and exit")
@@ -325,9 +326,9 @@ def main(argv: list[str] | None = None) -> int:
     np.savez_compressed(
         args.out,
         pv_w=pv,
-        start_utc=np.float64(P.DEMO_START_UTC),
-        period_s=np.float64(P.DEMO_PERIOD_S),
-        nameplate_w=np.float64(P.DEMO_NAMEPLATE_W),
+        start_utc=np.float64(demo.DEMO_START_UTC),
+        period_s=np.float64(demo.DEMO_PERIOD_S),
+        nameplate_w=np.float64(demo.DEMO_NAMEPLATE_W),
         meta=np.array(json.dumps(meta, sort_keys=True)),
     )
     args.weather_out.write_text(weather_csv(), encoding="utf-8")

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from simulator.plant.cli import run_plant_cli, run_plant_fault_cli
-    from simulator.plant.clock import ClockError, ClockKind, ClockSpec
+    from simulator.plant.clock import ClockKind, ClockSpec, ClockSpecError
     from simulator.plant.control import ControlClient, ControlError
     from simulator.plant.faults import DeviceName, Fault, FaultError, FaultKind, GarbagePattern
     from simulator.plant.plant import Plant, PlantError, PlantPorts, PlantState, ServedDevice
@@ -22,7 +22,7 @@ if TYPE_CHECKING:
 _WHERE = {
     "run_plant_cli": "cli",
     "run_plant_fault_cli": "cli",
-    "ClockError": "clock",
+    "ClockSpecError": "clock",
     "ClockKind": "clock",
     "ClockSpec": "clock",
     "ControlClient": "control",
@@ -40,9 +40,9 @@ _WHERE = {
 }
 
 __all__ = [
-    "ClockError",
     "ClockKind",
     "ClockSpec",
+    "ClockSpecError",
     "ControlClient",
     "ControlError",
     "DeviceName",

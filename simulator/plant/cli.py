@@ -39,13 +39,13 @@ def run_plant_cli(
     or start, 1 when a port or the truth log cannot be served or written.
     """
     from config import ConfigError, load_config
-    from simulator.plant.clock import ClockError, ClockSpec
+    from simulator.plant.clock import ClockSpecError, plant_clock
     from simulator.plant.plant import Plant, PlantError
 
     stream = out if out is not None else sys.stdout
     try:
         config = load_config(config_path)
-        spec = ClockSpec.parse(clock)
+        spec = plant_clock(clock)
         plant = Plant(
             config,
             spec,
@@ -55,7 +55,7 @@ def run_plant_cli(
             control_port=control_port,
             truth=truth,
         )
-    except (ConfigError, ClockError, PlantError) as exc:
+    except (ConfigError, ClockSpecError, PlantError) as exc:
         print(f"vrfb-ems plant: {exc}", file=sys.stderr)
         return 2
 

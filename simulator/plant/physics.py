@@ -13,7 +13,6 @@ Pure and synchronous: no I/O, no clock; the plant calls `advance(dt)`.
 
 from __future__ import annotations
 
-import datetime as dt
 import math
 from dataclasses import dataclass
 from typing import Protocol
@@ -22,6 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from config.schema import Config
+from controller.timeutil import iso_utc
 from simulator.vrfb import VrfbModel, VrfbParams
 
 SUBSTEP_MAX_S = 0.25  # the lag is integrated exactly per sub-step; this bounds the SOC and limit updates
@@ -61,8 +61,8 @@ class Replay:
             start_utc = self.first_utc
         if not self.first_utc <= start_utc < self.first_utc + self.span_s:
             raise PhysicsError(
-                f"start {_iso(start_utc)} is outside the profiles "
-                f"({_iso(self.first_utc)} .. {_iso(self.first_utc + self.span_s)})"
+                f"start {iso_utc(start_utc, 'auto')} is outside the profiles "
+                f"({iso_utc(self.first_utc, 'auto')} .. {iso_utc(self.first_utc + self.span_s, 'auto')})"
             )
         self.start_utc = float(start_utc)
         # Samples with a NaN (a gap in measured data) read as the last good value.
@@ -95,10 +95,6 @@ def _fill(a: np.ndarray) -> np.ndarray:
         out = out[idx]
         out[:first] = a[first]
     return out
-
-
-def _iso(t_utc: float) -> str:
-    return dt.datetime.fromtimestamp(t_utc, dt.UTC).isoformat().replace("+00:00", "Z")
 
 
 @dataclass(frozen=True)

@@ -29,10 +29,10 @@ from types import TracebackType
 from typing import Any
 
 from config.schema import Config
-from controller.timeutil import parse_instant
+from controller.timeutil import iso_utc, parse_instant
 from drivers.errors import DriverError, InvalidValue
 from drivers.registermap import load_register_map
-from simulator.plant.clock import ClockKind, ClockSpec, WallClock
+from simulator.plant.clock import ClockKind, ClockSpec, WallClock, plant_clock
 from simulator.plant.control import ControlError, ControlServer
 from simulator.plant.controls import EXC_ILLEGAL_VALUE, IngeteamControls, InverterControls, SunSpecControls
 from simulator.plant.devices import (
@@ -101,7 +101,7 @@ class PlantState:
 
     @property
     def t_iso(self) -> str:
-        return _iso(self.snapshot.t_utc)
+        return iso_utc(self.snapshot.t_utc)
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {"clock": self.clock, "t_iso": self.t_iso}
@@ -109,10 +109,6 @@ class PlantState:
                     for k, v in asdict(self.snapshot).items()})  # fmt: skip
         out["faults"] = {d.value: (f.to_json() if (f := self.faults.get(d)) else None) for d in DeviceName}
         return out
-
-
-def _iso(t_utc: float) -> str:
-    return dt.datetime.fromtimestamp(t_utc, dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def parse_start(start: str | float | dt.datetime | None) -> float | None:
@@ -184,7 +180,7 @@ class Plant:
         truth: str | Path | None = None,
     ) -> None:
         self.config = config if config is not None else Config()
-        self.clock = ClockSpec.parse(clock)
+        self.clock = plant_clock(clock)
         plant_cfg = self.config.plant
         self.period_s = float(self.config.setpoints.control_period_s)
         self.host = host if host is not None else plant_cfg.gateway_host
@@ -399,8 +395,8 @@ class Plant:
         replay = self.physics.replay
         lines.append(
             f"{'clock':<10}  {self.clock}, control period {self.period_s:g} s, "
-            f"start {_iso(replay.start_utc)}, "
-            f"profiles {_iso(replay.first_utc)} + {replay.span_s / 86400:g} d (looped)"
+            f"start {iso_utc(replay.start_utc)}, "
+            f"profiles {iso_utc(replay.first_utc)} + {replay.span_s / 86400:g} d (looped)"
         )
         return lines
 
