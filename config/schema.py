@@ -10,6 +10,7 @@ import datetime as dt
 import enum
 import zoneinfo
 from typing import Annotated, Literal
+from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -282,6 +283,22 @@ class Forecast(_Strict):
         "last-good",
         description="decision when no valid forecast is had by the charge start",
     )
+
+    @field_validator("base_url")
+    @classmethod
+    def _http_url(cls, url: str) -> str:
+        try:
+            parts = urlsplit(url)
+            _ = parts.port  # a port out of range raises here
+            ok = parts.scheme in ("http", "https") and bool(parts.hostname)
+            if ok and parts.hostname:
+                parts.hostname.encode("idna")  # a label over 63 characters raises here
+        except (ValueError, UnicodeError):  # an unclosed IPv6 bracket, a port out of range
+            ok = False
+        if not ok:
+            shown = url if len(url) <= 60 else url[:55] + "[...]"
+            raise ValueError(f"expected an http:// or https:// URL, got {shown!r}")
+        return url
 
 
 class Telemetry(_Strict):

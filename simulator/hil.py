@@ -17,7 +17,6 @@ loopback, compared with the offline simulation of the same window and strategy.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import datetime as dt
 import json
@@ -38,8 +37,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from config import Config, ConfigError, Strategy, load_config
-from controller.timeutil import parse_instant
+from config import Config, Strategy, load_config
 from simulator.plant.plant import PlantPorts
 
 START_TIMEOUT_S = 120.0  # the first start compiles the numba code: allow for a slow machine
@@ -127,13 +125,6 @@ class HilSpec:
     hours: float
     out: Path
     live_status: bool = False
-
-
-def _aware(text: str, name: str) -> dt.datetime:
-    try:
-        return parse_instant(text, name)
-    except ValueError as exc:
-        raise HilError(str(exc)) from exc
 
 
 def run_config(base: Config, spec: HilSpec, ipma_url: str, ports: PlantPorts | None = None) -> dict[str, Any]:
@@ -356,11 +347,12 @@ def compare(cfg: Config, spec: HilSpec, steps: int, wall_s: float) -> dict[str, 
     daemon's SOC (the register) is compared with the simulated SOC as that register would read it; the
     plant's true SOC with the simulated SOC itself.
     """
-    from controller.daemon.telemetry import read_cycles, read_meta, telemetry_kpis
-    from simulator.cli import evaluate, load_forecast
+    from controller.daemon.telemetry import read_cycles, read_meta
+    from controller.telemetry_kpis import telemetry_kpis
     from simulator.engine import Response, simulate
     from simulator.profiles import demo_week
     from simulator.report import write_kpis_json
+    from simulator.runs import evaluate, load_forecast
 
     period = cfg.setpoints.control_period_s
     start = spec.start
@@ -481,25 +473,6 @@ def _read_truth(path: Path) -> dict[str, np.ndarray] | None:
 # --- the commands ----------------------------------------------------------------------------------------
 
 
-def _spec(args: argparse.Namespace, *, live: bool) -> HilSpec:
-    try:
-        strategy = Strategy(args.strategy)
-    except ValueError as exc:
-        known = ", ".join(s.value for s in Strategy)
-        raise HilError(f"--strategy: unknown strategy {args.strategy!r} (known: {known})") from exc
-    if not args.hours > 0:
-        raise HilError("--hours must be positive")
-    return HilSpec(
-        config_path=args.config,
-        clock=args.clock,
-        strategy=strategy,
-        start=_aware(args.start, "--start"),
-        hours=args.hours,
-        out=Path(args.out),
-        live_status=live,
-    )
-
-
 def format_result(r: dict[str, Any]) -> str:
     def pct(x: Any) -> str:
         return "n/a" if x is None else f"{100.0 * float(x):.1f} %"
@@ -522,38 +495,3 @@ def format_result(r: dict[str, Any]) -> str:
             f"simulation {pct(r['crr_sim'])}",
         ]
     )
-
-
-def run_hil_cli(args: argparse.Namespace) -> int:
-    try:
-        spec = _spec(args, live=False)
-        result = run_hil(spec)
-    except (HilError, ConfigError) as exc:
-        print(f"vrfb-ems hil: {exc}", file=sys.stderr)
-        return 2
-    print(format_result(result))
-    print(f"outputs in {spec.out}/: telemetry.sqlite, kpis.json, kpis-sim.json, hil_vs_sim.json")
-    return 0
-
-
-def run_demo_cli(args: argparse.Namespace) -> int:
-    """The README's first command: plant + daemon on the demo week, live status, KPIs at the end."""
-    from controller.daemon.telemetry import format_kpis
-
-    try:
-        spec = _spec(args, live=True)
-        print(
-            f"vrfb-ems demo: software plant + daemon ({spec.strategy.value}) over Modbus TCP on loopback, "
-            f"{spec.hours:g} h of the demo week from {spec.start.isoformat()}, {spec.clock} clock",
-            flush=True,
-        )
-        result = run_hil(spec)
-    except (HilError, ConfigError) as exc:
-        print(f"vrfb-ems demo: {exc}", file=sys.stderr)
-        return 2
-    kpis = json.loads((spec.out / "kpis.json").read_text(encoding="utf-8"))[spec.strategy.value]
-    print(format_kpis(kpis, str(spec.out / "telemetry.sqlite")))
-    print()
-    print(format_result(result))
-    print(f"outputs in {spec.out}/")
-    return 0

@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from config.schema import Config, Setpoints
+from controller.cli import main as vrfb_ems_main
 from controller.daemon.forecast import (
     DECISIONS_FILE,
     NO_INFORMATION,
@@ -28,11 +29,10 @@ from controller.daemon.forecast import (
     IpmaDaily,
     coming_night_date,
     decide,
+    decide_now,
     fetch_daily,
-    forecast_command,
     forecast_date_for,
     parse_daily,
-    run_forecast_cli,
 )
 from tests.ipma_server import EVORA, IpmaServer, Reply, daily_path, fixture_bytes, fixture_json
 
@@ -252,7 +252,7 @@ def test_the_coming_night_is_today_until_the_end_time_then_tomorrow() -> None:
 
 def test_forecast_command_prints_the_decision(ipma_server: IpmaServer, tmp_path: Path) -> None:
     ipma_server.daily(fixture_json(CLOUDY))
-    result = asyncio.run(forecast_command(make_config(ipma_server, tmp_path), date=NIGHT))
+    result = asyncio.run(decide_now(make_config(ipma_server, tmp_path), NIGHT)).summary()
     assert list(result) == ["date", "id_weather_type", "cloudy", "fallback_used", "reason"]
     assert result["date"] == "2026-01-05" and result["id_weather_type"] == 4
     assert result["cloudy"] is True and result["fallback_used"] is False
@@ -260,12 +260,10 @@ def test_forecast_command_prints_the_decision(ipma_server: IpmaServer, tmp_path:
     assert not any(tmp_path.iterdir())  # the command writes nothing
 
 
-def test_forecast_command_base_url_override_and_default_date(ipma_server: IpmaServer, tmp_path: Path) -> None:
+def test_forecast_command_default_date(ipma_server: IpmaServer, tmp_path: Path) -> None:
     ipma_server.daily(fixture_json(CLEAR))
-    config = make_config(None, tmp_path)  # its base_url leads nowhere
-    result = asyncio.run(
-        forecast_command(config, ipma_server.base_url, clock=lambda: lisbon(2026, 1, 4, 21, 0))
-    )
+    config = make_config(ipma_server, tmp_path)
+    result = asyncio.run(decide_now(config, clock=lambda: lisbon(2026, 1, 4, 21, 0))).summary()
     assert result["date"] == "2026-01-05" and result["cloudy"] is False and not result["fallback_used"]
 
 
@@ -283,9 +281,8 @@ def test_forecast_command_never_raises_for_network_or_data_problems(
     ipma_server: IpmaServer, tmp_path: Path, reply: Reply, kind: str
 ) -> None:
     ipma_server.daily(reply)
-    result = asyncio.run(
-        forecast_command(make_config(ipma_server, tmp_path, timeout_s=0.1, fallback="charge"), date=NIGHT)
-    )
+    config = make_config(ipma_server, tmp_path, timeout_s=0.1, fallback="charge")
+    result = asyncio.run(decide_now(config, NIGHT)).summary()
     assert result["fallback_used"] is True and result["cloudy"] is True
     assert result["reason"].startswith(f"{kind}: ") and result["reason"].endswith("fallback charge")
 
@@ -300,7 +297,7 @@ async def test_forecast_command_reads_the_daemons_last_good_forecast(
     saved = (tmp_path / DECISIONS_FILE).read_bytes()
 
     ipma_server.daily(Reply.raw("down", 502))
-    result = await forecast_command(config, date=NIGHT)
+    result = (await decide_now(config, NIGHT)).summary()
     assert result["fallback_used"] is True and result["cloudy"] is True and result["id_weather_type"] == 5
     assert "fallback last-good" in result["reason"]
     assert (tmp_path / DECISIONS_FILE).read_bytes() == saved  # read, never written
@@ -309,6 +306,14 @@ async def test_forecast_command_reads_the_daemons_last_good_forecast(
 def _write_config(path: Path, text: str) -> str:
     path.write_text(text, encoding="utf-8")
     return str(path)
+
+
+def run_forecast_cli(config: str, base_url: str | None, date: str | None) -> int:
+    """`vrfb-ems forecast --config CONFIG [--ipma-base-url URL] [--date DATE]`, in this process."""
+    argv = ["forecast", "--config", config]
+    argv += ["--ipma-base-url", base_url] if base_url is not None else []
+    argv += ["--date", date] if date is not None else []
+    return vrfb_ems_main(argv)
 
 
 def test_run_forecast_cli_prints_one_json_line(

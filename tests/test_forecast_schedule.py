@@ -24,10 +24,9 @@ from controller.daemon.forecast import (
     DECISIONS_FILE,
     KEEP_DECISIONS,
     ForecastService,
-    local_instant,
     night_window,
 )
-from controller.daemon.scheduler import (
+from controller.daemon.forecast.schedule import (
     FORECAST_JOB_ID,
     DailyLocalTimeTrigger,
     make_scheduler,
@@ -35,6 +34,7 @@ from controller.daemon.scheduler import (
     run_forecast_job,
     start_forecast_schedule,
 )
+from controller.timeutil import local_instant
 from tests.ipma_server import IpmaServer, Reply, fixture_json
 
 LISBON = zoneinfo.ZoneInfo("Europe/Lisbon")

@@ -8,7 +8,8 @@ import pytest
 from structlog.testing import capture_logs
 
 from config import Config, Strategy
-from controller.daemon.loop import ControlLoop, CycleRecord
+from controller.daemon.loop import ControlLoop
+from controller.daemon.record import CycleRecord
 from controller.decision import Decision, NightPhase
 from tests.fakes import FakeClock, FakeInverter, FakeMeter
 
@@ -18,9 +19,9 @@ class Recorder:
         self.records: list[CycleRecord] = []
         self.overran: list[bool] = []
 
-    def cycle(self, record: CycleRecord, decision: Decision, overran: bool) -> None:
+    def cycle(self, record: CycleRecord, decision: Decision) -> None:
         self.records.append(record)
-        self.overran.append(overran)
+        self.overran.append(record.overrun)
 
 
 def make_loop(

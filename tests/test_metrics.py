@@ -13,8 +13,8 @@ import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from config import Config
-from config.schema import Observability
-from controller.daemon.loop import ControlLoop, CycleRecord
+from config.schema import Observability, Strategy
+from controller.daemon.loop import ControlLoop
 from controller.daemon.metrics import (
     Health,
     Metrics,
@@ -24,6 +24,7 @@ from controller.daemon.metrics import (
     max_age_for_period,
     start_metrics_server,
 )
+from controller.daemon.record import CycleRecord
 from tests.fakes import FakeClock, FakeInverter, FakeMeter
 from tests.test_loop import still_fakes
 
@@ -97,8 +98,10 @@ def test_a_scrape_shows_cycle_times_overruns_powers_soc_mode_and_errors(
 ) -> None:
     metrics, health, clock, server = served
     sink = MetricsSink(metrics, health)
-    sink.cycle(record(cycle_ms=1.5), None, False)
-    sink.cycle(record(cycle_ms=30.0, mode="ramp", ramp_violation=True, ramp_controlled=True), None, True)
+    sink.cycle(record(cycle_ms=1.5), None)
+    sink.cycle(
+        record(cycle_ms=30.0, mode="ramp", ramp_violation=True, ramp_controlled=True, overrun=True), None
+    )
     sink.cycle(
         record(
             pv_w=None,
@@ -108,7 +111,6 @@ def test_a_scrape_shows_cycle_times_overruns_powers_soc_mode_and_errors(
             mode="fallback",
         ),
         None,
-        False,
     )
     s = scrape(server)
 
@@ -145,7 +147,7 @@ def test_the_loop_counts_the_ramps_of_the_metered_grid_exchange(
     base = Config()
     config = base.model_copy(update={
         "daemon": base.daemon.model_copy(update={"stale_after_s": 1e9}),
-        "setpoints": base.setpoints.model_copy(update={"strategy": "scm"}),
+        "setpoints": base.setpoints.model_copy(update={"strategy": Strategy.SCM}),
     })  # fmt: skip
     fake = FakeClock()
     pv, grid, inv = FakeMeter(fake, 1000.0), FakeMeter(fake, 500.0), FakeInverter(fake, soc=0.3)

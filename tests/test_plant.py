@@ -575,15 +575,12 @@ def test_plant_command_refuses_a_bad_clock(tmp_path: Path) -> None:
 async def test_plant_command_reports_a_port_in_use(tmp_path: Path) -> None:
     async with Plant(make_config(), "stepped", profiles=flat_profiles(), meters_port=0, inverter_port=0,
                      control=False) as busy:  # fmt: skip
-        from simulator.plant.cli import run_plant_cli
+        from controller.errors import UserError
+        from simulator.plant.cli import serve_plant
 
-        code = await asyncio.to_thread(
-            run_plant_cli,
-            None,
-            "stepped",
-            None,
-            meters_port=busy.ports.meters,
-            inverter_port=0,
-            control_port=0,
-        )
-    assert code == 1
+        with pytest.raises(UserError) as err:
+            await asyncio.to_thread(
+                serve_plant, None, "stepped", None,
+                meters_port=busy.ports.meters, inverter_port=0, control_port=0,
+            )  # fmt: skip
+    assert err.value.exit_code == 1

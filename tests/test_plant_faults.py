@@ -12,10 +12,11 @@ from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusIOException
 
 from config.schema import Config
+from controller.errors import UserError
 from drivers.codec import decode, garbage_words
 from drivers.errors import InvalidValue
 from simulator.plant import ControlClient, ControlError, FaultError, Plant
-from simulator.plant.cli import run_plant_fault_cli
+from simulator.plant.cli import switch_fault
 from simulator.plant.testing import free_port, ramp_profiles
 
 PV, GRID, INVERTER = "pv-meter", "grid-meter", "inverter"
@@ -242,7 +243,7 @@ async def test_plant_fault_command(plant: Plant) -> None:
     assert plant.ports.control is not None
     out = io.StringIO()
     code = await asyncio.to_thread(
-        run_plant_fault_cli, PV, "garbage", plant.ports.control, pattern="sentinel", out=out
+        switch_fault, PV, "garbage", plant.ports.control, pattern="sentinel", out=out
     )
     assert code == 0
     assert out.getvalue().strip() == "plant faults: pv-meter=garbage(sentinel), grid-meter=ok, inverter=ok"
@@ -252,16 +253,18 @@ async def test_plant_fault_command(plant: Plant) -> None:
     finally:
         client.close()
     out = io.StringIO()
-    assert await asyncio.to_thread(run_plant_fault_cli, "all", "clear", plant.ports.control, out=out) == 0
+    assert await asyncio.to_thread(switch_fault, "all", "clear", plant.ports.control, out=out) == 0
     assert "pv-meter=ok" in out.getvalue()
     assert plant.faults == {}
 
 
-async def test_plant_fault_command_errors(plant: Plant, capsys: pytest.CaptureFixture[str]) -> None:
-    assert await asyncio.to_thread(run_plant_fault_cli, PV, "explode", plant.ports.control) == 2
-    assert "unknown fault kind" in capsys.readouterr().err
-    assert await asyncio.to_thread(run_plant_fault_cli, PV, "silent", free_port()) == 1
-    assert "no plant control interface" in capsys.readouterr().err
+async def test_plant_fault_command_errors(plant: Plant) -> None:
+    with pytest.raises(UserError, match="unknown fault kind") as refused:
+        await asyncio.to_thread(switch_fault, PV, "explode", plant.ports.control)
+    assert refused.value.exit_code == 2
+    with pytest.raises(UserError, match="no plant control interface") as absent:
+        await asyncio.to_thread(switch_fault, PV, "silent", free_port())
+    assert absent.value.exit_code == 1
 
 
 async def test_vrfb_ems_plant_fault_subcommand(plant: Plant, capsys: pytest.CaptureFixture[str]) -> None:

@@ -19,7 +19,7 @@ import pytest
 import structlog
 
 from controller.daemon.logging import configure_logging, stream_is_journal
-from controller.daemon.loop import CycleRecord
+from controller.daemon.record import CycleRecord
 from controller.daemon.systemd import Notifier, SystemdSink, WatchdogPacer, status_line, watchdog_interval_s
 
 REPO = Path(__file__).resolve().parents[1]
@@ -182,25 +182,25 @@ def test_the_sink_sends_ready_then_status_on_changes_and_paces_the_watchdog(
     sink = SystemdSink.from_env(
         {**env, "WATCHDOG_USEC": "4000000"}, clock=clock, status_interval_s=10.0, ready_on_first_cycle=True
     )
-    sink.cycle(record(), None, False)
+    sink.cycle(record(), None)
     first = listener.pending()
     assert ["WATCHDOG=1"] in first
     assert ["READY=1", "STATUS=mode scm, SOC 45.2 %, PV 1234 W, load 800 W, battery +434 W"] in first
     clock.t += 1.0
-    sink.cycle(record(), None, False)  # same mode, no faults, 1 s later: nothing
+    sink.cycle(record(), None)  # same mode, no faults, 1 s later: nothing
     assert listener.pending() == []
     clock.t += 1.0
-    sink.cycle(record(mode="ramp"), None, False)  # 2 s = half the watchdog interval; the mode changed
+    sink.cycle(record(mode="ramp"), None)  # 2 s = half the watchdog interval; the mode changed
     got = listener.pending()
     assert ["WATCHDOG=1"] in got
     assert ["STATUS=mode ramp, SOC 45.2 %, PV 1234 W, load 800 W, battery +434 W"] in got
     clock.t += 2.0
-    sink.cycle(record(mode="ramp", pv_w=None, faults=("pv-meter",)), None, True)  # late: not healthy
+    sink.cycle(record(mode="ramp", pv_w=None, faults=("pv-meter",), overrun=True), None)  # late: not healthy
     assert listener.pending() == [
         ["STATUS=mode ramp, SOC 45.2 %, PV n/a, load 800 W, battery +434 W; faults: pv-meter"]
     ]
     clock.t += 10.0
-    sink.cycle(record(mode="ramp", pv_w=None, faults=("pv-meter",)), None, False)  # healthy again; status due
+    sink.cycle(record(mode="ramp", pv_w=None, faults=("pv-meter",)), None)  # healthy again; status due
     got = listener.pending()
     assert ["WATCHDOG=1"] in got and len(got) == 2
     assert sink.stopping("shutting down")
@@ -211,14 +211,14 @@ def test_the_sink_sends_ready_then_status_on_changes_and_paces_the_watchdog(
 def test_by_default_the_sink_leaves_ready_to_the_daemon(path_socket: tuple[dict[str, str], Listener]) -> None:
     env, listener = path_socket
     sink = SystemdSink.from_env(env)  # no WATCHDOG_USEC: no watchdog pings either
-    sink.cycle(record(), None, False)
+    sink.cycle(record(), None)
     assert listener.pending() == [["STATUS=mode scm, SOC 45.2 %, PV 1234 W, load 800 W, battery +434 W"]]
     sink.notifier.close()
 
 
 def test_the_sink_without_systemd_does_nothing() -> None:
     sink = SystemdSink.from_env({})
-    sink.cycle(record(), None, False)
+    sink.cycle(record(), None)
     assert not sink.stopping()
 
 

@@ -18,21 +18,20 @@ import pytest
 
 from config import Config
 from controller import ramps
-from controller.daemon.loop import ControlLoop, CycleRecord
+from controller.daemon.loop import ControlLoop
+from controller.daemon.record import CycleRecord
 from controller.daemon.telemetry import (
     COLUMNS,
-    CycleRow,
     TelemetryError,
     TelemetrySink,
     TelemetryWriter,
     config_meta,
     database_path,
-    ramp_segments,
     read_cycles,
     read_meta,
-    step_durations,
 )
 from controller.kpi import KPI_NAMES, compute_kpis
+from controller.telemetry_kpis import ramp_segments, step_durations
 from tests.fakes import FakeClock, FakeInverter, FakeMeter
 from tests.test_loop import still_fakes
 
@@ -90,7 +89,7 @@ def writers() -> Iterator[list[TelemetryWriter]]:
         w.close(timeout_s=5.0)
 
 
-def row(k: int, **kw: Any) -> CycleRow:
+def row(k: int, **kw: Any) -> CycleRecord:
     base: dict[str, Any] = dict(
         t_utc=T0 + 2.0 * k,
         pv_w=1000.0 + k,
@@ -104,7 +103,7 @@ def row(k: int, **kw: Any) -> CycleRow:
         faults=(),
     )
     base.update(kw)
-    return CycleRow(**base)
+    return CycleRecord(**base)
 
 
 # --- the writer ----------------------------------------------------------------------------------------
@@ -225,7 +224,7 @@ def test_a_locked_database_keeps_rows_queued_and_writes_them_after(
             faults=(),
             cycle_ms=1.0,
         )
-        sink.cycle(record, None, False)  # what the loop calls: queued, nothing raised
+        sink.cycle(record, None)  # what the loop calls: queued, nothing raised
         assert writer.queue_length == 11
         assert len(logger.named("write failed")) == 1  # logged once, not on every retry
     finally:
@@ -290,8 +289,8 @@ def test_a_non_finite_timestamp_is_refused_with_a_clear_error(
 def test_retention_prunes_rows_older_than_the_setting(tmp_path: Path, writers: list[TelemetryWriter]) -> None:
     path = tmp_path / "t.sqlite"
     now = T0 + 10 * 86400.0
-    old = [CycleRow(t_utc=now - 3 * 86400.0 + k) for k in range(7)]  # 3 days old
-    recent = [CycleRow(t_utc=now - 0.5 * 86400.0 + k) for k in range(4)]  # half a day old
+    old = [CycleRecord(t_utc=now - 3 * 86400.0 + k) for k in range(7)]  # 3 days old
+    recent = [CycleRecord(t_utc=now - 0.5 * 86400.0 + k) for k in range(4)]  # half a day old
     writer = TelemetryWriter(path, retention_days=1.0, retention_chunk_rows=3, wall_clock=lambda: now)
     writers.append(writer)
     for r in old + recent:
@@ -307,8 +306,8 @@ def test_retention_comes_from_the_configuration(tmp_path: Path, writers: list[Te
     now = T0
     writer = TelemetryWriter.from_config(config, tmp_path, wall_clock=lambda: now)
     writers.append(writer)
-    writer.append(CycleRow(t_utc=now - 3 * 86400.0))
-    writer.append(CycleRow(t_utc=now - 0.5 * 86400.0))
+    writer.append(CycleRecord(t_utc=now - 3 * 86400.0))
+    writer.append(CycleRecord(t_utc=now - 0.5 * 86400.0))
     assert writer.flush(timeout_s=10)
     assert writer.enforce_retention(timeout_s=10) == 1
     assert read_meta(tmp_path / "telemetry.sqlite")["retention_days"] == "2.0"
@@ -324,7 +323,7 @@ def test_retention_measures_age_from_the_newest_row_on_a_simulated_clock(
     assert writer.enforce_retention(timeout_s=10) == 0  # no row yet: nothing to measure from
     for k in range(100):
         writer.append(row(k))
-    writer.append(CycleRow(t_utc=T0 - 2 * 86400.0))
+    writer.append(CycleRecord(t_utc=T0 - 2 * 86400.0))
     assert writer.flush(timeout_s=10)
     assert writer.enforce_retention(timeout_s=10) == 1
     assert count_rows(path) == 100
@@ -398,7 +397,7 @@ def write_db(path: Path, t: np.ndarray, d: dict[str, np.ndarray]) -> None:
     with TelemetryWriter(path, meta=config_meta(Config())) as writer:
         for k in range(t.size):
             writer.append(
-                CycleRow(
+                CycleRecord(
                     t_utc=float(t[k]),
                     pv_w=float(d["pv_w"][k]),
                     load_w=float(d["load_w"][k]),

@@ -35,8 +35,10 @@ from config import Config, ConfigError, load_config
 from controller.daemon.clock import AcceleratedClock, Clock, PlantSteppedClock, SystemClock
 from controller.daemon.config_watch import ConfigWatcher
 from controller.daemon.forecast import ForecastDecision, ForecastService
-from controller.daemon.loop import ControlLoop, CycleRecord, Sink
+from controller.daemon.loop import ControlLoop, Sink
+from controller.daemon.record import CycleRecord
 from controller.decision import Decision
+from controller.errors import UserError, as_user_error
 from controller.timeutil import ClockKind, ClockSpec, ClockSpecError, parse_instant
 
 log = structlog.get_logger("vrfb_ems.daemon")
@@ -139,7 +141,7 @@ class _StopAt:
     def __init__(self, until_utc: float, stop: asyncio.Event) -> None:
         self.until_utc, self.stop = until_utc, stop
 
-    def cycle(self, record: CycleRecord, decision: Decision, overran: bool) -> None:
+    def cycle(self, record: CycleRecord, decision: Decision) -> None:
         if record.t_utc + 1e-6 >= self.until_utc:
             self.stop.set()
 
@@ -268,7 +270,7 @@ class Daemon:
 
         scheduler = None
         if isinstance(self.clock, SystemClock):
-            from controller.daemon.scheduler import make_scheduler, start_forecast_schedule
+            from controller.daemon.forecast.schedule import make_scheduler, start_forecast_schedule
 
             # A missed decision retries IPMA until the charge start: in the background, never in the way
             # of the control loop (which passes "not decided yet" to the core meanwhile).
@@ -414,7 +416,7 @@ class Daemon:
             (self.data_dir / SUMMARY_FILE).write_text(json.dumps(summary) + "\n", encoding="utf-8")
 
 
-def run_daemon_cli(
+def run_daemon(
     config_path: str | None,
     clock: str = "system",
     *,
@@ -423,12 +425,15 @@ def run_daemon_cli(
     until: str | None = None,
     log_level: str | None = None,
 ) -> int:
-    """The `vrfb-ems run` command; exit 0 on a clean stop, 2 on a configuration or usage error (the
-    checks of `check-config`, register maps included), 1 when it cannot start (data folder, plant clock)."""
+    """Run the daemon until it stops; its exit code (0 after a clean stop).
+
+    Raises UserError: exit code 2 for a configuration or usage error (the checks of `check-config`,
+    register maps included), 1 when it cannot start (the data folder, the plant clock).
+    """
     from controller.daemon.logging import configure_logging
 
     configure_logging(log_level or "info", json=True)
-    try:
+    with as_user_error(ConfigError, ClockSpecError, ValueError):
         config = load_config(config_path)
         check_devices(config, config_path or "embedded defaults")
         if log_level is None and config.observability.log_level != "info":
@@ -440,9 +445,6 @@ def run_daemon_cli(
             max_cycles=max_cycles,
             until_utc=_instant(until, "--until"),
         )
-    except (ConfigError, ClockSpecError, ValueError) as exc:
-        print(f"vrfb-ems run: {exc}", file=sys.stderr)
-        return 2
     from controller.daemon.telemetry import TelemetryError
     from drivers.errors import DeviceMisconfigured
 
@@ -450,8 +452,7 @@ def run_daemon_cli(
         return asyncio.run(Daemon(config, config_path=config_path, options=options).run())
     except (OSError, TelemetryError, DeviceMisconfigured) as exc:  # the data folder, the plant clock, a map
         log.error("daemon_start_failed", error=f"{type(exc).__name__}: {exc}")
-        print(f"vrfb-ems run: cannot start: {exc}", file=sys.stderr)
-        return 1
+        raise UserError(f"cannot start: {exc}", exit_code=1) from exc
 
 
 def _instant(value: str | None, name: str) -> float | None:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import datetime as dt
 import math
 import time
@@ -29,6 +28,7 @@ from config.schema import Config
 from controller import core
 from controller.daemon.clock import Clock
 from controller.daemon.guard import Clamp, CommandLimits, GuardedInverter
+from controller.daemon.record import CycleRecord
 from controller.decision import (
     CoreState,
     Decision,
@@ -58,31 +58,10 @@ class NoForecast:
         return None
 
 
-@dataclass(frozen=True, slots=True)
-class CycleRecord:
-    """One row of telemetry: what was measured, decided and commanded in one cycle."""
-
-    t_utc: float
-    pv_w: float | None
-    load_w: float | None
-    grid_w: float | None
-    battery_cmd_w: float
-    battery_w: float | None
-    soc: float | None
-    mode: str
-    reason: str
-    ramp_violation: bool
-    ramp_controlled: bool
-    faults: tuple[str, ...]
-    cycle_ms: float
-    p_charge_avail_w: float | None = None
-    p_discharge_avail_w: float | None = None
-    forecast_cloudy: bool | None = None
-    grid_ramp_violation: bool = False  # the metered grid exchange's slope to the last cycle violates
-
-
 class Sink(Protocol):
-    def cycle(self, record: CycleRecord, decision: Decision, overran: bool) -> None: ...
+    """What receives each cycle's record (telemetry, metrics, systemd): in-memory work only, no I/O."""
+
+    def cycle(self, record: CycleRecord, decision: Decision) -> None: ...
 
 
 class FaultLog:
@@ -274,6 +253,11 @@ class ControlLoop:
         cycle_ms = (time.perf_counter() - wall0) * 1000.0
         self.stats.cycles += 1
         self.stats.last_cycle_ms = cycle_ms
+        sp = self.config.setpoints
+        grid_violation = self._grid_ramps.update(
+            t_utc, grid_w, self.config.site.pv.nameplate_w, sp.ramp_limit_pct_per_min,
+            core.GAP_PERIODS * sp.control_period_s,
+        )  # fmt: skip
         record = CycleRecord(
             t_utc=t_utc,
             pv_w=pv_w,
@@ -291,18 +275,13 @@ class ControlLoop:
             p_charge_avail_w=p_ch,
             p_discharge_avail_w=p_dis,
             forecast_cloudy=cloudy,
+            overrun=lateness_s > self.period_s,
+            strategy=sp.strategy.value,
+            grid_ramp_violation=grid_violation,
         )
-        sp = self.config.setpoints
-        grid_violation = self._grid_ramps.update(
-            t_utc, grid_w, self.config.site.pv.nameplate_w, sp.ramp_limit_pct_per_min,
-            core.GAP_PERIODS * sp.control_period_s,
-        )  # fmt: skip
-        if grid_violation:
-            record = dataclasses.replace(record, grid_ramp_violation=True)
-        overran = lateness_s > self.period_s
         for sink in self.sinks:
             try:
-                sink.cycle(record, decision, overran)
+                sink.cycle(record, decision)
             except Exception:  # a broken sink must not stop the control of the battery
                 log.exception("sink_failed", sink=type(sink).__name__)
         return record

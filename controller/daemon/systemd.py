@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 import structlog
 
 if TYPE_CHECKING:
-    from controller.daemon.loop import CycleRecord
+    from controller.daemon.record import CycleRecord
     from controller.decision import Decision
 
 __all__ = [
@@ -173,19 +173,19 @@ class WatchdogPacer:
         return False
 
 
-def _healthy_unless_overran(record: CycleRecord, overran: bool) -> bool:
-    return not overran
+def _healthy_unless_overran(record: CycleRecord) -> bool:
+    return not record.overrun
 
 
 class SystemdSink:
-    """The control loop's `Sink` (``cycle(record, decision, overran)``): READY=1, watchdog and STATUS=.
+    """The control loop's `Sink` (``cycle(record, decision)``): READY=1, watchdog and STATUS=.
 
     - READY=1 (with a STATUS= line) after the first completed cycle, when `ready_on_first_cycle` (off by
       default: the daemon sends READY=1 itself once it is set up).
     - WATCHDOG=1 through the pacer after healthy cycles. By default a cycle is healthy unless it started
-      more than a period late (`overran`); device faults do not count, since the loop handles them with
-      its fallback and a restart would not bring a meter back. A hung loop stops calling its sinks, and
-      systemd restarts it after ``WatchdogSec``.
+      more than a period late (``record.overrun``); device faults do not count, since the loop handles
+      them with its fallback and a restart would not bring a meter back. A hung loop stops calling its
+      sinks, and systemd restarts it after ``WatchdogSec``.
     - STATUS= when the mode or the faults change, and at least every `status_interval_s`.
     """
 
@@ -196,7 +196,7 @@ class SystemdSink:
         *,
         clock: Callable[[], float] = time.monotonic,
         status_interval_s: float = 10.0,
-        healthy: Callable[[CycleRecord, bool], bool] | None = None,
+        healthy: Callable[[CycleRecord], bool] | None = None,
         ready_on_first_cycle: bool = False,
     ) -> None:
         self._notifier, self._pacer, self._clock = notifier, pacer, clock
@@ -216,9 +216,9 @@ class SystemdSink:
     def notifier(self) -> Notifier:
         return self._notifier
 
-    def cycle(self, record: CycleRecord, decision: Decision, overran: bool) -> None:
+    def cycle(self, record: CycleRecord, decision: Decision) -> None:
         now = self._clock()
-        self._pacer.cycle_done(now, self._healthy(record, overran))
+        self._pacer.cycle_done(now, self._healthy(record))
         if not self._notifier.enabled:
             return
         line = None

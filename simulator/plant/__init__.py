@@ -13,15 +13,12 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from simulator.plant.cli import run_plant_cli, run_plant_fault_cli
     from simulator.plant.clock import ClockKind, ClockSpec, ClockSpecError
     from simulator.plant.control import ControlClient, ControlError
     from simulator.plant.faults import DeviceName, Fault, FaultError, FaultKind, GarbagePattern
     from simulator.plant.plant import Plant, PlantError, PlantPorts, PlantState, ServedDevice
 
 _WHERE = {
-    "run_plant_cli": "cli",
-    "run_plant_fault_cli": "cli",
     "ClockSpecError": "clock",
     "ClockKind": "clock",
     "ClockSpec": "clock",
@@ -55,8 +52,6 @@ __all__ = [
     "PlantPorts",
     "PlantState",
     "ServedDevice",
-    "run_plant_cli",
-    "run_plant_fault_cli",
 ]
 
 

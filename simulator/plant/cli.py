@@ -1,4 +1,5 @@
-"""`vrfb-ems plant` and `vrfb-ems plant-fault`: run the software plant, switch its faults."""
+"""Serving the software plant until it is stopped, and switching a running plant's faults (what `vrfb-ems
+plant` and `plant-fault` run); problems are `UserError`s."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
+from controller.errors import UserError
 from simulator.plant.control import ControlClient, ControlError
 from simulator.plant.faults import DeviceName, FaultError, FaultKind, make_fault
 
@@ -17,7 +19,7 @@ if TYPE_CHECKING:
     from simulator.plant.plant import PlantPorts
 
 
-def run_plant_cli(
+def serve_plant(
     config_path: str | Path | None,
     clock: str = "realtime",
     start_iso: str | None = None,
@@ -56,8 +58,7 @@ def run_plant_cli(
             truth=truth,
         )
     except (ConfigError, ClockSpecError, PlantError) as exc:
-        print(f"vrfb-ems plant: {exc}", file=sys.stderr)
-        return 2
+        raise UserError(exc) from exc
 
     async def serve() -> int:
         stop = asyncio.Event()
@@ -68,8 +69,7 @@ def run_plant_cli(
         try:
             await plant.start()
         except PlantError as exc:
-            print(f"vrfb-ems plant: {exc}", file=sys.stderr)
-            return 1
+            raise UserError(exc, exit_code=1) from exc
         try:
             if ports_file is not None:
                 _write_ports(Path(ports_file), plant.ports)
@@ -84,9 +84,8 @@ def run_plant_cli(
         finally:
             await plant.stop()
         if plant.truth_error is not None:
-            print(f"vrfb-ems plant: {plant.truth_error}", file=sys.stderr)
             print("plant: stopped", file=stream)
-            return 1
+            raise UserError(plant.truth_error, exit_code=1)
         print("plant: stopped", file=stream)
         return 0
 
@@ -101,7 +100,7 @@ def _write_ports(path: Path, ports: PlantPorts) -> None:
     partial.replace(path)
 
 
-def run_plant_fault_cli(
+def switch_fault(
     device: str,
     kind: str,
     port: int | None = None,
@@ -124,24 +123,20 @@ def run_plant_fault_cli(
         else:
             FaultKind(kind.strip().lower())
     except (FaultError, ValueError) as exc:
-        print(f"vrfb-ems plant-fault: {exc}", file=sys.stderr)
-        return 2
+        raise UserError(exc) from exc
     if port is None:
         from config import ConfigError, load_config
 
         try:
             port = load_config(config_path).plant.control_port
         except ConfigError as exc:
-            print(f"vrfb-ems plant-fault: {exc}", file=sys.stderr)
-            return 2
+            raise UserError(exc) from exc
     try:
         answer = ControlClient(host, port).inject(device, kind, code=code, pattern=pattern)
     except ControlError as exc:
-        print(f"vrfb-ems plant-fault: the plant refused: {exc}", file=sys.stderr)
-        return 2
+        raise UserError(f"the plant refused: {exc}") from exc
     except ConnectionError as exc:
-        print(f"vrfb-ems plant-fault: {exc}", file=sys.stderr)
-        return 1
+        raise UserError(exc, exit_code=1) from exc
     faults = answer.get("faults", {})
     parts = []
     for name in DeviceName:

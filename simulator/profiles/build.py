@@ -39,6 +39,9 @@ if TYPE_CHECKING:
 FloatArray = NDArray[np.float64]
 PathLike = str | Path
 
+PvKind = Literal["power", "irradiance"]
+"""What a PV file holds: power [W] or global horizontal irradiance [W/m2]."""
+
 
 _PV_POWER_NAMES = ("pv_w", "pv", "pv_power_w", "power_w", "p_ac_w", "pac_w", "ac_power", "power", "p_w")
 _GHI_NAMES = ("ghi", "ghi_w_m2", "global", "global_horizontal")
@@ -69,7 +72,7 @@ def build_profiles(
     *,
     pv_path: PathLike | None = None,
     pv_column: str | None = None,
-    pv_kind: Literal["power", "irradiance"] = "power",
+    pv_kind: PvKind = "power",
     pv_nameplate_w: float | None = None,
     load_path: PathLike | None = None,
     load_column: str | None = None,

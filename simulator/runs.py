@@ -1,34 +1,29 @@
-"""`vrfb-ems simulate` and `vrfb-ems ramps`."""
+"""A simulation study, from inputs to results: the configuration and profiles, the forecast, the runs of
+each strategy and ramp method, and the KPIs of each run (what `vrfb-ems simulate` and the HIL call)."""
 
 from __future__ import annotations
 
-import argparse
 import datetime as dt
-import sys
-import time
 from pathlib import Path
 from typing import Any
 
-from config import Config, ConfigError, Strategy, load_config
+from config import Config, Strategy, load_config
 from controller import ramps
+from controller.errors import UserError
 from controller.kpi import compute_kpis
 from controller.timeutil import parse_instant
-from simulator.engine import Forecast, Response, RunResult, battery_model, nights_charged, simulate
+from simulator.engine import Forecast, RunResult, battery_model, nights_charged
 from simulator.profiles import (
-    ProfileError,
     Profiles,
     build_profiles,
     demo_weather_path,
     oracle_weather,
     read_weather_file,
 )
+from simulator.profiles.build import PvKind
 from simulator.vrfb import VrfbParams
 
 RAMP_METHODS = ("limiter", "paper")
-
-
-class UserError(Exception):
-    """Bad input: printed as one line, exit code 2."""
 
 
 def _time(value: str | None, name: str) -> dt.datetime | None:
@@ -40,7 +35,8 @@ def _time(value: str | None, name: str) -> dt.datetime | None:
         raise UserError(str(exc)) from exc
 
 
-def _strategies(text: str) -> list[Strategy]:
+def parse_strategies(text: str) -> list[Strategy]:
+    """`scm,scm-rr,...` -> the strategies; UserError for an unknown one."""
     out = []
     for name in text.split(","):
         try:
@@ -51,24 +47,40 @@ def _strategies(text: str) -> list[Strategy]:
     return out
 
 
-def load_inputs(args: argparse.Namespace) -> tuple[Config, Profiles]:
-    cfg = load_config(args.config)
+def load_inputs(
+    config_path: str | None,
+    *,
+    pv: str | None = None,
+    pv_column: str | None = None,
+    pv_kind: PvKind = "power",
+    pv_nameplate_w: float | None = None,
+    load: str | None = None,
+    load_column: str | None = None,
+    annual_load_kwh: float | None = None,
+    start: str | None = None,
+    end: str | None = None,
+) -> tuple[Config, Profiles]:
+    """The configuration and the profiles of a study (the demo week without a PV file).
+
+    Raises ConfigError, ProfileError, or UserError for a period of fewer than two steps.
+    """
+    cfg = load_config(config_path)
     profiles = build_profiles(
         cfg.site,
         cfg.setpoints.control_period_s,
-        pv_path=args.pv,
-        pv_column=args.pv_column,
-        pv_kind=args.pv_kind,
-        pv_nameplate_w=args.pv_nameplate_w,
-        load_path=getattr(args, "load", None),
-        load_column=getattr(args, "load_column", None),
-        annual_load_kwh=getattr(args, "annual_load_kwh", None),
-        start=_time(args.start, "--start"),
-        end=_time(args.end, "--end"),
+        pv_path=pv,
+        pv_column=pv_column,
+        pv_kind=pv_kind,
+        pv_nameplate_w=pv_nameplate_w,
+        load_path=load,
+        load_column=load_column,
+        annual_load_kwh=annual_load_kwh,
+        start=_time(start, "--start"),
+        end=_time(end, "--end"),
     )
-    if args.pv_nameplate_w is not None:
-        pv = cfg.site.pv.model_copy(update={"nameplate_w": args.pv_nameplate_w})
-        cfg = cfg.model_copy(update={"site": cfg.site.model_copy(update={"pv": pv})})
+    if pv_nameplate_w is not None:
+        array = cfg.site.pv.model_copy(update={"nameplate_w": pv_nameplate_w})
+        cfg = cfg.model_copy(update={"site": cfg.site.model_copy(update={"pv": array})})
     if len(profiles.t_utc) < 2:
         raise UserError("the selected period holds fewer than two control steps")
     return cfg, profiles
@@ -128,13 +140,8 @@ def evaluate(result: RunResult, cfg: Config, definition: str) -> dict[str, Any]:
     return k
 
 
-def _progress(total: int) -> Any:
-    from tqdm import tqdm
-
-    return tqdm(total=total, unit="step", unit_scale=True, delay=1.0, file=sys.stderr, leave=False)
-
-
-def _methods(text: str | None, cfg: Config) -> list[str]:
+def parse_methods(text: str | None, cfg: Config) -> list[str]:
+    """`limiter,paper` -> the ramp methods to run (default: the configuration's); UserError otherwise."""
     if text is None:
         return [cfg.setpoints.ramp_control.method]
     out = []
@@ -158,70 +165,3 @@ def cases(strategies: list[Strategy], methods: list[str], cfg: Config) -> dict[s
             name = s.value if len(methods) == 1 or s == Strategy.SCM else f"{s.value}-{m}"
             out[name] = (s, run_cfg)
     return out
-
-
-def run_simulate(args: argparse.Namespace) -> int:
-    from simulator import report
-
-    try:
-        strategies = _strategies(args.strategy)
-        cfg, profiles = load_inputs(args)
-        methods = _methods(args.ramp_method, cfg)
-        response = Response.for_site(cfg, args.response)
-        forecast = load_forecast(args.weather, cfg, profiles, demo=args.pv is None)
-    except (ConfigError, ProfileError, UserError, ValueError) as exc:
-        print(f"vrfb-ems simulate: {exc}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    results: dict[str, RunResult] = {}
-    runs = cases(strategies, methods, cfg)
-    with _progress(len(profiles.t_utc) * len(runs)) as bar:
-        for name, (s, run_cfg) in runs.items():
-            results[name] = simulate(run_cfg, profiles, s, forecast, response=response, progress=bar.update)
-    for name, r in results.items():
-        evaluate(r, runs[name][1], args.ramp_definition)
-        r.meta["forecast_detail"] = {str(k): v for k, v in forecast.detail.items()}
-    elapsed = time.perf_counter() - t0
-    report.write_kpis_json(results, out / "kpis.json")
-    if args.timeseries != "none":
-        for name, r in results.items():
-            report.write_timeseries(r, out / f"timeseries-{name}.{args.timeseries}", args.timeseries)
-    if not args.no_plots:
-        report.write_plots(
-            results, out, nameplate_w=cfg.site.pv.nameplate_w,
-            limit_pct_per_min=cfg.setpoints.ramp_limit_pct_per_min,
-        )  # fmt: skip
-    print(report.format_table(results))
-    print(
-        f"\n{len(profiles.t_utc):,} steps of {profiles.period_s:g} s x {len(strategies)} strategies "
-        f"in {elapsed:.2f} s; weather: {forecast.source}; outputs in {out}/"
-    )
-    return 0
-
-
-def run_ramps(args: argparse.Namespace) -> int:
-    from simulator.ramp_study import run_ramp_study
-
-    args.load = None
-    try:
-        cfg, profiles = load_inputs(args)
-    except (ConfigError, ProfileError, UserError) as exc:
-        print(f"vrfb-ems ramps: {exc}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    study = run_ramp_study(
-        profiles.t_utc,
-        profiles.pv_w,
-        profiles.period_s,
-        cfg.site.pv.nameplate_w,
-        cfg.setpoints.ramp_limit_pct_per_min,
-        out,
-    )
-    from simulator.ramp_study import format_study
-
-    print(format_study(study))
-    print(f"\noutputs in {out}/")
-    return 0

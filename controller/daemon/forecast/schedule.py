@@ -24,7 +24,8 @@ from apscheduler.schedulers.asyncio import AsyncIOScheduler
 from apscheduler.triggers.cron import CronTrigger
 
 from config.schema import Config, NightCharge
-from controller.daemon.forecast import ForecastService, local_instant
+from controller.daemon.forecast.service import ForecastService
+from controller.timeutil import local_instant, seconds_of_day
 
 log = structlog.get_logger(__name__)
 
@@ -69,8 +70,8 @@ def decision_trigger(night: NightCharge, timezone: zoneinfo.ZoneInfo) -> DailyLo
 
 def misfire_grace_s(night: NightCharge) -> int:
     """A late run is still useful until the charge window ends: from the decision time to the end time."""
-    d, e = (t.hour * 3600 + t.minute * 60 + t.second for t in (night.decision_time, night.end_time))
-    return max(60, (e - d) % 86400)
+    d, e = (seconds_of_day(t) for t in (night.decision_time, night.end_time))
+    return max(60, int((e - d) % 86400))
 
 
 def make_scheduler(config: Config) -> AsyncIOScheduler:

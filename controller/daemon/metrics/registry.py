@@ -1,54 +1,33 @@
-"""Prometheus metrics and the /metrics + /healthz HTTP endpoint of the daemon.
+"""The daemon's Prometheus metrics in their own registry, updated from each cycle's record (in-memory only).
 
 Every metric lives in a dedicated `CollectorRegistry` (no process-global state, so tests and the HIL run
 can hold several daemons in one process). Names follow the Prometheus conventions: base units (seconds,
-watts, ratio), ``_total`` on counters. The control loop calls `Metrics.record_cycle` with the cycle's
-`CycleRow` (the same object it gives the telemetry writer) and `Health.cycle_done`; the HTTP server runs
-in daemon threads and only reads.
+watts, ratio), ``_total`` on counters.
 """
 
 from __future__ import annotations
 
 import datetime as dt
-import gzip
-import json
 import math
-import socket
-import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
-from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from collections.abc import Iterable, Iterator
 from importlib import metadata
-from typing import TYPE_CHECKING, Any, Final, Protocol
+from typing import TYPE_CHECKING, Final, Protocol
 
 import structlog
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
-from prometheus_client.exposition import choose_encoder, gzip_accepted
+from prometheus_client.exposition import choose_encoder
 from prometheus_client.registry import Collector
 
-from controller.daemon.telemetry import CycleRow
 from controller.decision import Mode, Reason
 
 if TYPE_CHECKING:
-    from config.schema import Observability
-    from controller.daemon.loop import CycleRecord
-    from controller.decision import Decision
-
-__all__ = [
-    "CYCLE_BUCKETS_S",
-    "Health",
-    "Metrics",
-    "MetricsServer",
-    "MetricsSink",
-    "TelemetryStats",
-    "device_error_kinds",
-    "max_age_for_period",
-    "start_metrics_server",
-]
+    from controller.daemon.metrics.health import Health
+    from controller.daemon.record import CycleRecord
 
 log = structlog.get_logger("vrfb_ems.metrics")
+
 
 NAMESPACE: Final = "vrfb_ems"
 # Cycle durations: a healthy cycle takes about a millisecond; the period is 0.1 .. 60 s.
@@ -151,7 +130,7 @@ class _TelemetryCollector(Collector):
         )
 
 
-class _HealthCollector(Collector):
+class HealthCollector(Collector):
     def __init__(self, health: Health) -> None:
         self._health = health
 
@@ -267,7 +246,7 @@ class Metrics:
 
     # -- per cycle
 
-    def record_cycle(self, row: CycleRow) -> None:
+    def record_cycle(self, row: CycleRecord) -> None:
         """Everything one cycle row says: duration, overrun, powers, SOC, mode, reason, ramp flags."""
         if row.cycle_ms is not None and math.isfinite(row.cycle_ms):
             self.cycle_seconds.observe(row.cycle_ms / 1000.0)
@@ -356,7 +335,7 @@ class Metrics:
 
     def bind_health(self, health: Health) -> None:
         """Export the age of the last cycle, read at scrape time."""
-        self.registry.register(_HealthCollector(health))
+        self.registry.register(HealthCollector(health))
 
     def exposition(self, accept: str = "") -> tuple[bytes, str]:
         """The metrics in the text format the `accept` header asks for, and its content type."""
@@ -383,249 +362,3 @@ def device_error_kinds(faults: Iterable[str]) -> list[tuple[str, str]]:
         if kind and kind not in found:
             found.append(kind)
     return [(device, kind) for device, found in kinds.items() for kind in (found or ["error"])]
-
-
-class MetricsSink:
-    """The control loop's `Sink` (``cycle(record, decision, overran)``) over `Metrics` and `Health`.
-
-    Per cycle: `Metrics.record_cycle`, the device errors (`device_error_kinds`), the forecast decision in
-    force, and `Health.cycle_done` on the health's own clock. Only in-memory updates: no I/O.
-    """
-
-    def __init__(self, metrics: Metrics, health: Health) -> None:
-        self.metrics, self.health = metrics, health
-
-    def cycle(self, record: CycleRecord, decision: Decision, overran: bool) -> None:
-        row = CycleRow.from_cycle(record, overrun=overran)
-        self.metrics.record_cycle(row)
-        if record.grid_ramp_violation:
-            self.metrics.grid_ramp_violations.inc()
-        elif record.ramp_violation and record.grid_w is not None:
-            self.metrics.ramps_unseen_at_grid.inc()
-        for device, kind in device_error_kinds(record.faults):
-            self.metrics.device_error(device, kind)
-        self.health.cycle_done(faults=record.faults)
-
-
-def max_age_for_period(period_s: float) -> float:
-    """A sensible /healthz limit for a control period: five missed cycles, at least 10 s."""
-    return max(5.0 * period_s, 10.0)
-
-
-class Health:
-    """Health of the control loop, for /healthz.
-
-    Healthy while the last completed cycle is recent (within `max_age_s`) and the devices have not been
-    faulty for longer than `max_age_s` without a break: one failed read does not flip the health, a meter
-    that stays away does. The loop (through `MetricsSink`) calls `cycle_done` at the end of every cycle.
-
-    Parameters
-    ----------
-    max_age_s : float
-        Longest accepted age of the last cycle, and longest accepted run of faulty cycles [s].
-    clock : callable
-        Monotonic seconds (injectable for tests).
-    """
-
-    def __init__(self, max_age_s: float = 10.0, clock: Callable[[], float] = time.monotonic) -> None:
-        if not max_age_s > 0:
-            raise ValueError(f"max_age_s must be > 0, got {max_age_s}")
-        self.max_age_s = max_age_s
-        self._clock = clock
-        self._last: float | None = None
-        self._cycles = 0
-        self._faults: tuple[str, ...] = ()
-        self._faulty_since: float | None = None
-
-    @classmethod
-    def for_period(cls, period_s: float, clock: Callable[[], float] = time.monotonic) -> Health:
-        """The health of a loop with this control period (`max_age_for_period`)."""
-        return cls(max_age_for_period(period_s), clock)
-
-    def cycle_done(self, t_monotonic: float | None = None, faults: Iterable[str] = ()) -> None:
-        """One cycle completed, with these fault names (none: a clean cycle)."""
-        now = self._clock() if t_monotonic is None else t_monotonic
-        self._last = now
-        self._cycles += 1
-        self._faults = tuple(faults)
-        if not self._faults:
-            self._faulty_since = None
-        elif self._faulty_since is None:
-            self._faulty_since = now
-
-    def last_cycle_age_s(self, now: float | None = None) -> float | None:
-        last = self._last
-        if last is None:
-            return None
-        return max((self._clock() if now is None else now) - last, 0.0)
-
-    def healthy(self, now: float | None = None) -> bool:
-        return self.report(now)[0] == HTTPStatus.OK
-
-    def report(self, now: float | None = None) -> tuple[int, dict[str, Any]]:
-        """HTTP status and JSON body of /healthz.
-
-        ``status``: ``ok`` (200); ``starting`` (no cycle yet), ``stale`` (the loop stopped completing
-        cycles) or ``degraded`` (faulty devices for longer than `max_age_s`), all 503.
-        """
-        t = self._clock() if now is None else now
-        age = self.last_cycle_age_s(t)
-        faulty_s = None if self._faulty_since is None else max(t - self._faulty_since, 0.0)
-        if age is None:
-            status, code = "starting", HTTPStatus.SERVICE_UNAVAILABLE
-        elif age > self.max_age_s:
-            status, code = "stale", HTTPStatus.SERVICE_UNAVAILABLE
-        elif faulty_s is not None and faulty_s > self.max_age_s:
-            status, code = "degraded", HTTPStatus.SERVICE_UNAVAILABLE
-        else:
-            status, code = "ok", HTTPStatus.OK
-        body = {
-            "status": status,
-            "last_cycle_age_s": None if age is None else round(age, 3),
-            "max_age_s": self.max_age_s,
-            "cycles": self._cycles,
-            "faults": list(self._faults),
-            "faulty_for_s": None if faulty_s is None else round(faulty_s, 3),
-        }
-        return int(code), body
-
-
-class _Server(ThreadingHTTPServer):
-    daemon_threads = True
-    allow_reuse_address = True
-
-    def __init__(self, address: tuple[str, int], metrics: Metrics, health: Health) -> None:
-        self.metrics = metrics
-        self.health = health
-        if ":" in address[0]:
-            self.address_family = socket.AF_INET6
-        super().__init__(address, _Handler)
-
-
-class _Handler(BaseHTTPRequestHandler):
-    server: _Server
-    timeout = 10.0  # a client that stalls cannot hold a thread
-    server_version = "vrfb-ems"
-
-    def do_GET(self) -> None:
-        self._respond(head=False)
-
-    def do_HEAD(self) -> None:
-        self._respond(head=True)
-
-    def _respond(self, *, head: bool) -> None:
-        path = self.path.split("?", 1)[0]
-        if path == "/metrics":
-            body, content_type = self.server.metrics.exposition(self.headers.get("Accept", ""))
-            encoding = None
-            if gzip_accepted(self.headers.get("Accept-Encoding", "")):
-                body, encoding = gzip.compress(body), "gzip"
-            self._send(HTTPStatus.OK, body, content_type, head, encoding)
-        elif path == "/healthz":
-            code, report = self.server.health.report()
-            body = (json.dumps(report) + "\n").encode()
-            self._send(code, body, "application/json", head)
-        elif path == "/":
-            body = b"vrfb-ems: /metrics /healthz\n"
-            self._send(HTTPStatus.OK, body, "text/plain; charset=utf-8", head)
-        else:
-            self._send(HTTPStatus.NOT_FOUND, b"not found\n", "text/plain; charset=utf-8", head)
-
-    def _send(
-        self, code: int, body: bytes, content_type: str, head: bool, encoding: str | None = None
-    ) -> None:
-        self.send_response(code)
-        self.send_header("Content-Type", content_type)
-        self.send_header("Content-Length", str(len(body)))
-        self.send_header("Cache-Control", "no-store")
-        if encoding:
-            self.send_header("Content-Encoding", encoding)
-        self.end_headers()
-        if not head:
-            self.wfile.write(body)
-
-    def log_message(self, format: str, *args: Any) -> None:
-        pass  # a scrape every few seconds is not news; errors still reach log_error below
-
-    def log_error(self, format: str, *args: Any) -> None:
-        log.debug("metrics http error", client=self.client_address[0], message=format % args)
-
-
-class MetricsServer:
-    """/metrics and /healthz over HTTP, served by daemon threads.
-
-    Parameters
-    ----------
-    metrics, health
-        What to serve.
-    host : str
-        Bind address (an IPv6 address such as ``::1`` works too).
-    port : int
-        TCP port; 0 here takes a free port (tests). The configuration's 0 = off is handled by
-        `start_metrics_server`.
-    """
-
-    def __init__(self, metrics: Metrics, health: Health, host: str = "127.0.0.1", port: int = 9108) -> None:
-        self._metrics, self._health = metrics, health
-        self._host, self._port = host, port
-        self._server: _Server | None = None
-        self._thread: threading.Thread | None = None
-
-    def start(self) -> MetricsServer:
-        """Bind and serve; raises OSError when the address is taken or not local."""
-        if self._server is not None:
-            return self
-        try:
-            self._server = _Server((self._host, self._port), self._metrics, self._health)
-        except OSError as exc:
-            raise OSError(
-                exc.errno, f"cannot serve /metrics on {self._host} port {self._port}: {exc.strerror or exc}"
-            ) from exc
-        self._thread = threading.Thread(
-            target=self._server.serve_forever, kwargs={"poll_interval": 0.5}, name="metrics-http", daemon=True
-        )
-        self._thread.start()
-        log.info("metrics endpoint listening", url=self.url)
-        return self
-
-    @property
-    def address(self) -> tuple[str, int]:
-        """The bound host and port."""
-        if self._server is None:
-            raise RuntimeError("the metrics server is not started")
-        host, port = self._server.server_address[:2]
-        return str(host), int(port)
-
-    @property
-    def port(self) -> int:
-        """The bound TCP port (the free port taken when 0 was asked)."""
-        return self.address[1]
-
-    @property
-    def url(self) -> str:
-        host, port = self.address
-        return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
-
-    def close(self) -> None:
-        """Stop serving and release the port; waits for the serving thread."""
-        server, thread = self._server, self._thread
-        if server is None:
-            return
-        self._server = self._thread = None
-        server.shutdown()
-        server.server_close()
-        if thread is not None:
-            thread.join()
-
-    def __enter__(self) -> MetricsServer:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-def start_metrics_server(config: Observability, metrics: Metrics, health: Health) -> MetricsServer | None:
-    """The endpoint of the configuration, started; None when ``metrics_port`` is 0 (off)."""
-    if config.metrics_port == 0:
-        return None
-    return MetricsServer(metrics, health, config.metrics_host, config.metrics_port).start()

@@ -1,0 +1,166 @@
+"""The daemon's commands: `run`, `check-config`, `forecast`, `kpi` (argument parsing and printing).
+
+They import no part of the simulator: a daemon-only install runs them. Each handler takes the parsed
+arguments and returns the exit code; a problem with what the user gave is a `UserError` (one line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import sys
+from typing import Any
+
+from controller import cliargs
+from controller.errors import UserError, as_user_error
+from controller.timeutil import ClockKind
+
+
+def register(sub: Any) -> None:
+    """Add the daemon's commands to the `vrfb-ems` sub-parsers."""
+    p = sub.add_parser("run", help="the control daemon")
+    p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
+    p.add_argument(
+        "--clock",
+        type=cliargs.clock(ClockKind.SYSTEM, ClockKind.ACCELERATED, ClockKind.STEPPED),
+        default="system",
+        metavar="system|stepped|accelerated:N",
+        help="system (production, the default); stepped: the software plant sets the pace; accelerated:N: "
+        "N times real time from --start",
+    )
+    p.add_argument(
+        "--start", type=cliargs.instant("--start"), metavar="ISO", help="accelerated clock: the start"
+    )
+    p.add_argument("--max-cycles", type=cliargs.COUNT, metavar="N", help="stop after N cycles")
+    p.add_argument(
+        "--until",
+        type=cliargs.instant("--until"),
+        metavar="ISO",
+        help="stop at the first cycle at or after this",
+    )
+    p.add_argument(
+        "--log-level",
+        choices=["debug", "info", "warning", "error"],
+        help="default: observability.log_level of the configuration",
+    )
+    p.set_defaults(handler=run)
+
+    p = sub.add_parser("check-config", help="validate a configuration file without running")
+    p.add_argument("file", metavar="FILE")
+    p.set_defaults(handler=check_config)
+
+    p = sub.add_parser("forecast", help="query the forecast and decide the night charge now (writes nothing)")
+    p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
+    p.add_argument("--ipma-base-url", metavar="URL", help="overrides forecast.base_url")
+    p.add_argument(
+        "--date",
+        type=cliargs.local_date,
+        metavar="YYYY-MM-DD",
+        help="the night's local date, the day prepared for (default: the night running now or the next)",
+    )
+    p.set_defaults(handler=forecast)
+
+    p = sub.add_parser("kpi", help="the paper's KPIs from the daemon's telemetry")
+    p.add_argument("--db", required=True, metavar="FILE", help="the daemon's telemetry.sqlite")
+    p.add_argument(
+        "--from", dest="from_iso", type=cliargs.instant("--from"), metavar="ISO", help="window start"
+    )
+    p.add_argument(
+        "--to", dest="to_iso", type=cliargs.instant("--to"), metavar="ISO", help="window end (excluded)"
+    )
+    p.set_defaults(handler=kpi)
+
+
+def run(args: argparse.Namespace) -> int:
+    # The daemon runs the decision core's source as plain Python (about 8 us a call, with plain records:
+    # controller.decision.plain): numba's compiled code pays off over a simulated year, not for one step
+    # every 2 s, where it would cost ~60 MB of memory and a first cycle of up to 1.5 s spent compiling.
+    os.environ.setdefault("NUMBA_DISABLE_JIT", "1")
+    from controller.daemon.app import run_daemon
+
+    return run_daemon(
+        args.config,
+        args.clock,
+        start=args.start,
+        max_cycles=args.max_cycles,
+        until=args.until,
+        log_level=args.log_level,
+    )
+
+
+def check_config(args: argparse.Namespace) -> int:
+    from config import ConfigError, load_config
+    from controller.daemon.app import check_devices
+
+    try:
+        cfg = load_config(args.file)
+        check_devices(cfg, args.file)
+    except ConfigError as exc:
+        for line in exc.lines():  # every error of the file, one line each
+            print(f"invalid: {line}", file=sys.stderr)
+        return 1
+    sp = cfg.setpoints
+    rc = sp.ramp_control
+    print(
+        f"ok: {args.file}: strategy {sp.strategy.value}, period {sp.control_period_s:g} s, "
+        f"ramp limit {sp.ramp_limit_pct_per_min:g} %/min of {cfg.site.pv.nameplate_w:g} W, "
+        f"ramp control {rc.method}" + (f" (SOC reserve {rc.soc_reserve:g})" if rc.method == "limiter" else "")
+    )
+    return 0
+
+
+def forecast(args: argparse.Namespace) -> int:
+    """Print the decision as one JSON line; only a bad configuration is an error (exit 2)."""
+    from config import ConfigError, load_config
+    from config.schema import Forecast
+    from controller.daemon.forecast import decide_now
+
+    with as_user_error(ConfigError):
+        config = load_config(args.config)
+    if args.ipma_base_url is not None:
+        try:
+            overridden = Forecast.model_validate(
+                {**config.forecast.model_dump(), "base_url": args.ipma_base_url}
+            )
+        except ValueError as exc:
+            raise UserError(f"--ipma-base-url: {_first_error(exc)}") from exc
+        config = config.model_copy(update={"forecast": overridden})
+    decision = asyncio.run(decide_now(config, args.date))
+    print(json.dumps(decision.summary(), ensure_ascii=False), flush=True)
+    return 0
+
+
+def kpi(args: argparse.Namespace) -> int:
+    """The KPIs as one JSON line on stdout, the table on stderr."""
+    from controller.daemon.telemetry import TelemetryError, read_cycles, read_meta
+    from controller.telemetry_kpis import KPI_COLUMNS, format_kpis, telemetry_kpis
+    from controller.timeutil import parse_instant
+
+    start = None if not args.from_iso else parse_instant(args.from_iso, "--from").timestamp()
+    end = None if not args.to_iso else parse_instant(args.to_iso, "--to").timestamp()
+    if start is not None and end is not None and not start < end:
+        raise UserError(f"--from ({args.from_iso}) must be before --to ({args.to_iso})")
+    with as_user_error(TelemetryError):
+        meta = read_meta(args.db)
+        data = read_cycles(args.db, start, end, columns=KPI_COLUMNS)
+    if data["t_utc"].size == 0:
+        window = (
+            f" between {args.from_iso or 'the start'} and {args.to_iso or 'the end'}" if start or end else ""
+        )
+        raise UserError(f"{args.db}: no cycles{window}")
+    with as_user_error(ValueError):
+        result = telemetry_kpis(data, meta)
+    result["meta"]["db"] = str(args.db)
+    print(format_kpis(result, str(args.db)), file=sys.stderr)
+    print(json.dumps(result, allow_nan=False, ensure_ascii=False, separators=(",", ":")))
+    return 0
+
+
+def _first_error(exc: ValueError) -> str:
+    errors = getattr(exc, "errors", None)
+    if callable(errors):
+        first = errors()[0]
+        return str(first.get("msg", exc))
+    return str(exc)

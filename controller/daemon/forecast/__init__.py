@@ -1,0 +1,66 @@
+"""The day-ahead forecast that arms night charging: the IPMA client, the decision and the 01:30 job.
+
+One concern a module:
+
+- `errors`: `ForecastError` and its kinds (timeout, TLS, network, HTTP status, non-JSON body, schema,
+  empty data), messages bounded to one line;
+- `ipma`: the daily city forecast's data and the validation of an answer (`parse_daily`, pure);
+- `client`: `fetch_daily` (async): one GET under one total deadline (connection, headers and body,
+  however slowly they come), cancelled at once on shutdown;
+- `nights`: the instants of a night in the site's local time, across daylight-saving changes (pure);
+- `decision`: `decide` (pure): the decision for one night from a forecast or an error, the setpoints and
+  the fallback policy; it takes the entry whose ``forecastDate`` is the local date prepared for, never
+  "the first entry"; ``idWeatherType`` -99 and 0 mean "no information";
+- `store`: the decisions file, written atomically, so a daemon restarted during the night resumes an
+  armed charge;
+- `service`: `ForecastService` (async): retries with exponential backoff until the charge start,
+  decides, logs one event, persists; answers the control loop's ``cloudy_for(date)``;
+- `schedule`: the daily job at the decision time, on a trigger that is right across both daylight-saving
+  changes (APScheduler's own cron trigger fires twice or late).
+
+Dates. A *night* is named by the local date of its decision time (`controller.timeutil.night_date`), and
+the service keys its decisions by that date: ``cloudy_for(night_date(t_local_s, decision_s))`` is what the
+control loop passes to the core. The forecast entry used is the local date of the night's ``end_time``:
+the day the charge prepares for. With the default times (decision 01:30, start 02:00, end 08:00) both
+are the same date.
+
+What the daemon does (all inside its running event loop)::
+
+    service = ForecastService(config, data_dir, on_decision=metrics_callback)  # reads persisted decisions
+    await service.run_missed(now)                       # at start-up: a 01:30 run missed while down
+    scheduler = make_scheduler(config)
+    start_forecast_schedule(scheduler, service, config)  # the daily job at the decision time
+    ControlLoop(config, ..., forecast=service)           # the loop calls service.cloudy_for(date)
+    # a live edit: service.update_setpoints(new.setpoints); reschedule(scheduler, service, new)
+"""
+
+from controller.daemon.forecast.client import fetch_daily
+from controller.daemon.forecast.decision import FallbackState, ForecastDecision, GoodForecast, decide
+from controller.daemon.forecast.errors import ForecastError, ForecastErrorKind
+from controller.daemon.forecast.ipma import NO_INFORMATION, IpmaDaily, IpmaDay, parse_daily
+from controller.daemon.forecast.nights import NightWindow, coming_night_date, forecast_date_for, night_window
+from controller.daemon.forecast.service import ForecastService, decide_now
+from controller.daemon.forecast.store import DECISIONS_FILE, KEEP_DECISIONS, KEEP_FORECASTS
+
+__all__ = [
+    "DECISIONS_FILE",
+    "KEEP_DECISIONS",
+    "KEEP_FORECASTS",
+    "NO_INFORMATION",
+    "FallbackState",
+    "ForecastDecision",
+    "ForecastError",
+    "ForecastErrorKind",
+    "ForecastService",
+    "GoodForecast",
+    "IpmaDaily",
+    "IpmaDay",
+    "NightWindow",
+    "coming_night_date",
+    "decide",
+    "decide_now",
+    "fetch_daily",
+    "forecast_date_for",
+    "night_window",
+    "parse_daily",
+]

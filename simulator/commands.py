@@ -1,0 +1,335 @@
+"""The simulator's commands: `simulate`, `ramps`, `plant`, `plant-fault`, `hil`, `demo`.
+
+Registered with `vrfb-ems` through the entry-point group ``vrfb_ems.commands`` (pyproject.toml), so the
+daemon's command line never imports the simulator. This module imports nothing heavy: the handlers
+import the simulation stack (numba, pandas, pvlib, matplotlib) when they run, and where it is not
+installed (a daemon-only install) the command line names the extra that brings it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from controller import cliargs
+from controller.errors import UserError, as_user_error
+from controller.timeutil import ClockKind, parse_instant
+
+HIL_CLOCKS = (ClockKind.STEPPED, ClockKind.REALTIME, ClockKind.ACCELERATED)
+
+
+def register(sub: Any) -> None:
+    """Add the simulator's commands to the `vrfb-ems` sub-parsers."""
+    p = sub.add_parser("simulate", help="offline simulation of the strategies; KPI table, kpis.json, plots")
+    _profile_args(p)
+    p.add_argument("--load", metavar="FILE", help="load CSV (default: the standard profile)")
+    p.add_argument("--load-column", metavar="COL", help="value column of the load CSV")
+    p.add_argument(
+        "--annual-load-kwh",
+        type=cliargs.positive("kWh", 1e8),
+        metavar="N",
+        help="scale the standard load profile",
+    )
+    p.add_argument("--weather", metavar="FILE|oracle", help="per-day idWeatherType CSV, or 'oracle'")
+    p.add_argument(
+        "--strategy", default="scm,scm-rr,scm-rr-wf", help="comma-separated strategies (default: all three)"
+    )
+    p.add_argument(
+        "--timeseries",
+        choices=["parquet", "csv", "none"],
+        default="parquet",
+        help="per-step output (default: parquet)",
+    )
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument(
+        "--response",
+        choices=["lagged", "ideal"],
+        default="lagged",
+        help="how the battery answers: lagged (default: measure, then act, through the inverter's lag, "
+        "as the daemon lives it) or ideal (the command is delivered within its step, as in the paper)",
+    )
+    p.add_argument(
+        "--ramp-method",
+        metavar="limiter,paper",
+        help="ramp control of the ramp strategies (default: setpoints.ramp_control.method); two methods "
+        "run side by side",
+    )
+    p.set_defaults(handler=simulate)
+
+    p = sub.add_parser("ramps", help="ramp-rate study of a PV profile (Table 1, Fig. 4b)")
+    _profile_args(p)
+    p.set_defaults(handler=ramps)
+
+    p = sub.add_parser("plant", help="the software plant: Modbus servers standing in for the devices")
+    p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
+    p.add_argument(
+        "--clock",
+        type=cliargs.clock(ClockKind.REALTIME, ClockKind.ACCELERATED, ClockKind.STEPPED),
+        default="realtime",
+        metavar="realtime|accelerated:N|stepped",
+        help="how plant time advances (default: realtime)",
+    )
+    p.add_argument(
+        "--start", type=cliargs.instant("--start"), metavar="ISO", help="profile instant the plant starts at"
+    )
+    p.add_argument("--truth", metavar="FILE", help="log the true state each step (CSV or .sqlite)")
+    p.add_argument(
+        "--meters-port", type=cliargs.PORT, metavar="PORT", help="meters' gateway port (0 = any free)"
+    )
+    p.add_argument("--inverter-port", type=cliargs.PORT, metavar="PORT", help="inverter port (0 = any free)")
+    p.add_argument(
+        "--control-port", type=cliargs.PORT, metavar="PORT", help="control HTTP port (0 = any free)"
+    )
+    p.add_argument("--ports-file", metavar="FILE", help="write the bound ports there as JSON once serving")
+    p.set_defaults(handler=plant)
+
+    p = sub.add_parser("plant-fault", help="inject a fault into a running plant")
+    p.add_argument("device", choices=["pv-meter", "grid-meter", "inverter", "all"])
+    p.add_argument("kind", choices=["silent", "drop", "exception", "freeze", "garbage", "clear"])
+    p.add_argument(
+        "--port", type=cliargs.REMOTE_PORT, default=5029, help="the plant's control port (default: 5029)"
+    )
+    p.add_argument("--host", default="127.0.0.1", help="the plant's control host (default: 127.0.0.1)")
+    p.add_argument("--code", type=cliargs.CODE, metavar="N", help="exception code (kind exception)")
+    p.add_argument(
+        "--pattern", choices=["sentinel", "out-of-range", "mixed"], help="what garbage sends (kind garbage)"
+    )
+    p.set_defaults(handler=plant_fault)
+
+    p = sub.add_parser("hil", help="hardware-in-the-loop run: plant + daemon processes vs the simulation")
+    p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
+    p.add_argument(
+        "--clock",
+        type=cliargs.clock(*HIL_CLOCKS),
+        default="stepped",
+        metavar="stepped|realtime|accelerated:N",
+        help="stepped (default): the plant advances one period per daemon cycle",
+    )
+    p.add_argument("--strategy", default="scm-rr-wf", help="scm | scm-rr | scm-rr-wf (default)")
+    p.add_argument(
+        "--start", type=cliargs.instant("--start"), metavar="ISO", default="2018-01-03T10:00:00+00:00",
+        help="first instant of the demo week replayed (default: 2018-01-03T10:00:00+00:00)",
+    )  # fmt: skip
+    p.add_argument(
+        "--hours", type=cliargs.positive("hours", cliargs.HOURS_MAX), default=3.0, help="(default: 3)"
+    )
+    p.add_argument("--out", metavar="DIR", required=True, help="the run folder")
+    p.set_defaults(handler=hil)
+
+    p = sub.add_parser("demo", help="plant + daemon on the demo week, as fast as they go, live status, KPIs")
+    p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
+    p.add_argument(
+        "--clock",
+        type=cliargs.clock(*HIL_CLOCKS),
+        default="stepped",
+        metavar="stepped|realtime|accelerated:N",
+        help="stepped (default): the plant advances one period per daemon cycle, as fast as both go",
+    )
+    p.add_argument("--strategy", default="scm-rr-wf", help="scm | scm-rr | scm-rr-wf (default)")
+    p.add_argument(
+        "--hours", type=cliargs.positive("hours", cliargs.HOURS_MAX), default=24.0, help="(default: 24)"
+    )
+    p.add_argument(
+        "--start", type=cliargs.instant("--start"), metavar="ISO", default="2018-01-02T00:00:00+00:00",
+        help="(default: 2018-01-02, a cloudy day)",
+    )  # fmt: skip
+    p.add_argument(
+        "--out", metavar="DIR", default="vrfb-ems-demo", help="the run folder (default: vrfb-ems-demo)"
+    )
+    p.set_defaults(handler=demo)
+
+
+def _profile_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
+    p.add_argument("--pv", metavar="FILE", help="PV CSV (default: the embedded demo week)")
+    p.add_argument("--pv-column", metavar="COL", help="value column of the PV CSV")
+    p.add_argument(
+        "--pv-kind",
+        choices=["power", "irradiance"],
+        default="power",
+        help="what the PV column holds (default: power)",
+    )
+    p.add_argument("--pv-nameplate-w", type=cliargs.positive("W", 1e9), metavar="W", help="PV array size [W]")
+    p.add_argument(
+        "--start", type=cliargs.instant("--start"), metavar="ISO", help="first instant simulated (ISO 8601)"
+    )
+    p.add_argument(
+        "--end", type=cliargs.instant("--end"), metavar="ISO", help="end of the period (ISO 8601, exclusive)"
+    )
+    p.add_argument(
+        "--ramp-definition",
+        choices=["paper", "sliding-window", "interval-average"],
+        default="paper",
+        help="how violating ramps are counted (default: paper, the paper's Eq. 1 per sample)",
+    )
+    p.add_argument("--out", metavar="DIR", required=True, help="output folder")
+
+
+def _inputs(args: argparse.Namespace, *, with_load: bool) -> Any:
+    from config import ConfigError
+    from simulator.profiles import ProfileError
+    from simulator.runs import load_inputs
+
+    with as_user_error(ConfigError, ProfileError):
+        return load_inputs(
+            args.config,
+            pv=args.pv,
+            pv_column=args.pv_column,
+            pv_kind=args.pv_kind,
+            pv_nameplate_w=args.pv_nameplate_w,
+            load=args.load if with_load else None,
+            load_column=args.load_column if with_load else None,
+            annual_load_kwh=args.annual_load_kwh if with_load else None,
+            start=args.start,
+            end=args.end,
+        )
+
+
+def _progress(total: int) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="step", unit_scale=True, delay=1.0, file=sys.stderr, leave=False)
+
+
+def simulate(args: argparse.Namespace) -> int:
+    from config import ConfigError
+    from simulator import report
+    from simulator.engine import Response, RunResult, simulate
+    from simulator.profiles import ProfileError
+    from simulator.runs import cases, evaluate, load_forecast, parse_methods, parse_strategies
+
+    strategies = parse_strategies(args.strategy)
+    cfg, profiles = _inputs(args, with_load=True)
+    methods = parse_methods(args.ramp_method, cfg)
+    with as_user_error(ConfigError, ProfileError, ValueError):
+        response = Response.for_site(cfg, args.response)
+        forecast = load_forecast(args.weather, cfg, profiles, demo=args.pv is None)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results: dict[str, RunResult] = {}
+    runs = cases(strategies, methods, cfg)
+    with _progress(len(profiles.t_utc) * len(runs)) as bar:
+        for name, (s, run_cfg) in runs.items():
+            results[name] = simulate(run_cfg, profiles, s, forecast, response=response, progress=bar.update)
+    for name, r in results.items():
+        evaluate(r, runs[name][1], args.ramp_definition)
+        r.meta["forecast_detail"] = {str(k): v for k, v in forecast.detail.items()}
+    elapsed = time.perf_counter() - t0
+    report.write_kpis_json(results, out / "kpis.json")
+    if args.timeseries != "none":
+        for name, r in results.items():
+            report.write_timeseries(r, out / f"timeseries-{name}.{args.timeseries}", args.timeseries)
+    if not args.no_plots:
+        report.write_plots(
+            results,
+            out,
+            nameplate_w=cfg.site.pv.nameplate_w,
+            limit_pct_per_min=cfg.setpoints.ramp_limit_pct_per_min,
+        )
+    print(report.format_table(results))
+    print(
+        f"\n{len(profiles.t_utc):,} steps of {profiles.period_s:g} s x {len(runs)} runs "
+        f"in {elapsed:.2f} s; weather: {forecast.source}; outputs in {out}/"
+    )
+    return 0
+
+
+def ramps(args: argparse.Namespace) -> int:
+    from simulator.ramp_study import format_study, run_ramp_study
+
+    cfg, profiles = _inputs(args, with_load=False)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    study = run_ramp_study(
+        profiles.t_utc,
+        profiles.pv_w,
+        profiles.period_s,
+        cfg.site.pv.nameplate_w,
+        cfg.setpoints.ramp_limit_pct_per_min,
+        out,
+    )
+    print(format_study(study))
+    print(f"\noutputs in {out}/")
+    return 0
+
+
+def plant(args: argparse.Namespace) -> int:
+    from simulator.plant.cli import serve_plant
+
+    return serve_plant(
+        args.config,
+        args.clock,
+        args.start,
+        meters_port=args.meters_port,
+        inverter_port=args.inverter_port,
+        control_port=args.control_port,
+        truth=args.truth,
+        ports_file=args.ports_file,
+    )
+
+
+def plant_fault(args: argparse.Namespace) -> int:
+    from simulator.plant.cli import switch_fault
+
+    return switch_fault(
+        args.device, args.kind, args.port, host=args.host, code=args.code, pattern=args.pattern
+    )
+
+
+def _hil_spec(args: argparse.Namespace, *, live: bool) -> Any:
+    from config import Strategy
+    from simulator.hil import HilSpec
+
+    try:
+        strategy = Strategy(args.strategy)
+    except ValueError:
+        known = ", ".join(s.value for s in Strategy)
+        raise UserError(f"--strategy: unknown strategy {args.strategy!r} (known: {known})") from None
+    return HilSpec(
+        config_path=args.config,
+        clock=args.clock,
+        strategy=strategy,
+        start=parse_instant(args.start, "--start"),
+        hours=args.hours,
+        out=Path(args.out),
+        live_status=live,
+    )
+
+
+def hil(args: argparse.Namespace) -> int:
+    from config import ConfigError
+    from simulator.hil import HilError, format_result, run_hil
+
+    spec = _hil_spec(args, live=False)
+    with as_user_error(HilError, ConfigError):
+        result = run_hil(spec)
+    print(format_result(result))
+    print(f"outputs in {spec.out}/: telemetry.sqlite, kpis.json, kpis-sim.json, hil_vs_sim.json")
+    return 0
+
+
+def demo(args: argparse.Namespace) -> int:
+    """The README's first command: plant + daemon on the demo week, live status, KPIs at the end."""
+    from config import ConfigError
+    from controller.telemetry_kpis import format_kpis
+    from simulator.hil import HilError, format_result, run_hil
+
+    spec = _hil_spec(args, live=True)
+    print(
+        f"vrfb-ems demo: software plant + daemon ({spec.strategy.value}) over Modbus TCP on loopback, "
+        f"{spec.hours:g} h of the demo week from {spec.start.isoformat()}, {spec.clock} clock",
+        flush=True,
+    )
+    with as_user_error(HilError, ConfigError):
+        result = run_hil(spec)
+    kpis = json.loads((spec.out / "kpis.json").read_text(encoding="utf-8"))[spec.strategy.value]
+    print(format_kpis(kpis, str(spec.out / "telemetry.sqlite")))
+    print()
+    print(format_result(result))
+    print(f"outputs in {spec.out}/")
+    return 0
