@@ -105,14 +105,18 @@ class DaemonProcess:
 
 @contextlib.asynccontextmanager
 async def daemon(
-    config_path: Path, log_path: Path, *args: str, env: dict[str, str] | None = None
+    config_path: Path,
+    log_path: Path,
+    *args: str,
+    env: dict[str, str] | None = None,
+    clock: str = "stepped",
 ) -> AsyncIterator[DaemonProcess]:
     environ = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
     log_fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     try:
         proc = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "controller.cli", "run", "--config", str(config_path),
-            "--clock", "stepped", *args,
+            "--clock", clock, *args,
             stdout=log_fd, stderr=asyncio.subprocess.STDOUT, env=environ,
         )  # fmt: skip
     finally:
@@ -469,6 +473,40 @@ async def test_live_edits_apply_invalid_ones_are_refused_and_sighup_reloads(
     telemetry = rows(data / "telemetry.sqlite")
     assert min(r["battery_cmd_w"] for r in telemetry[:8]) < -1000.0
     assert all(r["battery_cmd_w"] >= -800.0 for r in telemetry[applied_at + 1 :])
+
+
+async def test_a_live_edit_of_the_decision_time_moves_the_daily_job_on_the_system_clock(
+    tmp_path: Path, ipma: IpmaServer
+) -> None:
+    """The 01:30 job runs on APScheduler with the system clock; an edit of night_charge.decision_time must
+    replace it (it kept firing at the old time: the scheduler was built after the edit fan-out)."""
+    lisbon = Config().site.tz
+    profiles = ramp_profiles(pv_w_per_s=0.0, load_w=1000.0, hours=2.0)
+    async with Plant(Config(), "realtime", profiles=profiles, start=T0_UTC, meters_port=0, inverter_port=0,
+                     control_port=0) as plant:  # fmt: skip
+        doc = config_doc(plant, tmp_path / "data", ipma.base_url, strategy="scm-rr-wf")
+        cfg = write_yaml(tmp_path / "site.yaml", doc)
+        async with daemon(cfg, tmp_path / "daemon.log", clock="system") as d:
+            await wait_for("the daily job", lambda: bool(d.events("forecast.scheduled")), d)
+            first = d.events("forecast.scheduled")[0]
+            assert first["decision_time"] == "01:30"
+            assert dt.datetime.fromisoformat(first["next_run"]).astimezone(lisbon).time() == dt.time(1, 30)
+
+            doc["setpoints"]["night_charge"]["decision_time"] = "01:10"
+            write_yaml(cfg, doc)
+            await wait_for("the job moved", lambda: len(d.events("forecast.scheduled")) == 2, d)
+            edited_at = dt.datetime.now(dt.UTC)
+            assert await d.stop() == 0, d.log_text()
+
+    moved = d.events("forecast.scheduled")[1]
+    next_run = dt.datetime.fromisoformat(moved["next_run"])
+    assert moved["decision_time"] == "01:10"
+    assert next_run.astimezone(lisbon).time() == dt.time(1, 10)
+    assert edited_at - dt.timedelta(minutes=1) < next_run <= edited_at + dt.timedelta(hours=25)
+    assert [(e["was"], e["now"]) for e in d.events("forecast.rescheduled")] == [("01:30", "01:10")]
+    assert d.events("config_applied")[0]["changed"] == {
+        "setpoints.night_charge.decision_time": "'01:30:00' -> '01:10:00'"
+    }
 
 
 # --- bad input --------------------------------------------------------------------------------------------

@@ -162,7 +162,13 @@ async def test_a_live_edit_applies_at_the_next_cycle_boundary() -> None:
     loop, clock, pv, grid, inv, rec = make_loop()
     new_sp = loop.config.setpoints.model_copy(update={"fallback_power_w": -300.0})
     edits: list[Config | None] = [None, None, loop.config.model_copy(update={"setpoints": new_sp})]
-    loop.before_cycle = lambda: edits.pop(0) if edits else None
+
+    def take_edit() -> None:
+        edit = edits.pop(0) if edits else None
+        if edit is not None:
+            loop.apply_config(edit)
+
+    loop.before_cycle = take_edit
     pv.fail = True
     await run_cycles(loop, 4)
     assert [r.battery_cmd_w for r in rec.records] == [0.0, 0.0, -300.0, -300.0]

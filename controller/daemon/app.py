@@ -27,7 +27,7 @@ import threading
 from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import structlog
 
@@ -35,11 +35,15 @@ from config import Config, ConfigError, load_config
 from controller.daemon.clock import AcceleratedClock, Clock, PlantSteppedClock, SystemClock
 from controller.daemon.config_watch import ConfigWatcher
 from controller.daemon.forecast import ForecastDecision, ForecastService
+from controller.daemon.live_config import LiveConfig
 from controller.daemon.loop import ControlLoop, Sink
 from controller.daemon.record import CycleRecord
 from controller.decision import Decision
 from controller.errors import UserError, as_user_error
 from controller.timeutil import ClockKind, ClockSpec, ClockSpecError, parse_instant
+
+if TYPE_CHECKING:
+    from apscheduler.schedulers.asyncio import AsyncIOScheduler
 
 log = structlog.get_logger("vrfb_ems.daemon")
 
@@ -158,6 +162,7 @@ class Daemon:
         self.data_dir = Path(config.daemon.data_dir)
         self._closers: list[Callable[[], object]] = []  # closed in reverse order; may return awaitables
         self.loop: ControlLoop | None = None
+        self.scheduler: AsyncIOScheduler | None = None  # the 01:30 job's, on the system clock only
         self._tasks: set[asyncio.Task[object]] = set()  # background jobs (forecast), cancelled at stop
         self._stop_timer: threading.Timer | None = None
 
@@ -226,9 +231,15 @@ class Daemon:
         if self.options.until_utc is not None:
             sinks.append(_StopAt(self.options.until_utc, self.stop))
 
+        # Who takes a live edit: each part subscribes where it is built (the scheduler further down).
+        live = LiveConfig(cfg)
+        live.subscribe("daemon", lambda old, new: setattr(self, "config", new))
+        live.subscribe("forecast", lambda old, new: forecast.update_setpoints(new.setpoints))
+        live.subscribe("telemetry", lambda old, new: writer.apply_config(new))
+        live.subscribe("metrics", lambda old, new: metrics.set_strategy(new.setpoints.strategy.value))
         published: list[ForecastDecision | None] = [None]
 
-        def before_cycle() -> Config | None:
+        def before_cycle() -> None:
             latest = forecast.latest
             if latest is not published[0]:  # a new decision (the job ran): show it on /metrics
                 published[0] = latest
@@ -242,18 +253,14 @@ class Daemon:
                         decided_at_utc=None if latest.decided_at is None else latest.decided_at.timestamp(),
                     )
             if watcher is None:
-                return None
+                return
             new = watcher.poll()
             if new is not None:
-                self.config = new
-                forecast.update_setpoints(new.setpoints)
-                writer.apply_config(new)
-                metrics.set_strategy(new.setpoints.strategy.value)
+                live.publish(new)
                 metrics.config_reload(True)
             elif watcher.refused:
                 metrics.config_reload(False)
                 watcher.refused = 0
-            return new
 
         self.loop = loop = ControlLoop(
             cfg,
@@ -266,17 +273,23 @@ class Daemon:
             before_cycle=before_cycle,
             on_cycle_start=None if isinstance(self.clock, SystemClock) else self._clock_driven_jobs(forecast),
         )
+        live.subscribe("loop", lambda old, new: loop.apply_config(new))
         self._install_signals(watcher)
 
-        scheduler = None
+        scheduler: AsyncIOScheduler | None = None
         if isinstance(self.clock, SystemClock):
-            from controller.daemon.forecast.schedule import make_scheduler, start_forecast_schedule
+            from controller.daemon.forecast.schedule import (
+                make_scheduler,
+                reschedule_on_edit,
+                start_forecast_schedule,
+            )
 
             # A missed decision retries IPMA until the charge start: in the background, never in the way
             # of the control loop (which passes "not decided yet" to the core meanwhile).
             self._background(forecast.run_missed(self.utc_now()), "forecast-missed-run")
-            scheduler = make_scheduler(cfg)
+            self.scheduler = scheduler = make_scheduler(cfg)
             start_forecast_schedule(scheduler, forecast, cfg)
+            live.subscribe("scheduler", reschedule_on_edit(scheduler, forecast))
         elif self._stepped:  # the plant's clock does not move while this runs: deterministic
             await self._until_stopped(forecast.run_missed(self.utc_now()))
         else:  # accelerated: time runs on while IPMA answers, so in the background as in production

@@ -113,7 +113,7 @@ class ControlLoop:
         clock: Clock,
         forecast: ForecastSource | None = None,
         sinks: list[Sink] | None = None,
-        before_cycle: Callable[[], Config | None] | None = None,
+        before_cycle: Callable[[], None] | None = None,
         on_cycle_start: Callable[[], Awaitable[None]] | None = None,
     ) -> None:
         self.pv_meter, self.grid_meter = pv_meter, grid_meter
@@ -170,9 +170,7 @@ class ControlLoop:
                     log.exception("cycle_start_job_failed")
             if self.before_cycle is not None:
                 try:
-                    changed = self.before_cycle()
-                    if changed is not None:
-                        self.apply_config(changed)
+                    self.before_cycle()  # the daemon takes live edits here (`apply_config`)
                 except Exception:  # a live edit must never stop the control of the battery
                     log.exception("before_cycle_failed")
             period = self.period_s

@@ -31,7 +31,9 @@ What the daemon does (all inside its running event loop)::
     scheduler = make_scheduler(config)
     start_forecast_schedule(scheduler, service, config)  # the daily job at the decision time
     ControlLoop(config, ..., forecast=service)           # the loop calls service.cloudy_for(date)
-    # a live edit: service.update_setpoints(new.setpoints); reschedule(scheduler, service, new)
+    # live edits (controller.daemon.live_config): the service and the job subscribe
+    live.subscribe("forecast", lambda old, new: service.update_setpoints(new.setpoints))
+    live.subscribe("scheduler", reschedule_on_edit(scheduler, service))
 """
 
 from controller.daemon.forecast.client import fetch_daily

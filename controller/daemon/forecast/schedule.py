@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import datetime as dt
 import zoneinfo
+from collections.abc import Callable
 from typing import Any
 
 import structlog
@@ -120,3 +121,23 @@ def start_forecast_schedule(scheduler: AsyncIOScheduler, service: ForecastServic
         next_run=None if next_run is None else next_run.isoformat(),
     )
     return job
+
+
+def reschedule_on_edit(
+    scheduler: AsyncIOScheduler, service: ForecastService
+) -> Callable[[Config, Config], None]:
+    """A live-configuration subscriber: after an edit of the night's decision or end time (the trigger
+    and the misfire grace), the daily job is replaced, so it fires at the new time from the next day on
+    (or today, when the new time is still ahead)."""
+
+    def on_edit(old: Config, new: Config) -> None:
+        before, after = old.setpoints.night_charge, new.setpoints.night_charge
+        if (before.decision_time, before.end_time) != (after.decision_time, after.end_time):
+            log.info(
+                "forecast.rescheduled",
+                was=before.decision_time.isoformat("minutes"),
+                now=after.decision_time.isoformat("minutes"),
+            )
+            start_forecast_schedule(scheduler, service, new)
+
+    return on_edit
