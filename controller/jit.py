@@ -8,6 +8,7 @@ every period does not pay for numba's memory and compile time), and needs no num
 from __future__ import annotations
 
 import importlib
+import os
 from collections.abc import Callable
 from types import ModuleType
 from typing import Any, TypeVar
@@ -16,6 +17,8 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 
 def _numba() -> ModuleType | None:
+    if os.environ.get("NUMBA_DISABLE_JIT", "0").strip() not in ("", "0"):
+        return None  # numba would compile nothing: not importing it spares its memory (the daemon)
     try:
         return importlib.import_module("numba")
     except ImportError:  # a daemon-only install
