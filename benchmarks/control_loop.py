@@ -49,7 +49,7 @@ from simulator.hil import (
     DEFAULT_START,
     HilError,
     HilSpec,
-    IpmaStandIn,
+    IpmaServer,
     cli_command,
     ipma_daily_document,
     plant_process,
@@ -190,7 +190,8 @@ def run_period(
     site = base.site
     weather = read_weather_file(demo_weather_path())
     document = ipma_daily_document(weather, base.forecast.location_id, site.latitude_deg, site.longitude_deg)
-    with IpmaStandIn(document) as ipma:
+    with IpmaServer() as ipma:
+        ipma.daily(document, location_id=base.forecast.location_id)
         plant_log, daemon_log = out / "plant.log", out / "daemon.log"
         plant_doc = run_config(base, spec, ipma.base_url)
         plant_doc["setpoints"]["control_period_s"] = period_s

@@ -1,0 +1,155 @@
+"""The comparison of a HIL run with the offline simulation of the same window: SOC errors (register
+against register, plant truth against the simulated SOC), grid ramp violations of both, CRR, and the
+run's counts. The inputs are read by `simulator.hil.run`; this computes and formats."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from config import Config, Strategy
+
+HIL_RAMP_DEFINITIONS = ("paper", "interval-average")  # per 2 s sample, and on 60 s interval averages
+AGREE_REL, AGREE_ABS = 0.15, 5  # two violation counts agree within 15 % or 5 counts, the larger
+
+
+def counts_agree(a: int | None, b: int | None) -> bool | None:
+    """Whether two violation counts agree within `AGREE_REL` or `AGREE_ABS`, whichever is larger."""
+    if a is None or b is None:
+        return None
+    return abs(a - b) <= max(AGREE_REL * max(a, b), AGREE_ABS)
+
+
+def _register(soc: Any, resolution: float) -> Any:
+    """The SOC as the inverter's register reads it (rounded half up to its resolution; 0 = exact)."""
+    return soc if not resolution else np.floor(np.asarray(soc) / resolution + 0.5) * resolution
+
+
+def _mae_pp(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float | None:
+    err = np.abs(a - b) * 100.0
+    if mask is not None:
+        err = err[mask]
+    return _round(float(err.mean())) if err.size else None
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """What a HIL run left in its folder, as read back: the daemon's telemetry (``t_utc``, ``soc``, ...),
+    its KPIs per ramp definition, the plant's truth log (``t_utc``, ``soc``; None without one) and the
+    daemon's run summary (cycles, overruns, faults)."""
+
+    telemetry: dict[str, np.ndarray]
+    kpis: dict[str, dict[str, Any]]
+    truth: dict[str, np.ndarray] | None
+    summary: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Simulated:
+    """The offline simulation of the same window: its SOC per step (from ``t0_utc``, one period apart),
+    its end SOC, its KPIs per ramp definition and the SOC register's resolution of the simulated
+    inverter (0: exact)."""
+
+    soc: np.ndarray
+    soc_end: float
+    kpis: dict[str, dict[str, Any]]
+    t0_utc: float
+    period_s: float
+    soc_resolution: float
+
+
+def resting_levels(cfg: Config, strategy: Strategy) -> list[float]:
+    """The SOC levels where a run rests (the limits, and with the limiter the reserve's edges): there both
+    runs agree by construction, so the errors are also given off them."""
+    b, rc = cfg.battery, cfg.setpoints.ramp_control
+    levels = [b.soc_min, b.soc_max]
+    if rc.method == "limiter" and strategy != Strategy.SCM:
+        levels += [b.soc_min + rc.soc_reserve, b.soc_max - rc.soc_reserve]
+    return levels
+
+
+def hil_vs_sim(run: RunRecord, sim: Simulated, rests: list[float], expected_cycles: int) -> dict[str, Any]:
+    """The comparison: the daemon's SOC (the register) against the simulated SOC as that register would
+    read it; the plant's true SOC against the simulated SOC itself; grid violations and CRR of both."""
+    tel = run.telemetry
+    sim_soc = np.asarray(sim.soc)
+    register = _register(sim_soc, sim.soc_resolution)
+    idx = np.rint((tel["t_utc"] - sim.t0_utc) / sim.period_s).astype(np.int64)
+    ok = (idx >= 0) & (idx < len(sim_soc)) & np.isfinite(tel["soc"])
+    tel_soc, at = tel["soc"][ok], idx[ok]
+    parked = np.zeros(len(sim_soc), dtype=np.bool_)
+    for level in rests:
+        parked |= np.abs(sim_soc - level) <= 0.01
+    truth = run.truth
+    truth_mae = truth_moving = None
+    if truth is not None:
+        t_idx = np.rint((truth["t_utc"] - sim.t0_utc) / sim.period_s).astype(np.int64)
+        t_ok = (t_idx >= 0) & (t_idx < len(sim_soc))
+        truth_soc, t_at = truth["soc"][t_ok], t_idx[t_ok]
+        truth_mae = _mae_pp(truth_soc, sim_soc[t_at])
+        truth_moving = _mae_pp(truth_soc, sim_soc[t_at], ~parked[t_at])
+
+    summary = run.summary
+    hil_kpis, sim_kpis = run.kpis, sim.kpis
+    grid_hil = {d: (hil_kpis[d].get("ramps") or {}).get("grid_violations") for d in HIL_RAMP_DEFINITIONS}
+    grid_sim = {d: (sim_kpis[d].get("ramps") or {}).get("grid_violations") for d in HIL_RAMP_DEFINITIONS}
+    crr_hil, crr_sim = hil_kpis["paper"].get("CRR"), sim_kpis["paper"].get("CRR")
+    rows = len(tel["t_utc"])
+    return {
+        "cycles": int(summary.get("cycles", rows)),
+        "telemetry_rows": rows,
+        "telemetry_rows_equal_cycles": rows == int(summary.get("cycles", -1)),
+        "expected_cycles": expected_cycles,
+        "overruns": int(summary.get("overruns", int(np.count_nonzero(tel.get("overrun", np.zeros(0)))))),
+        "soc_mae_pp": _mae_pp(tel_soc, register[at]),
+        "soc_mae_pp_off_limits": _mae_pp(tel_soc, register[at], ~parked[at]),
+        "soc_max_abs_pp": _round(float(np.max(np.abs(tel_soc - register[at])) * 100.0)) if at.size else None,
+        "soc_mae_pp_plant_truth": truth_mae,
+        "soc_mae_pp_plant_truth_off_limits": truth_moving,
+        "steps_off_limits": int(np.count_nonzero(~parked)),
+        "soc_min_plant_truth": _round(float(truth["soc"].min())) if truth is not None else None,
+        "soc_end_hil": _round(float(tel_soc[-1])) if tel_soc.size else None,
+        "soc_end_plant_truth": _round(float(truth["soc"][-1])) if truth is not None else None,
+        "soc_end_sim": _round(float(sim.soc_end)),
+        "soc_end_sim_register": _round(float(_register(sim.soc_end, sim.soc_resolution))),
+        "grid_violations_hil": grid_hil,
+        "grid_violations_sim": grid_sim,
+        "grid_violations_agree": {d: counts_agree(grid_hil[d], grid_sim[d]) for d in HIL_RAMP_DEFINITIONS},
+        "crr_hil": crr_hil,
+        "crr_sim": crr_sim,
+        "crr_diff_pp": None if crr_hil is None or crr_sim is None else _round(100.0 * abs(crr_hil - crr_sim)),
+        "ramps_hil": {d: hil_kpis[d].get("ramps") for d in HIL_RAMP_DEFINITIONS},
+        "ramps_sim": {d: sim_kpis[d].get("ramps") for d in HIL_RAMP_DEFINITIONS},
+        "faults": summary.get("faults", {}),
+    }
+
+
+def _round(x: float) -> float:
+    return round(x, 4) if math.isfinite(x) else x
+
+
+def format_result(r: dict[str, Any]) -> str:
+    def pct(x: Any) -> str:
+        return "n/a" if x is None else f"{100.0 * float(x):.1f} %"
+
+    hil, sim = r["grid_violations_hil"], r["grid_violations_sim"]
+    return "\n".join(
+        [
+            f"HIL {r['strategy']} ({r['clock']} clock) from {r['start']} for {r['hours']:g} h: "
+            f"{r['cycles']} cycles, {r['telemetry_rows']} telemetry rows, {r['overruns']} overruns, "
+            f"{r['wall_s']:.1f} s wall",
+            f"SOC vs simulation: mean abs error {r['soc_mae_pp']} pp (register vs register) "
+            f"(plant truth {r['soc_mae_pp_plant_truth']} pp; off the limits "
+            f"{r['soc_mae_pp_off_limits']} pp), "
+            f"max {r['soc_max_abs_pp']} pp; end SOC: plant {pct(r['soc_end_plant_truth'])} "
+            f"(register {pct(r['soc_end_hil'])}), simulation {pct(r['soc_end_sim'])} "
+            f"(register {pct(r['soc_end_sim_register'])})",
+            f"grid ramp violations, HIL vs simulation: per sample {hil['paper']} vs {sim['paper']}, "
+            f"60 s interval averages {hil['interval-average']} vs {sim['interval-average']}",
+            f"CRR (raw-PV violations the grid did not see): HIL {pct(r['crr_hil'])}, "
+            f"simulation {pct(r['crr_sim'])}",
+        ]
+    )
