@@ -24,14 +24,14 @@ import time
 import numpy as np
 
 from config import Strategy, load_config
-from simulator.engine import Forecast, Response, simulate
+from simulator.engine import CloudyDays, Response, simulate
 from simulator.profiles import Profiles, demo_weather_path, demo_week, read_weather_file
 
 YEAR_STEPS = 365 * 43_200
 RUNS = 3
 
 
-def year_profiles() -> tuple[Profiles, Forecast]:
+def year_profiles() -> tuple[Profiles, CloudyDays]:
     week = demo_week(2.0)
     reps = -(-YEAR_STEPS // len(week.t_utc))
     pv = np.tile(week.pv_w, reps)[:YEAR_STEPS]
@@ -48,7 +48,7 @@ def year_profiles() -> tuple[Profiles, Forecast]:
     profiles = Profiles(
         t_utc=t, period_s=2.0, pv_w=pv, load_w=load, pv_source="demo week x 52", load_source=week.load_source
     )
-    return profiles, Forecast(source="demo weather, cycled", cloudy=cloudy)
+    return profiles, CloudyDays(source="demo weather, cycled", cloudy=cloudy)
 
 
 def main() -> None:

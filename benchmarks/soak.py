@@ -74,7 +74,7 @@ import yaml
 
 from config import Config
 from simulator.hil import cli_command, ipma_daily_document
-from simulator.plant.control import ControlClient, ControlError
+from simulator.plant.control_http import ControlClient, ControlError
 from simulator.plant.truth import read_truth
 from simulator.profiles import demo_weather_path, read_weather_file
 

@@ -193,7 +193,7 @@ def soc_register_resolution(map_name: str) -> float | None:
 
 
 @dataclass(frozen=True)
-class Forecast:
+class CloudyDays:
     """Per local date, whether the day is forecast cloudy, and where that came from."""
 
     source: str  # "file:<name>", "oracle" or "none"
@@ -242,7 +242,7 @@ def simulate(
     config: Config,
     profiles: Profiles,
     strategy: Strategy,
-    forecast: Forecast,
+    forecast: CloudyDays,
     *,
     response: Response | None = None,
     progress: Callable[[int], None] | None = None,
@@ -312,7 +312,7 @@ def simulate_all(
     config: Config,
     profiles: Profiles,
     strategies: Iterable[Strategy],
-    forecast: Forecast,
+    forecast: CloudyDays,
     *,
     progress: Callable[[int], None] | None = None,
 ) -> dict[str, RunResult]:

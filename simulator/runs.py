@@ -12,7 +12,7 @@ from controller import ramps
 from controller.errors import UserError
 from controller.kpi import compute_kpis
 from controller.timeutil import parse_instant
-from simulator.engine import Forecast, RunResult, battery_model, nights_charged
+from simulator.engine import CloudyDays, RunResult, battery_model, nights_charged
 from simulator.profiles import (
     Profiles,
     build_profiles,
@@ -86,20 +86,20 @@ def load_inputs(
     return cfg, profiles
 
 
-def load_forecast(weather: str | None, cfg: Config, profiles: Profiles, demo: bool) -> Forecast:
+def load_forecast(weather: str | None, cfg: Config, profiles: Profiles, demo: bool) -> CloudyDays:
     """The per-day forecast: a weather-type file, or the oracle; the demo week brings its own file."""
     if weather is None and demo:
         weather = str(demo_weather_path())
     if weather is None or weather == "oracle":
         days = oracle_weather(profiles, cfg.site)
-        return Forecast(
+        return CloudyDays(
             source="oracle (clear-sky index of the day's own PV)",
             cloudy={d: o.cloudy for d, o in days.items()},
             detail={d.isoformat(): round(o.clear_sky_index, 3) for d, o in days.items()},
         )
     types = read_weather_file(weather)
     cloudy_set = cfg.setpoints.cloudy_weather_types
-    return Forecast(
+    return CloudyDays(
         source=f"file {Path(weather).name} (IPMA idWeatherType; cloudy = {sorted(cloudy_set)})",
         cloudy={d: t in cloudy_set for d, t in types.items()},
         detail={d.isoformat(): t for d, t in types.items()},

@@ -28,7 +28,7 @@ from controller.daemon.forecast import (
     GoodForecast,
     IpmaDaily,
     coming_night_date,
-    decide,
+    decide_night,
     decide_now,
     fetch_daily,
     forecast_date_for,
@@ -161,21 +161,21 @@ NO_CHARGE = FallbackState("no-charge")
 
 
 def test_decide_takes_the_entry_of_the_night_never_the_first() -> None:
-    cloudy = decide(daily(CLOUDY), NIGHT, SP, NO_CHARGE)  # first entry (2026-01-04) is type 1, clear
+    cloudy = decide_night(daily(CLOUDY), NIGHT, SP, NO_CHARGE)  # first entry (2026-01-04) is type 1, clear
     assert (cloudy.id_weather_type, cloudy.cloudy, cloudy.fallback_used) == (4, True, False)
     assert cloudy.date == cloudy.forecast_date == NIGHT
     assert cloudy.data_update == "2026-01-04T19:31:02"
     assert "idWeatherType 4 for 2026-01-05" in cloudy.reason and cloudy.reason.endswith(": charge")
 
-    clear = decide(daily(CLEAR), NIGHT, SP, NO_CHARGE)  # first entry is type 4, cloudy
+    clear = decide_night(daily(CLEAR), NIGHT, SP, NO_CHARGE)  # first entry is type 4, cloudy
     assert (clear.id_weather_type, clear.cloudy, clear.fallback_used) == (1, False, False)
     assert clear.reason.endswith("not in the cloudy set: no charge")
 
 
 def test_decide_uses_the_cloudy_set_of_the_setpoints() -> None:
     sp = Setpoints(cloudy_weather_types=frozenset({1}))
-    assert decide(daily(CLEAR), NIGHT, sp, NO_CHARGE).cloudy is True
-    assert decide(daily(CLOUDY), NIGHT, sp, NO_CHARGE).cloudy is False
+    assert decide_night(daily(CLEAR), NIGHT, sp, NO_CHARGE).cloudy is True
+    assert decide_night(daily(CLOUDY), NIGHT, sp, NO_CHARGE).cloudy is False
 
 
 @pytest.mark.parametrize("no_info", [-99, 0])
@@ -183,7 +183,7 @@ def test_decide_uses_the_cloudy_set_of_the_setpoints() -> None:
 def test_decide_no_information_types_fall_back(no_info: int, policy: Any, cloudy: bool) -> None:
     doc = fixture_json("daily-2026-01-04-evening-no-information.json")
     doc["data"][1]["idWeatherType"] = no_info
-    decision = decide(IpmaDaily.model_validate(doc), NIGHT, SP, FallbackState(policy))
+    decision = decide_night(IpmaDaily.model_validate(doc), NIGHT, SP, FallbackState(policy))
     assert decision.fallback_used is True and decision.cloudy is cloudy
     assert decision.id_weather_type == no_info  # what IPMA said, for the record
     assert f"idWeatherType {no_info} for 2026-01-05 means no information" in decision.reason
@@ -191,12 +191,14 @@ def test_decide_no_information_types_fall_back(no_info: int, policy: Any, cloudy
 
 
 def test_decide_missing_date_and_errors_fall_back() -> None:
-    missing = decide(daily("daily-2026-01-04-evening-missing-today.json"), NIGHT, SP, FallbackState("charge"))
+    missing = decide_night(
+        daily("daily-2026-01-04-evening-missing-today.json"), NIGHT, SP, FallbackState("charge")
+    )
     assert missing.fallback_used and missing.cloudy and missing.id_weather_type is None
     assert "no entry for 2026-01-05" in missing.reason and "covers 2026-01-06..2026-01-09" in missing.reason
 
     error = ForecastError(ForecastErrorKind.HTTP_STATUS, "HTTP 500 Internal Server Error from x")
-    failed = decide(error, NIGHT, SP, NO_CHARGE)
+    failed = decide_night(error, NIGHT, SP, NO_CHARGE)
     assert failed.fallback_used and not failed.cloudy and failed.id_weather_type is None
     assert failed.reason == "http-status: HTTP 500 Internal Server Error from x; fallback no-charge"
 
@@ -207,7 +209,7 @@ def test_decide_last_good_takes_the_newest_earlier_forecast_holding_the_date() -
     useless = GoodForecast(  # newer, but -99 for the night: skipped
         lisbon(2026, 1, 4, 21, 0), daily("daily-2026-01-04-evening-no-information.json")
     )
-    decision = decide(error, NIGHT, SP, FallbackState("last-good", (useless, older)))
+    decision = decide_night(error, NIGHT, SP, FallbackState("last-good", (useless, older)))
     assert (decision.id_weather_type, decision.cloudy, decision.fallback_used) == (5, True, True)
     assert decision.data_update == "2026-01-03T19:31:02" and decision.fetched_at == older.fetched_at
     assert decision.reason.startswith(
@@ -215,9 +217,9 @@ def test_decide_last_good_takes_the_newest_earlier_forecast_holding_the_date() -
     )
 
     clear_before = GoodForecast(lisbon(2026, 1, 4, 1, 30), daily(CLEAR))
-    assert decide(error, NIGHT, SP, FallbackState("last-good", (clear_before,))).cloudy is False
+    assert decide_night(error, NIGHT, SP, FallbackState("last-good", (clear_before,))).cloudy is False
 
-    none = decide(error, NIGHT, SP, FallbackState("last-good", (useless,)))
+    none = decide_night(error, NIGHT, SP, FallbackState("last-good", (useless,)))
     assert (none.cloudy, none.fallback_used, none.id_weather_type) == (False, True, None)
     assert none.reason.endswith("fallback last-good: no earlier forecast holds 2026-01-05, so no charge")
 
@@ -228,7 +230,7 @@ def test_a_night_decided_before_midnight_prepares_for_the_next_date() -> None:
     )
     night = dt.date(2026, 1, 4)
     assert forecast_date_for(night, sp.night_charge) == NIGHT
-    decision = decide(daily(CLOUDY), night, sp, NO_CHARGE)
+    decision = decide_night(daily(CLOUDY), night, sp, NO_CHARGE)
     assert (decision.date, decision.forecast_date, decision.id_weather_type) == (night, NIGHT, 4)
 
 
@@ -418,7 +420,7 @@ def test_the_shared_sample_response_validates_and_decides(ipma_server: IpmaServe
     forecast = asyncio.run(fetch_daily(ipma_server.base_url, EVORA, 1.0))
     assert forecast.data_update == "2018-01-01T19:31:02" and len(forecast.data) == 5
     by_night = {
-        night: decide(forecast, night, SP, NO_CHARGE)
+        night: decide_night(forecast, night, SP, NO_CHARGE)
         for night in (dt.date(2018, 1, 2), dt.date(2018, 1, 5), dt.date(2018, 1, 6))
     }
     cloudy, heavy_rain, sentinel = by_night.values()

@@ -14,7 +14,7 @@ import pytest
 from config import Strategy, load_config
 from controller import core, ramps
 from controller.cli import main
-from simulator.engine import Forecast, simulate
+from simulator.engine import CloudyDays, simulate
 from simulator.profiles import Profiles, demo_weather_path, read_weather_file
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -164,7 +164,7 @@ def _flat(n: int, pv: float, load: float, t0: float = 1514764800.0) -> Profiles:
 def test_the_simulator_runs_the_cores_decision_step_by_step() -> None:
     """The battery delivers what the core commands; SCM covers the deficit until the SOC window's floor."""
     cfg = load_config()
-    r = simulate(cfg, _flat(4000, 0.0, 3000.0), Strategy.SCM, Forecast("none", {}))
+    r = simulate(cfg, _flat(4000, 0.0, 3000.0), Strategy.SCM, CloudyDays("none", {}))
     running = r.mode == core.MODE_SCM
     assert running.all()
     assert r.battery_cmd_w[0] == pytest.approx(3000.0)

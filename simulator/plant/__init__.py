@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from simulator.plant.clock import ClockKind, ClockSpec, ClockSpecError
-    from simulator.plant.control import ControlClient, ControlError
+    from simulator.plant.control_http import ControlClient, ControlError
     from simulator.plant.faults import DeviceName, Fault, FaultError, FaultKind, GarbagePattern
     from simulator.plant.plant import Plant, PlantError, PlantPorts, PlantState, ServedDevice
 
@@ -22,8 +22,8 @@ _WHERE = {
     "ClockSpecError": "clock",
     "ClockKind": "clock",
     "ClockSpec": "clock",
-    "ControlClient": "control",
-    "ControlError": "control",
+    "ControlClient": "control_http",
+    "ControlError": "control_http",
     "DeviceName": "faults",
     "Fault": "faults",
     "FaultError": "faults",

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
 from controller.errors import UserError
-from simulator.plant.control import ControlClient, ControlError
+from simulator.plant.control_http import ControlClient, ControlError
 from simulator.plant.faults import DeviceName, FaultError, FaultKind, make_fault
 
 if TYPE_CHECKING:

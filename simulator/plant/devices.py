@@ -17,7 +17,7 @@ from drivers.codec import encode, garbage_words, pack
 from drivers.errors import InvalidValue
 from drivers.registermap import Register, RegisterMap
 from simulator.plant.faults import GarbagePattern
-from simulator.plant.image import RegisterImage, Span, Table
+from simulator.plant.image import RegisterImage, RegisterTable, Span
 from simulator.plant.physics import Snapshot
 
 _TYPE_RANGE: dict[str, tuple[int, int]] = {
@@ -45,7 +45,7 @@ class DeviceRegisters:
         self.map = regmap
         self.device_id = device_id
         self.image = RegisterImage(
-            Span(Table(r.table), r.address, r.count, r.writable) for r in regmap.registers
+            Span(RegisterTable(r.table), r.address, r.count, r.writable) for r in regmap.registers
         )
         self._registers: dict[str, Register] = {r.name: r for r in regmap.registers}
         self._sf: dict[str, int] = _choose_scale_factors(regmap)
@@ -76,7 +76,7 @@ class DeviceRegisters:
 
     def words(self, name: str) -> list[int]:
         reg = self.register(name)
-        return self.image.read(Table(reg.table), reg.address, reg.count)
+        return self.image.read(RegisterTable(reg.table), reg.address, reg.count)
 
     def set(self, name: str, value: float) -> None:
         """Encode `value` (engineering units) into the register `name`; InvalidValue when it does not fit."""
@@ -97,7 +97,7 @@ class DeviceRegisters:
         return codec_decode(self.words(name), reg, self.scale_factor(reg))
 
     def _write(self, reg: Register, words: list[int]) -> None:
-        self.image.write(Table(reg.table), reg.address, words)
+        self.image.write(RegisterTable(reg.table), reg.address, words)
 
     # -- whole updates -------------------------------------------------------------------------------
 
@@ -194,7 +194,7 @@ POWER_DEADBAND_W = 1.0
 
 
 @dataclass(frozen=True)
-class MeterReading:
+class MeteredValues:
     """What one single-phase power analyser measures."""
 
     active_w: float  # the meter's own sign convention
@@ -212,7 +212,7 @@ class MeterReading:
         return 1.0 if s < 1e-9 else self.active_w / s
 
 
-def circutor_values(m: MeterReading) -> dict[str, float]:
+def circutor_values(m: MeteredValues) -> dict[str, float]:
     v = NOMINAL_VOLTAGE_V
     return {
         "voltage": v,
@@ -226,14 +226,14 @@ def circutor_values(m: MeterReading) -> dict[str, float]:
     }
 
 
-def pv_meter_reading(s: Snapshot, sign: float) -> MeterReading:
+def pv_meter_reading(s: Snapshot, sign: float) -> MeteredValues:
     """The PV feed: `sign` = -1 serves generation as negative (what the map documents for the analyser)."""
     night_wh = 0.0  # the plant's PV profile has no separate night-consumption counter
-    return MeterReading(sign * s.pv_w, 0.0, night_wh, s.pv_wh)
+    return MeteredValues(sign * s.pv_w, 0.0, night_wh, s.pv_wh)
 
 
-def grid_meter_reading(s: Snapshot, sign: float) -> MeterReading:
-    return MeterReading(
+def grid_meter_reading(s: Snapshot, sign: float) -> MeteredValues:
+    return MeteredValues(
         sign * s.grid_w, GRID_REACTIVE_PER_LOAD * max(s.load_w, 0.0), s.grid_import_wh, s.grid_export_wh
     )
 

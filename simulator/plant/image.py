@@ -15,7 +15,7 @@ from pymodbus.constants import ExcCodes
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 
-class Table(enum.StrEnum):
+class RegisterTable(enum.StrEnum):
     HOLDING = "holding"
     INPUT = "input"
 
@@ -29,7 +29,7 @@ _HOLDING_CODES = frozenset({3, 6, 16, 22, 23})
 class Span:
     """Registers of one value: `count` registers from `address`; `writable` by a Modbus client."""
 
-    table: Table
+    table: RegisterTable
     address: int
     count: int
     writable: bool
@@ -75,7 +75,7 @@ class _TableImage:
         return out
 
 
-WriteHook = Callable[[Table, int, list[int]], int | None]
+WriteHook = Callable[[RegisterTable, int, list[int]], int | None]
 """Called with a client write already in the image; returns None to accept it, or a Modbus exception
 code to refuse it (the image is then restored)."""
 
@@ -84,7 +84,7 @@ class RegisterImage:
     """The holding and input registers of one device, 0-based wire addresses, uint16 each."""
 
     def __init__(self, spans: Iterable[Span]) -> None:
-        by_table: dict[Table, list[Span]] = {}
+        by_table: dict[RegisterTable, list[Span]] = {}
         for s in spans:
             if s.count < 1 or s.address < 0 or s.address + s.count > 0x10000:
                 raise ValueError(f"register span {s} is outside the 16-bit address space")
@@ -93,26 +93,26 @@ class RegisterImage:
         self._write_hooks: list[WriteHook] = []
         self.version = 0  # incremented by every plant-side update
 
-    def tables(self) -> tuple[Table, ...]:
+    def tables(self) -> tuple[RegisterTable, ...]:
         return tuple(self._tables)
 
-    def span_of(self, table: Table) -> tuple[int, int] | None:
+    def span_of(self, table: RegisterTable) -> tuple[int, int] | None:
         """First address and one past the last address of a table, None when the device has none."""
         t = self._tables.get(table)
         return None if t is None else (t.start, t.end)
 
-    def _table(self, table: Table, address: int, count: int) -> _TableImage:
+    def _table(self, table: RegisterTable, address: int, count: int) -> _TableImage:
         t = self._tables.get(table)
         if t is None or address < t.start or address + count > t.end:
             raise KeyError(f"{table.value} registers {address}..{address + count - 1} are not in this device")
         return t
 
-    def read(self, table: Table, address: int, count: int) -> list[int]:
+    def read(self, table: RegisterTable, address: int, count: int) -> list[int]:
         t = self._table(table, address, count)
         i = address - t.start
         return t.regs[i : i + count]
 
-    def write(self, table: Table, address: int, values: list[int]) -> None:
+    def write(self, table: RegisterTable, address: int, values: list[int]) -> None:
         """Plant-side write: no access check; values are uint16."""
         t = self._table(table, address, len(values))
         for v in values:
@@ -129,8 +129,8 @@ class RegisterImage:
 
     def sim_device(self, device_id: int) -> SimDevice:
         """A pymodbus SimDevice whose every access is served from (and written into) this image."""
-        holding = self._tables.get(Table.HOLDING)
-        inputs = self._tables.get(Table.INPUT)
+        holding = self._tables.get(RegisterTable.HOLDING)
+        inputs = self._tables.get(RegisterTable.INPUT)
         # SimDevice wants every one of its four tables non-empty: a never-valid register stands in for a
         # table the device lacks, and 16 coils at the top of the address space for the bit tables.
         absent = [SimData(address=0xFFFF, datatype=DataType.INVALID)]
@@ -159,7 +159,7 @@ class RegisterImage:
             current: list[int],
             set_values: list[int] | list[bool] | None,
         ) -> ExcCodes | None:
-            table = Table.HOLDING if function_code in _HOLDING_CODES else Table.INPUT
+            table = RegisterTable.HOLDING if function_code in _HOLDING_CODES else RegisterTable.INPUT
             t = self._tables.get(table)
             if t is None or t.start != start_address:  # a stand-in table: the runtime refuses it anyway
                 return ExcCodes.ILLEGAL_ADDRESS

@@ -31,7 +31,7 @@ class PhysicsError(ValueError):
     """An invalid plant set-up (a start time outside the profiles, an empty profile)."""
 
 
-class Profiles(Protocol):
+class ReplayedProfiles(Protocol):
     """What the plant replays (simulator.profiles.Profiles has these fields)."""
 
     @property
@@ -47,7 +47,7 @@ class Profiles(Protocol):
 class Replay:
     """PV and load at any plant time: linear interpolation of the profiles, looped over their span."""
 
-    def __init__(self, profiles: Profiles, start_utc: float | None = None) -> None:
+    def __init__(self, profiles: ReplayedProfiles, start_utc: float | None = None) -> None:
         t = np.asarray(profiles.t_utc, dtype=np.float64)
         if t.size < 2:
             raise PhysicsError("the profiles need at least two samples")
@@ -129,7 +129,7 @@ class Physics:
     def __init__(
         self,
         config: Config,
-        profiles: Profiles,
+        profiles: ReplayedProfiles,
         start_utc: float | None = None,
         initial_soc: float | None = None,
         model: VrfbModel | None = None,

@@ -33,8 +33,7 @@ from controller.timeutil import iso_utc, parse_instant
 from drivers.errors import DriverError, InvalidValue
 from drivers.registermap import load_register_map
 from simulator.plant.clock import ClockKind, ClockSpec, WallClock, plant_clock
-from simulator.plant.control import ControlError, ControlServer
-from simulator.plant.controls import EXC_ILLEGAL_VALUE, IngeteamControls, InverterControls, SunSpecControls
+from simulator.plant.control_http import ControlError, ControlServer
 from simulator.plant.devices import (
     DeviceRegisters,
     InverterContext,
@@ -45,8 +44,14 @@ from simulator.plant.devices import (
     sunspec_values,
 )
 from simulator.plant.faults import DeviceName, Fault, FaultError, FaultKind, make_fault
-from simulator.plant.image import Table
-from simulator.plant.physics import Physics, PhysicsError, Profiles, Snapshot
+from simulator.plant.image import RegisterTable
+from simulator.plant.inverter_commands import (
+    EXC_ILLEGAL_VALUE,
+    IngeteamControls,
+    InverterControls,
+    SunSpecControls,
+)
+from simulator.plant.physics import Physics, PhysicsError, ReplayedProfiles, Snapshot
 from simulator.plant.server import PlantModbusServer
 from simulator.plant.truth import TruthLog, TruthLogError
 
@@ -170,7 +175,7 @@ class Plant:
         clock: str | ClockSpec = "realtime",
         *,
         start: str | float | dt.datetime | None = None,
-        profiles: Profiles | None = None,
+        profiles: ReplayedProfiles | None = None,
         initial_soc: float | None = None,
         host: str | None = None,
         meters_port: int | None = None,
@@ -232,11 +237,9 @@ class Plant:
         # Serve what a device configured as in `devices` sends: a negated endpoint gets negated values.
         pv_sign = -1.0 if devs.pv_meter.invert_power else 1.0
         grid_sign = -1.0 if devs.grid_meter.invert_power else 1.0
-        model = self.physics.model
-        params = model.params
         ctx = InverterContext(
             device_id=inv_id,
-            ocv_v=_ocv_function(params.n_cells, params.formal_potential_v, params.nernst_slope_v),
+            ocv_v=self.physics.model.ocv_v,  # the battery model's Nernst voltage: one formula
             efficiency=bat.ac_dc_efficiency,
             standby_w=bat.standby_w,
             charge_power_max_w=bat.charge_power_max_w,
@@ -500,7 +503,7 @@ class Plant:
 
     # -- writes from clients -------------------------------------------------------------------------
 
-    def _on_inverter_write(self, table: Table, address: int, values: list[int]) -> int | None:
+    def _on_inverter_write(self, table: RegisterTable, address: int, values: list[int]) -> int | None:
         try:
             cmd = self._controls.on_write(self._inverter_regs, table, address, len(values))
         except InvalidValue as exc:
@@ -606,14 +609,6 @@ class Plant:
             raise ControlError(f"POST /tick needs the stepped clock; this plant runs {self.clock}", 409)
         self.tick(n)
         return self.state_json()
-
-
-def _ocv_function(n_cells: int, e0_v: float, slope_v: float) -> Callable[[float], float]:
-    def ocv(soc: float) -> float:
-        s = min(max(soc, 1e-6), 1.0 - 1e-6)
-        return n_cells * (e0_v + slope_v * math.log(s / (1.0 - s)))
-
-    return ocv
 
 
 __all__ = [

@@ -8,7 +8,7 @@ One concern a module:
 - `client`: `fetch_daily` (async): one GET under one total deadline (connection, headers and body,
   however slowly they come), cancelled at once on shutdown;
 - `nights`: the instants of a night in the site's local time, across daylight-saving changes (pure);
-- `decision`: `decide` (pure): the decision for one night from a forecast or an error, the setpoints and
+- `decision`: `decide_night` (pure): the decision for one night from a forecast or an error, the setpoints and
   the fallback policy; it takes the entry whose ``forecastDate`` is the local date prepared for, never
   "the first entry"; ``idWeatherType`` -99 and 0 mean "no information";
 - `store`: the decisions file, written atomically, so a daemon restarted during the night resumes an
@@ -37,7 +37,7 @@ What the daemon does (all inside its running event loop)::
 """
 
 from controller.daemon.forecast.client import fetch_daily
-from controller.daemon.forecast.decision import FallbackState, ForecastDecision, GoodForecast, decide
+from controller.daemon.forecast.decision import FallbackState, ForecastDecision, GoodForecast, decide_night
 from controller.daemon.forecast.errors import ForecastError, ForecastErrorKind
 from controller.daemon.forecast.ipma import NO_INFORMATION, IpmaDaily, IpmaDay, parse_daily
 from controller.daemon.forecast.nights import NightWindow, coming_night_date, forecast_date_for, night_window
@@ -59,7 +59,7 @@ __all__ = [
     "IpmaDay",
     "NightWindow",
     "coming_night_date",
-    "decide",
+    "decide_night",
     "decide_now",
     "fetch_daily",
     "forecast_date_for",

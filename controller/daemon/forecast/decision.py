@@ -25,7 +25,7 @@ class GoodForecast:
 
 @dataclass(frozen=True, slots=True)
 class FallbackState:
-    """What `decide` may fall back on: the configured policy and earlier good forecasts (newest first)."""
+    """What `decide_night` may fall back on: the configured policy, earlier good forecasts (newest first)."""
 
     policy: FallbackPolicy
     recent: tuple[GoodForecast, ...] = ()
@@ -109,7 +109,7 @@ def _usable(daily: IpmaDaily, forecast_date: dt.date) -> tuple[IpmaDay | None, s
     return day, ""
 
 
-def decide(
+def decide_night(
     source: IpmaDaily | ForecastError,
     date: dt.date,
     setpoints: Setpoints,

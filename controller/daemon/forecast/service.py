@@ -17,7 +17,7 @@ from controller.daemon.forecast.decision import (
     FallbackState,
     ForecastDecision,
     GoodForecast,
-    decide,
+    decide_night,
     iso_or_none,
 )
 from controller.daemon.forecast.errors import ForecastError, ForecastErrorKind, short
@@ -173,7 +173,7 @@ class ForecastService:
             now = self.now()
             if isinstance(source, IpmaDaily):
                 self._remember(GoodForecast(now, source))
-            decision = decide(source, date, self._setpoints, fallback, fetched_at=now)
+            decision = decide_night(source, date, self._setpoints, fallback, fetched_at=now)
             if not decision.fallback_used or attempt > fc.retries:
                 break
             delay = min(fc.backoff_initial_s * 2.0 ** (attempt - 1), fc.backoff_max_s)
@@ -253,4 +253,6 @@ async def decide_now(
         source = await fetch_daily(fc.base_url, fc.location_id, fc.timeout_s)
     except ForecastError as exc:
         source = exc
-    return decide(source, night, config.setpoints, FallbackState(fc.fallback, recent), fetched_at=clock())
+    return decide_night(
+        source, night, config.setpoints, FallbackState(fc.fallback, recent), fetched_at=clock()
+    )

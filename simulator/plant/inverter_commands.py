@@ -18,7 +18,7 @@ from typing import Protocol
 from drivers.errors import InvalidValue
 from drivers.registermap import Register
 from simulator.plant.devices import DeviceRegisters
-from simulator.plant.image import Table
+from simulator.plant.image import RegisterTable
 
 EXC_ILLEGAL_VALUE = 0x03
 
@@ -40,14 +40,14 @@ class InverterControls(Protocol):
     def initialise(self, regs: DeviceRegisters) -> None:
         """Write the initial values of the writable registers."""
 
-    def on_write(self, regs: DeviceRegisters, table: Table, address: int, count: int) -> Command:
+    def on_write(self, regs: DeviceRegisters, table: RegisterTable, address: int, count: int) -> Command:
         """Interpret a client write already in the image; raise InvalidValue to refuse it."""
 
     def revert(self, regs: DeviceRegisters) -> None:
         """The setpoint timed out: reset the command registers (what a read-back shows after a revert)."""
 
 
-def _touches(reg: Register, table: Table, address: int, count: int) -> bool:
+def _touches(reg: Register, table: RegisterTable, address: int, count: int) -> bool:
     return reg.table == table.value and reg.address < address + count and address < reg.end
 
 
@@ -66,7 +66,7 @@ class IngeteamControls:
         if self.MAX_CHARGE_CURRENT in regs:
             regs.set(self.MAX_CHARGE_CURRENT, self.max_charge_current_a)
 
-    def on_write(self, regs: DeviceRegisters, table: Table, address: int, count: int) -> Command:
+    def on_write(self, regs: DeviceRegisters, table: RegisterTable, address: int, count: int) -> Command:
         cmd = Command()
         if _touches(regs.register(self.SETPOINT), table, address, count):
             cmd.setpoint_w = regs.get(self.SETPOINT)
@@ -96,7 +96,7 @@ class SunSpecControls:
         self.revert(regs)
         regs.set(self.REVERT, float(math.ceil(self.timeout_s)))
 
-    def on_write(self, regs: DeviceRegisters, table: Table, address: int, count: int) -> Command:
+    def on_write(self, regs: DeviceRegisters, table: RegisterTable, address: int, count: int) -> Command:
         command_regs = (self.MODE, self.CHARGE_RATE, self.DISCHARGE_RATE)
         touched = [
             n for n in (*command_regs, self.REVERT) if _touches(regs.register(n), table, address, count)
