@@ -1,11 +1,11 @@
 """The control loop: every period, read every device, decide with the shared core, write, record.
 
 Fixed phases per cycle (as OpenEMS's cycle worker): read the PV meter, the grid meter and the battery
-inverter concurrently under one deadline; validate (plausible, not frozen); decide with
-`controller.decision.decide`, the function the offline simulator runs too; write the battery setpoint;
-record one telemetry row. Cycles are scheduled on a monotonic clock at start + k * period, so they do not
-drift; a cycle that ends after the next start is an overrun: counted, logged, and the schedule skips to
-the next slot in the future rather than bunching cycles.
+inverter concurrently under one deadline; validate (plausible, not frozen: `controller.daemon.readings`);
+decide with `controller.decision.decide`, the function the offline simulator runs too; write the battery
+setpoint; record one telemetry row. Cycles are scheduled on a monotonic clock at start + k * period, so
+they do not drift; a cycle that ends after the next start is an overrun: counted, logged, and the
+schedule skips to the next slot in the future rather than bunching cycles.
 
 No device fault ends the loop: a missing or implausible value becomes None, the core then gives its
 defined fallback, and the fault is logged once when it starts and once when it clears.
@@ -20,7 +20,7 @@ import math
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol, TypeVar
+from typing import Protocol, TypeVar
 
 import structlog
 
@@ -28,6 +28,7 @@ from config.schema import Config
 from controller import core
 from controller.daemon.clock import Clock
 from controller.daemon.guard import Clamp, CommandLimits, GuardedInverter
+from controller.daemon.readings import ReadingValidator
 from controller.daemon.record import CycleRecord
 from controller.decision import (
     CoreState,
@@ -38,15 +39,13 @@ from controller.decision import (
 )
 from controller.ramps import RampWatch
 from controller.timeutil import night_date, seconds_of_day, utc_offset_s
-from drivers.protocols import BatteryInverter, BatteryReading, MeterReading, PowerMeter
+from drivers.protocols import BatteryInverter, PowerMeter
 
 log = structlog.get_logger("vrfb_ems.loop")
 
 T = TypeVar("T")
 
 SHUTDOWN_WRITE_TIMEOUT_S = 3.0
-FROZEN_MIN_ABS_W = 50.0  # readings closer to zero than this are never called frozen
-COUNTER_STEP_WH = 2.0  # a meter's energy counter must have moved by this at the power it reports
 
 
 class ForecastSource(Protocol):
@@ -77,21 +76,6 @@ class FaultLog:
         for name in self.active.keys() - current.keys():
             log.info("fault_cleared", fault=name)
         self.active = dict(current)
-
-
-@dataclass
-class _Freeze:
-    key: tuple[float | None, ...] | None = None  # what must move: the power, and a meter's counters
-    since: float = 0.0
-    command_w: float = 0.0  # the command when the key last moved
-    frozen: bool = False
-
-
-@dataclass
-class _GridCheck:
-    key: tuple[float | None, ...] | None = None  # the grid reading (power and counters) last seen to move
-    battery_w: float = 0.0  # the battery's measured power when it last moved
-    suspect: bool = False
 
 
 @dataclass
@@ -131,8 +115,7 @@ class ControlLoop:
         self.on_cycle_start = on_cycle_start
         self.stats = LoopStats()
         self._faults = FaultLog()
-        self._freeze: dict[str, _Freeze] = {}
-        self._grid_check = _GridCheck()
+        self._readings = ReadingValidator(config)
         self.config = config
         self.sp = core_setpoints(config)
         self._decision_s = seconds_of_day(config.setpoints.night_charge.decision_time)
@@ -148,6 +131,7 @@ class ControlLoop:
         self.config = config
         self.sp = core_setpoints(config)
         self._decision_s = seconds_of_day(config.setpoints.night_charge.decision_time)
+        self._readings.apply_config(config)
         self.inverter.limits = CommandLimits.from_battery(config.battery)
         self.inverter.soc_max_age_s = config.daemon.stale_after_s
         new_n = config.setpoints.moving_average_samples
@@ -228,7 +212,9 @@ class ControlLoop:
             self._guard("grid-meter", self.grid_meter.read_power(), deadline, faults),
             self._guard("inverter", self.inverter.read_state(), deadline, faults),
         )
-        pv_w, grid_w, battery_w, soc, p_ch, p_dis = self._validate(pv_r, grid_r, bat_r, started, faults)
+        pv_w, grid_w, battery_w, soc, p_ch, p_dis = self._readings.validate(
+            pv_r, grid_r, bat_r, started, self.last_command_w, faults
+        )
         load_w = None
         if pv_w is not None and grid_w is not None and battery_w is not None:
             load_w = grid_w + pv_w + battery_w
@@ -300,135 +286,3 @@ class ControlLoop:
         except Exception as exc:  # translated device errors, and anything a driver let through
             faults[name] = f"{type(exc).__name__}: {exc}"
         return None
-
-    # --- validation ------------------------------------------------------------------------------
-    def _validate(
-        self,
-        pv_r: MeterReading | None,
-        grid_r: MeterReading | None,
-        bat_r: BatteryReading | None,
-        now: float,
-        faults: dict[str, str],
-    ) -> tuple[float | None, float | None, float | None, float | None, float | None, float | None]:
-        lim = self.config.daemon.limits
-        bat = self.config.battery
-        nameplate = self.config.site.pv.nameplate_w
-        bat_abs = lim.battery_w_abs_max_factor * max(bat.charge_power_max_w, bat.discharge_power_max_w)
-        pv_w = self._check("pv-meter", pv_r, lim.pv_w_min, lim.pv_w_max_factor * nameplate, now, faults)
-        grid_w = self._check("grid-meter", grid_r, -lim.grid_w_abs_max, lim.grid_w_abs_max, now, faults)
-        battery_w = self._check("inverter", bat_r, -bat_abs, bat_abs, now, faults)
-        if (
-            grid_w is not None
-            and battery_w is not None
-            and not self._grid_answers(grid_r, grid_w, battery_w, faults)
-        ):
-            grid_w = None
-        soc = _get(bat_r, "soc")
-        if soc is not None and not (0.0 <= soc <= 1.0):
-            faults["inverter:soc"] = f"implausible SOC {soc!r}"
-            soc = None
-        if battery_w is None and "inverter" in faults:
-            soc = None  # a frozen or implausible inverter is not trusted for its SOC either
-        p_ch = _nonneg(_get(bat_r, "available_charge_w"))
-        p_dis = _nonneg(_get(bat_r, "available_discharge_w"))
-        return pv_w, grid_w, battery_w, soc, p_ch, p_dis
-
-    def _check(
-        self,
-        name: str,
-        reading: MeterReading | BatteryReading | None,
-        lo: float,
-        hi: float,
-        now: float,
-        faults: dict[str, str],
-    ) -> float | None:
-        value = _get(reading, "power_w")
-        if value is None:
-            return None
-        if not math.isfinite(value) or not lo <= value <= hi:
-            faults[f"{name}:implausible"] = f"{value!r} outside [{lo:g}, {hi:g}]"
-            faults.setdefault(name, "implausible value")
-            return None
-        if self._is_frozen(name, reading, value, now, faults):
-            faults.setdefault(name, "frozen value")
-            return None
-        return value
-
-    def _is_frozen(
-        self,
-        name: str,
-        reading: MeterReading | BatteryReading | None,
-        value: float,
-        now: float,
-        faults: dict[str, str],
-    ) -> bool:
-        """A device that answers but whose values stopped moving (a gateway serving a stale cache).
-
-        A steady reading is not enough: a meter is frozen when its power and its energy counters have not
-        moved for longer than `stale_after_s` and than the time its counters take to advance 2 Wh at that
-        power; an inverter (no counter) when its power has not moved although the command moved by more
-        than `FROZEN_MIN_ABS_W` meanwhile and is that far from the power. Readings near zero are never
-        called frozen.
-        """
-        fr = self._freeze.setdefault(name, _Freeze())
-        if isinstance(reading, MeterReading):
-            key: tuple[float | None, ...] = (value, reading.energy_import_wh, reading.energy_export_wh)
-        else:
-            key = (value,)
-        if key != fr.key or abs(value) < FROZEN_MIN_ABS_W:
-            fr.key, fr.since, fr.command_w, fr.frozen = key, now, self.last_command_w, False
-            return False
-        age = now - fr.since
-        stale = self.config.daemon.stale_after_s
-        if isinstance(reading, MeterReading):
-            has_counter = reading.energy_import_wh is not None or reading.energy_export_wh is not None
-            window = max(stale, COUNTER_STEP_WH * 3600.0 / abs(value)) if has_counter else stale
-            frozen = age > window
-        else:  # commanded elsewhere since the value froze, and not where the command is now
-            moved = abs(self.last_command_w - fr.command_w) > FROZEN_MIN_ABS_W
-            ignored = abs(self.last_command_w - value) > FROZEN_MIN_ABS_W
-            frozen = age > stale and moved and ignored
-        frozen = fr.frozen = frozen or fr.frozen  # frozen until the value moves again
-        if frozen:
-            faults[f"{name}:frozen"] = f"{value!r} unchanged for {age:.0f} s"
-        return frozen
-
-    def _grid_answers(
-        self, reading: MeterReading | None, grid_w: float, battery_w: float, faults: dict[str, str]
-    ) -> bool:
-        """Whether the grid reading answers the battery's own power changes (docs/architecture.md).
-
-        The load is derived from the grid reading (grid + PV + battery), so a grid meter that stopped
-        moving would make the command follow the battery's own response, cycle after cycle. The grid meter
-        is not trusted while its reading (power and counters) has not changed at all although the battery's
-        measured power moved by more than `limits.grid_response_w` since the reading last changed: every
-        watt the battery moves goes through the grid meter unless the load or the PV moved by exactly as
-        much. Trusted again as soon as the reading changes.
-        """
-        limit = self.config.daemon.limits.grid_response_w
-        gc = self._grid_check
-        key = (grid_w, _get(reading, "energy_import_wh"), _get(reading, "energy_export_wh"))
-        if key != gc.key:
-            gc.key, gc.battery_w, gc.suspect = key, battery_w, False
-            return True
-        moved = battery_w - gc.battery_w
-        gc.suspect = gc.suspect or (limit > 0 and abs(moved) > limit)
-        if gc.suspect:
-            faults["grid-meter:unresponsive"] = (
-                f"{grid_w:g} W unchanged while the battery moved {moved:+.0f} W"
-            )
-            faults.setdefault("grid-meter", "does not answer the battery's power changes")
-        return not gc.suspect
-
-
-def _get(reading: Any, attr: str) -> float | None:
-    if reading is None:
-        return None
-    value = getattr(reading, attr, None)
-    return None if value is None else float(value)
-
-
-def _nonneg(value: float | None) -> float | None:
-    if value is None or not math.isfinite(value) or value < 0:
-        return None
-    return value

@@ -1,0 +1,194 @@
+"""The validation of a cycle's readings: plausible, not frozen, and a grid meter that answers the
+battery. Pure computation with a little memory (what moved when); the control loop calls it once a cycle.
+
+A value that fails becomes None, and the core gives its defined fallback for it; the reason goes into the
+cycle's faults, which the loop logs once when a fault starts and once when it clears.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+from config.schema import Config
+from drivers.protocols import BatteryReading, MeterReading
+
+FROZEN_MIN_ABS_W = 50.0  # readings closer to zero than this are never called frozen
+COUNTER_STEP_WH = 2.0  # a meter's energy counter must have moved by this at the power it reports
+
+
+class Validated(NamedTuple):
+    """The values of one cycle the core may use; None where the device gave nothing trustworthy."""
+
+    pv_w: float | None
+    grid_w: float | None
+    battery_w: float | None
+    soc: float | None
+    p_charge_avail_w: float | None
+    p_discharge_avail_w: float | None
+
+
+@dataclass
+class _Freeze:
+    key: tuple[float | None, ...] | None = None  # what must move: the power, and a meter's counters
+    since: float = 0.0
+    command_w: float = 0.0  # the command when the key last moved
+    frozen: bool = False
+
+
+@dataclass
+class _GridCheck:
+    key: tuple[float | None, ...] | None = None  # the grid reading (power and counters) last seen to move
+    battery_w: float = 0.0  # the battery's measured power when it last moved
+    suspect: bool = False
+
+
+class ReadingValidator:
+    """Validates each cycle's readings against the site's limits; remembers what moved when."""
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+        self.last_command_w = 0.0
+        self._freeze: dict[str, _Freeze] = {}
+        self._grid_check = _GridCheck()
+
+    def apply_config(self, config: Config) -> None:
+        """New limits from the next cycle on; what was seen to move is kept."""
+        self.config = config
+
+    def validate(
+        self,
+        pv_r: MeterReading | None,
+        grid_r: MeterReading | None,
+        bat_r: BatteryReading | None,
+        now: float,
+        last_command_w: float,
+        faults: dict[str, str],
+    ) -> Validated:
+        """The cycle's values, each None where its device failed, is implausible or frozen; `faults`
+        receives why (``name`` and ``name:detail`` entries). `last_command_w`: the battery command in
+        force while these were read (an inverter is frozen when its power ignores it)."""
+        self.last_command_w = last_command_w
+        lim = self.config.daemon.limits
+        bat = self.config.battery
+        nameplate = self.config.site.pv.nameplate_w
+        bat_abs = lim.battery_w_abs_max_factor * max(bat.charge_power_max_w, bat.discharge_power_max_w)
+        pv_w = self._check("pv-meter", pv_r, lim.pv_w_min, lim.pv_w_max_factor * nameplate, now, faults)
+        grid_w = self._check("grid-meter", grid_r, -lim.grid_w_abs_max, lim.grid_w_abs_max, now, faults)
+        battery_w = self._check("inverter", bat_r, -bat_abs, bat_abs, now, faults)
+        if (
+            grid_w is not None
+            and battery_w is not None
+            and not self._grid_answers(grid_r, grid_w, battery_w, faults)
+        ):
+            grid_w = None
+        soc = _get(bat_r, "soc")
+        if soc is not None and not (0.0 <= soc <= 1.0):
+            faults["inverter:soc"] = f"implausible SOC {soc!r}"
+            soc = None
+        if battery_w is None and "inverter" in faults:
+            soc = None  # a frozen or implausible inverter is not trusted for its SOC either
+        p_ch = _nonneg(_get(bat_r, "available_charge_w"))
+        p_dis = _nonneg(_get(bat_r, "available_discharge_w"))
+        return Validated(pv_w, grid_w, battery_w, soc, p_ch, p_dis)
+
+    def _check(
+        self,
+        name: str,
+        reading: MeterReading | BatteryReading | None,
+        lo: float,
+        hi: float,
+        now: float,
+        faults: dict[str, str],
+    ) -> float | None:
+        value = _get(reading, "power_w")
+        if value is None:
+            return None
+        if not math.isfinite(value) or not lo <= value <= hi:
+            faults[f"{name}:implausible"] = f"{value!r} outside [{lo:g}, {hi:g}]"
+            faults.setdefault(name, "implausible value")
+            return None
+        if self._is_frozen(name, reading, value, now, faults):
+            faults.setdefault(name, "frozen value")
+            return None
+        return value
+
+    def _is_frozen(
+        self,
+        name: str,
+        reading: MeterReading | BatteryReading | None,
+        value: float,
+        now: float,
+        faults: dict[str, str],
+    ) -> bool:
+        """A device that answers but whose values stopped moving (a gateway serving a stale cache).
+
+        A steady reading is not enough: a meter is frozen when its power and its energy counters have not
+        moved for longer than `stale_after_s` and than the time its counters take to advance 2 Wh at that
+        power; an inverter (no counter) when its power has not moved although the command moved by more
+        than `FROZEN_MIN_ABS_W` meanwhile and is that far from the power. Readings near zero are never
+        called frozen.
+        """
+        fr = self._freeze.setdefault(name, _Freeze())
+        if isinstance(reading, MeterReading):
+            key: tuple[float | None, ...] = (value, reading.energy_import_wh, reading.energy_export_wh)
+        else:
+            key = (value,)
+        if key != fr.key or abs(value) < FROZEN_MIN_ABS_W:
+            fr.key, fr.since, fr.command_w, fr.frozen = key, now, self.last_command_w, False
+            return False
+        age = now - fr.since
+        stale = self.config.daemon.stale_after_s
+        if isinstance(reading, MeterReading):
+            has_counter = reading.energy_import_wh is not None or reading.energy_export_wh is not None
+            window = max(stale, COUNTER_STEP_WH * 3600.0 / abs(value)) if has_counter else stale
+            frozen = age > window
+        else:  # commanded elsewhere since the value froze, and not where the command is now
+            moved = abs(self.last_command_w - fr.command_w) > FROZEN_MIN_ABS_W
+            ignored = abs(self.last_command_w - value) > FROZEN_MIN_ABS_W
+            frozen = age > stale and moved and ignored
+        frozen = fr.frozen = frozen or fr.frozen  # frozen until the value moves again
+        if frozen:
+            faults[f"{name}:frozen"] = f"{value!r} unchanged for {age:.0f} s"
+        return frozen
+
+    def _grid_answers(
+        self, reading: MeterReading | None, grid_w: float, battery_w: float, faults: dict[str, str]
+    ) -> bool:
+        """Whether the grid reading answers the battery's own power changes (docs/architecture.md).
+
+        The load is derived from the grid reading (grid + PV + battery), so a grid meter that stopped
+        moving would make the command follow the battery's own response, cycle after cycle. The grid meter
+        is not trusted while its reading (power and counters) has not changed at all although the battery's
+        measured power moved by more than `limits.grid_response_w` since the reading last changed: every
+        watt the battery moves goes through the grid meter unless the load or the PV moved by exactly as
+        much. Trusted again as soon as the reading changes.
+        """
+        limit = self.config.daemon.limits.grid_response_w
+        gc = self._grid_check
+        key = (grid_w, _get(reading, "energy_import_wh"), _get(reading, "energy_export_wh"))
+        if key != gc.key:
+            gc.key, gc.battery_w, gc.suspect = key, battery_w, False
+            return True
+        moved = battery_w - gc.battery_w
+        gc.suspect = gc.suspect or (limit > 0 and abs(moved) > limit)
+        if gc.suspect:
+            faults["grid-meter:unresponsive"] = (
+                f"{grid_w:g} W unchanged while the battery moved {moved:+.0f} W"
+            )
+            faults.setdefault("grid-meter", "does not answer the battery's power changes")
+        return not gc.suspect
+
+
+def _get(reading: Any, attr: str) -> float | None:
+    if reading is None:
+        return None
+    value = getattr(reading, attr, None)
+    return None if value is None else float(value)
+
+
+def _nonneg(value: float | None) -> float | None:
+    if value is None or not math.isfinite(value) or value < 0:
+        return None
+    return value
