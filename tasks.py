@@ -51,7 +51,7 @@ def test(extra: list[str]) -> int:
     steps: list[tuple[str | Path, ...]] = [
         (BIN / "ruff", "check", "."),
         (BIN / "ruff", "format", "--check", "."),
-        (BIN / "mypy"),  # strict, on controller, drivers, config and simulator (pyproject.toml)
+        (BIN / "mypy",),  # strict, on controller, drivers, config and simulator (pyproject.toml)
         (BIN / "python", "-m", "pytest", "-q", *extra),
     ]
     for step in steps:
