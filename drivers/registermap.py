@@ -97,6 +97,9 @@ class Register(_Strict):
     )
     description: str = ""
     site_specific: bool = Field(False, description="not in any public document: confirm on the real device")
+    unconfirmed: str = Field(
+        "", max_length=120, description="what public documents leave unconfirmed (e.g. the scaling)"
+    )
     word_order: Order = "big"
     byte_order: Order = "big"
     model: int | None = Field(None, ge=1, le=65534, description="SunSpec model id the register belongs to")

@@ -17,6 +17,7 @@ registers:
     table: input
     address: 0x00
     type: int32
+    unconfirmed: scaling V x10 (from the CVM-MINI / C10 / C5 maps)
     scale: 0.1
     unit: V
     min: 0
@@ -26,6 +27,7 @@ registers:
     table: input
     address: 0x02
     type: int32
+    unconfirmed: scaling mA (from the CVM-MINI / C10 / C5 maps)
     scale: 0.001
     unit: A
     min: 0
@@ -35,6 +37,7 @@ registers:
     table: input
     address: 0x04
     type: int32
+    unconfirmed: scaling W and the sign of generated power (from the related maps)
     unit: W
     min: -200000
     max: 200000
@@ -43,6 +46,7 @@ registers:
     table: input
     address: 0x06
     type: int32
+    unconfirmed: scaling var (from the CVM-MINI / C10 / C5 maps)
     unit: var
     min: -200000
     max: 200000
@@ -50,6 +54,7 @@ registers:
     table: input
     address: 0x0C
     type: int32
+    unconfirmed: scaling VA (from the CVM-MINI / C10 / C5 maps)
     unit: VA
     min: 0
     max: 200000
@@ -57,6 +62,7 @@ registers:
     table: input
     address: 0x0E
     type: int32
+    unconfirmed: scaling x100 (from the CVM-MINI / C10 / C5 maps)
     scale: 0.01
     min: -1
     max: 1
@@ -65,6 +71,7 @@ registers:
     table: input
     address: 0x12
     type: int32
+    unconfirmed: unit Wh (as on the CVM-C5)
     unit: Wh
     min: 0
     description: consumed active energy counter (Wh on the CVM-C5; unit to confirm on the 1D)
@@ -72,6 +79,7 @@ registers:
     table: input
     address: 0x22
     type: int32
+    unconfirmed: unit Wh (as on the CVM-C5)
     unit: Wh
     min: 0
     description: generated active energy counter (Wh on the CVM-C5; unit to confirm on the 1D)

@@ -55,7 +55,7 @@ registers:
       discharge power the inverter can give now (shrinks near the SOC limits). Site-specific: no public
       document names this register; confirm address and meaning on the real inverter.
   - {name: max_charge_current, table: holding, address: 86, type: uint16, unit: A, access: rw,
-     description: 'maximum battery charge current (scaling to confirm)'}
+     unconfirmed: scaling, description: 'maximum battery charge current (scaling to confirm)'}
   - {name: minimum_soc, table: holding, address: 125, type: uint16, unit: '%', access: rw, min: 0, max: 100,
      description: 'minimum SOC the inverter discharges to'}
   - name: active_power_setpoint
