@@ -169,6 +169,18 @@ def _run(args: argparse.Namespace) -> int:
     )
 
 
+def _device(text: str) -> str:
+    from controller.commissioning.cli import device_arg
+
+    return device_arg(text)
+
+
+def _probe(args: argparse.Namespace) -> int:
+    from controller.commissioning.cli import run_probe_cli
+
+    return run_probe_cli(args)
+
+
 def _hil(args: argparse.Namespace) -> int:
     from simulator.hil import run_hil_cli
 
@@ -301,6 +313,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--log-level", choices=["debug", "info", "warning", "error"], help="default: observability.log_level"
     )
     p.set_defaults(handler=_run)
+
+    p = sub.add_parser("probe", help="read every register of a device's map once, raw and decoded")
+    p.add_argument("device", type=_device, metavar="DEVICE", help="pv-meter, grid-meter or battery-inverter")
+    p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
+    p.set_defaults(handler=_probe)
 
     p = sub.add_parser("hil", help="hardware-in-the-loop run: plant + daemon processes vs the simulation")
     p.add_argument("--config", metavar="FILE")

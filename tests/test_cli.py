@@ -87,6 +87,7 @@ CONFIG_COMMANDS = {
     ],
     "ramps": lambda f, out: ["ramps", "--config", f, "--out", out],
     "plant": lambda f, out: ["plant", "--config", f],
+    "probe": lambda f, out: ["probe", "grid-meter", "--config", f],
     "hil": lambda f, out: ["hil", "--config", f, "--out", out, "--hours", "0.01"],
     "demo": lambda f, out: ["demo", "--config", f, "--out", out, "--hours", "0.01"],
 }
@@ -152,6 +153,8 @@ def test_every_command_refuses_a_hostile_configuration_in_one_line(
         ["hil", "--start", "0001-01-01"],
         ["demo", "--hours", "-1"],
         ["demo", "--start", "0001-01-01"],
+        ["probe", "no-such-device"],
+        ["probe", "x" * 5000],
         ["no-such-command"],
     ],
     ids=lambda a: " ".join(a)[:40],
