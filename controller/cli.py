@@ -166,6 +166,7 @@ def _run(args: argparse.Namespace) -> int:
         max_cycles=args.max_cycles,
         until=args.until,
         log_level=args.log_level,
+        shadow=args.shadow,
     )
 
 
@@ -311,6 +312,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--log-level", choices=["debug", "info", "warning", "error"], help="default: observability.log_level"
+    )
+    p.add_argument(
+        "--shadow",
+        action="store_true",
+        help="never write to the inverter: the commands it would send are logged and in telemetry",
     )
     p.set_defaults(handler=_run)
 

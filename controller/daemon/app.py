@@ -9,6 +9,9 @@ READY=1. Each cycle: take a valid live edit, run the forecast job when a simulat
 read-decide-write, record. SIGTERM or SIGINT: finish the cycle, command the shutdown setpoint, flush the
 telemetry, close everything, send STOPPING=1, exit 0. SIGHUP: re-read the configuration file now.
 
+`--shadow` puts a `ShadowInverter` (controller/daemon/shadow.py) between the loop's last guard and the
+inverter: the same run, but no write ever reaches the device; telemetry marks its rows `shadow`.
+
 The clock is the system clock in production; `--clock plant-stepped` lets the software plant set the pace
 (deterministic hardware-in-the-loop runs) and `--clock accelerated:N` runs time N times faster.
 """
@@ -36,6 +39,7 @@ from controller.daemon.clock import AcceleratedClock, Clock, PlantSteppedClock, 
 from controller.daemon.config_watch import ConfigWatcher
 from controller.daemon.forecast import ForecastDecision, ForecastService
 from controller.daemon.loop import ControlLoop, CycleRecord, Sink
+from controller.daemon.shadow import ShadowInverter
 from controller.decision import Decision
 from controller.timeutil import parse_instant
 
@@ -61,6 +65,7 @@ class RunOptions:
     origin_utc: float | None = None  # accelerated: the instant the clock starts at (default: now)
     max_cycles: int | None = None
     until_utc: float | None = None  # stop at the first cycle at or after this instant
+    shadow: bool = False  # never write to the inverter (controller.daemon.shadow)
 
 
 def parse_clock(spec: str) -> tuple[str, float]:
@@ -231,7 +236,7 @@ class Daemon:
         forecast = ForecastService(cfg, data_dir=self.data_dir, clock=self.utc_now)
         watcher = ConfigWatcher(self.config_path, cfg) if self.config_path else None
         sinks: list[Sink] = [
-            TelemetrySink(writer),
+            TelemetrySink(writer, shadow=self.options.shadow),
             MetricsSink(metrics, health),
             SystemdSink(notifier, WatchdogPacer(notifier, watchdog_interval_s())),
         ]
@@ -302,8 +307,12 @@ class Daemon:
             clock=self.options.clock,
             data_dir=str(self.data_dir),
             config=self.config_path or "embedded defaults",
+            shadow=self.options.shadow,
         )
-        notifier.ready(f"running {sp.strategy.value}, period {sp.control_period_s:g} s")
+        if self.options.shadow:
+            log.warning("shadow_mode", detail="nothing is written to the inverter; commands are recorded")
+        shadow = "SHADOW, no writes: " if self.options.shadow else ""
+        notifier.ready(f"{shadow}running {sp.strategy.value}, period {sp.control_period_s:g} s")
         try:
             await loop.run(self.stop, self.options.max_cycles)
         finally:
@@ -313,6 +322,8 @@ class Daemon:
                 scheduler.shutdown(wait=False)
             await self._cancel_background()
             await self._shutdown(loop)
+            if isinstance(inverter, ShadowInverter):
+                log.info("shadow_summary", writes_withheld=inverter.withheld, keepalives=inverter.keepalives)
             self._write_summary(loop)
             for device in (pv_meter, grid_meter, inverter):
                 with contextlib.suppress(Exception):
@@ -325,6 +336,9 @@ class Daemon:
         # Request timeouts are per endpoint (devices.*.timeout_s). The keep-alive and the reconnect backoff
         # run on the loop's clock: under a simulated clock the inverter's revert timeout is simulated too.
         pv, grid, inverter = make_devices(self.config, self.clock.monotonic)
+        if self.options.shadow:  # inside the loop's guard: every write path ends here, keep-alive included
+            keepalive = self.config.daemon.setpoint_keepalive_s
+            inverter = ShadowInverter(inverter, keepalive_s=keepalive, clock=self.clock.monotonic)
         return pv, grid, inverter
 
     def _clock_driven_jobs(self, forecast: ForecastService) -> Callable[[], Awaitable[None]]:
@@ -408,12 +422,13 @@ class Daemon:
 
     async def _shutdown(self, loop: ControlLoop) -> None:
         watts = self.config.daemon.shutdown_power_w
+        event = "shutdown_setpoint_withheld" if self.options.shadow else "shutdown_setpoint_written"
         try:
             clamp = await loop.command_shutdown(watts)
             if clamp.bit:
-                log.warning("shutdown_setpoint_written", power_w=clamp.written_w, clamped=clamp.describe())
+                log.warning(event, power_w=clamp.written_w, clamped=clamp.describe())
             else:
-                log.info("shutdown_setpoint_written", power_w=clamp.written_w)
+                log.info(event, power_w=clamp.written_w)
         except Exception as exc:  # the inverter reverts to 0 W on its own after its timeout
             log.error("shutdown_setpoint_failed", power_w=watts, error=f"{type(exc).__name__}: {exc}")
 
@@ -436,6 +451,7 @@ def run_daemon_cli(
     max_cycles: int | None = None,
     until: str | None = None,
     log_level: str | None = None,
+    shadow: bool = False,
 ) -> int:
     """The `vrfb-ems run` command; exit 0 on a clean stop, 2 on a configuration or usage error (the
     checks of `check-config`, register maps included), 1 when it cannot start (data folder, plant clock)."""
@@ -453,6 +469,7 @@ def run_daemon_cli(
             origin_utc=_instant(start, "--start"),
             max_cycles=max_cycles,
             until_utc=_instant(until, "--until"),
+            shadow=shadow,
         )
     except (ConfigError, ClockSpecError, ValueError) as exc:
         print(f"vrfb-ems run: {exc}", file=sys.stderr)

@@ -82,6 +82,7 @@ COLUMNS: Final = (
     "p_charge_avail_w",
     "p_discharge_avail_w",
     "forecast_cloudy",
+    "shadow",
 )
 # Read back as float64 with NaN for NULL; forecast_cloudy (NULL, 0 or 1) as 1.0, 0.0 or NaN.
 _REAL_COLUMNS: Final = frozenset(
@@ -99,7 +100,13 @@ _REAL_COLUMNS: Final = frozenset(
         "forecast_cloudy",
     }
 )
-_FLAG_COLUMNS: Final = frozenset({"ramp_violation", "ramp_controlled", "overrun"})
+_FLAG_COLUMNS: Final = frozenset({"ramp_violation", "ramp_controlled", "overrun", "shadow"})
+# Columns added after the first release, with their definition: a file made before gets them when a writer
+# opens it (ALTER TABLE), and a reader of an untouched file reads their default. The schema version stays:
+# an older program still writes (its rows take the default) and reads such a file.
+_ADDED_COLUMNS: Final = {
+    "shadow": "shadow INTEGER NOT NULL DEFAULT 0 CHECK (shadow IN (0, 1))",
+}
 
 _DDL: Final = (
     "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)",
@@ -122,7 +129,8 @@ _DDL: Final = (
         strategy        TEXT,              -- scm | scm-rr | scm-rr-wf in force for this cycle
         p_charge_avail_w    REAL,          -- charge power the inverter said it could take [W]
         p_discharge_avail_w REAL,          -- discharge power the inverter said it could give [W]
-        forecast_cloudy INTEGER CHECK (forecast_cloudy IN (0, 1))  -- night-charge forecast; NULL = none
+        forecast_cloudy INTEGER CHECK (forecast_cloudy IN (0, 1)),  -- night-charge forecast; NULL = none
+        shadow          INTEGER NOT NULL DEFAULT 0 CHECK (shadow IN (0, 1))  -- 1: run --shadow, not sent
     )""",
     "CREATE INDEX IF NOT EXISTS cycles_t_utc ON cycles (t_utc)",
     """CREATE VIEW IF NOT EXISTS cycles_iso AS
@@ -190,9 +198,10 @@ class CycleRow:
     p_charge_avail_w: float | None = None
     p_discharge_avail_w: float | None = None
     forecast_cloudy: bool | None = None
+    shadow: bool = False  # run --shadow: battery_cmd_w is the command that would have been sent
 
     @classmethod
-    def from_cycle(cls, cycle: Any, *, overrun: bool = False) -> CycleRow:
+    def from_cycle(cls, cycle: Any, *, overrun: bool = False, shadow: bool = False) -> CycleRow:
         """The row of any object with the same attribute names (the control loop's cycle record)."""
         return cls(
             t_utc=cycle.t_utc,
@@ -213,6 +222,7 @@ class CycleRow:
             p_charge_avail_w=getattr(cycle, "p_charge_avail_w", None),
             p_discharge_avail_w=getattr(cycle, "p_discharge_avail_w", None),
             forecast_cloudy=getattr(cycle, "forecast_cloudy", None),
+            shadow=shadow or bool(getattr(cycle, "shadow", False)),
         )
 
     def record(self, default_strategy: str | None = None) -> Record:
@@ -240,6 +250,7 @@ class CycleRow:
             _real(self.p_charge_avail_w),
             _real(self.p_discharge_avail_w),
             None if self.forecast_cloudy is None else int(bool(self.forecast_cloudy)),
+            1 if self.shadow else 0,
         )
 
 
@@ -296,6 +307,8 @@ def open_db(
         try:
             for statement in _DDL:
                 conn.execute(statement)
+            for column in _ADDED_COLUMNS.keys() - _table_columns(conn):
+                conn.execute(f"ALTER TABLE cycles ADD COLUMN {_ADDED_COLUMNS[column]}")
             row = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
             if row is not None and int(row[0]) > SCHEMA_VERSION:
                 raise TelemetryError(
@@ -316,6 +329,10 @@ def open_db(
         conn.close()
         raise
     return conn
+
+
+def _table_columns(conn: sqlite3.Connection, table: str = "cycles") -> set[str]:
+    return {str(row[1]) for row in conn.execute(f"PRAGMA table_info({table})")}
 
 
 def delete_older_than(conn: sqlite3.Connection, cutoff_t_utc: float, chunk_rows: int = 5000) -> int:
@@ -745,13 +762,15 @@ class TelemetrySink:
     """The control loop's `Sink` (``cycle(record, decision, overran)``) over a `TelemetryWriter`.
 
     Only queues the row: the disk is written by the writer's thread, and a failing disk never raises here.
+    `shadow` marks every row as a shadow run's (the command was not sent).
     """
 
-    def __init__(self, writer: TelemetryWriter) -> None:
+    def __init__(self, writer: TelemetryWriter, *, shadow: bool = False) -> None:
         self.writer = writer
+        self.shadow = shadow
 
     def cycle(self, record: CycleRecord, decision: Decision, overran: bool) -> None:
-        self.writer.append(CycleRow.from_cycle(record, overrun=overran))
+        self.writer.append(CycleRow.from_cycle(record, overrun=overran, shadow=self.shadow))
 
 
 # ----------------------------------------------------------------------------------------------- reader
@@ -834,6 +853,7 @@ def read_cycles(
     try:
         conn.execute("BEGIN")  # one snapshot for the count and the rows
         (n,) = conn.execute(f"SELECT COUNT(*) FROM cycles{clause}", args).fetchone()
+        missing = (_ADDED_COLUMNS.keys() - _table_columns(conn)) & set(wanted)  # a file made before them
         out: dict[str, npt.NDArray[Any]] = {}
         for c in wanted:
             if c in _REAL_COLUMNS:
@@ -843,7 +863,8 @@ def read_cycles(
             else:
                 out[c] = np.empty(n, dtype=object)
         interned: dict[str, str] = {}
-        cur = conn.execute(f"SELECT {', '.join(wanted)} FROM cycles{clause} ORDER BY t_utc, id", args)
+        stored = [c for c in wanted if c not in missing]  # the missing ones keep their default (0, False)
+        cur = conn.execute(f"SELECT {', '.join(stored)} FROM cycles{clause} ORDER BY t_utc, id", args)
         i = 0
         while i < n:
             rows = cur.fetchmany(chunk_rows)
@@ -851,7 +872,7 @@ def read_cycles(
                 break
             k = min(len(rows), n - i)
             for j, values in enumerate(zip(*rows[:k], strict=True)):
-                c = wanted[j]
+                c = stored[j]
                 try:
                     if c in _REAL_COLUMNS:
                         out[c][i : i + k] = np.array(values, dtype=np.float64)
