@@ -182,6 +182,12 @@ def _probe(args: argparse.Namespace) -> int:
     return run_probe_cli(args)
 
 
+def _commission(args: argparse.Namespace) -> int:
+    from controller.commissioning.cli import run_commission_cli
+
+    return run_commission_cli(args)
+
+
 def _hil(args: argparse.Namespace) -> int:
     from simulator.hil import run_hil_cli
 
@@ -324,6 +330,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("device", type=_device, metavar="DEVICE", help="pv-meter, grid-meter or battery-inverter")
     p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
     p.set_defaults(handler=_probe)
+
+    p = sub.add_parser(
+        "commission", help="daemon stopped: a charge and a discharge step; sign, response time, error"
+    )
+    p.add_argument("inverter", type=_device, metavar="INVERTER", help="battery-inverter")
+    p.add_argument("--step", type=_positive("W", 1e6), required=True, metavar="W", help="step size [W]")
+    p.add_argument(
+        "--hold", type=_number(float, 1.0, 600.0, "1 to 600 s"), default=10.0, metavar="S",
+        help="each command held this long [s] (default 10)",
+    )  # fmt: skip
+    p.add_argument(
+        "--t90-max", type=_positive("s", 600.0), default=5.0, metavar="S",
+        help="response check: 90 %% of the step within this [s] (default 5)",
+    )  # fmt: skip
+    p.add_argument(
+        "--error-max-pct", type=_positive("%", 100.0), default=10.0, metavar="P",
+        help="steady-state check: error within this share of the step [%%] (default 10)",
+    )  # fmt: skip
+    p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
+    p.set_defaults(handler=_commission)
 
     p = sub.add_parser("hil", help="hardware-in-the-loop run: plant + daemon processes vs the simulation")
     p.add_argument("--config", metavar="FILE")

@@ -1,22 +1,30 @@
-"""The `vrfb-ems probe` handler: parsed arguments in, exit code out.
+"""The `vrfb-ems probe` and `vrfb-ems commission` handlers: parsed arguments in, exit code out.
 
-Exit codes as every command: 0 done (every register read and decoded); 2 bad input (the configuration,
-the device name), one line; 1 otherwise (a device that cannot be reached, a register that failed), with
-one line on stderr saying which.
+Exit codes as every command: 0 done (probe: every register read and decoded; commission: every check
+passed); 2 bad input (the configuration, the device name, a command-line value), one line; 1 otherwise
+(a device that cannot be reached, a register that failed, a check that failed, a run stopped by a
+signal or an error, the daemon running), with one line on stderr saying which.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import logging
+import signal
 import sys
+import time
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from config import Config
     from config.schema import DeviceEndpoint
+    from controller.commissioning.analysis import Limits
+    from controller.commissioning.procedure import Plan
 
-__all__ = ["DEVICES", "device_arg", "run_probe_cli"]
+__all__ = ["DEVICES", "device_arg", "run_commission_cli", "run_probe_cli"]
 
 # The devices as the commands name them -> their key in the configuration's `devices:` section.
 DEVICES = {"pv-meter": "pv_meter", "grid-meter": "grid_meter", "battery-inverter": "battery_inverter"}
@@ -102,4 +110,121 @@ def run_probe_cli(args: argparse.Namespace) -> int:
         print(f"probe: {failed} of {len(results)} registers failed (ERROR above)", flush=True)
         return 1
     print(f"probe: all {len(results)} registers read and decoded", flush=True)
+    return 0
+
+
+# -- commission ----------------------------------------------------------------------------------------
+
+
+def run_commission_cli(args: argparse.Namespace) -> int:
+    """`vrfb-ems commission INVERTER --step W [--hold S]`: with the daemon stopped, a charge then a
+    discharge step; sign, response time and steady-state error; 0 W at the end whatever happens."""
+    from config import ConfigError, load_config
+    from controller.commissioning.analysis import Limits
+    from controller.commissioning.procedure import Plan
+    from controller.daemon.app import check_devices
+    from controller.daemon.lock import DataDirInUse, DataDirLock
+
+    if args.inverter != "battery_inverter":
+        what = f"{_label(args.inverter)} is not an inverter: expected battery-inverter"
+        return _fail("commission", what, 2)
+    try:
+        config = load_config(args.config)
+        check_devices(config, args.config or "embedded defaults")
+    except ConfigError as exc:
+        return _fail("commission", exc, 2)
+    bat = config.battery
+    step = float(args.step)
+    for what, limit in (("charge", bat.charge_power_max_w), ("discharge", bat.discharge_power_max_w)):
+        if step > limit:
+            why = f"--step {step:g} W exceeds battery.{what}_power_max_w ({limit:g} W)"
+            return _fail("commission", why, 2)
+    plan = Plan(step_w=step, hold_s=float(args.hold))
+    limits = Limits(t90_max_s=float(args.t90_max), error_max_pct=float(args.error_max_pct))
+
+    data_dir = Path(config.daemon.data_dir)
+    try:
+        data_dir.mkdir(parents=True, exist_ok=True)
+        lock = DataDirLock(data_dir)  # held to the end: no daemon starts meanwhile
+    except DataDirInUse as exc:
+        return _fail("commission", f"{exc} (systemctl stop vrfb-ems)", 1)
+    except OSError as exc:
+        return _fail("commission", f"cannot lock the data folder {data_dir}: {exc.strerror or exc}", 1)
+    _quiet_logging()
+    try:
+        return asyncio.run(_commission(config, plan, limits))
+    finally:
+        lock.release()
+
+
+def _say(line: str) -> None:
+    print(f"commission: {line}", flush=True)
+
+
+async def _commission(config: Config, plan: Plan, limits: Limits) -> int:
+    from controller.commissioning.analysis import format_verdict, judge
+    from controller.commissioning.procedure import commission
+    from controller.daemon.app import make_devices
+    from controller.daemon.guard import CommandLimits, GuardedInverter
+
+    stop = asyncio.Event()
+    stopped_by: list[str] = []
+
+    def on_signal(sig: signal.Signals) -> None:
+        if not stopped_by:
+            stopped_by.append(sig.name)
+        stop.set()
+
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, on_signal, sig)
+
+    pv, grid, raw_inverter = make_devices(config)  # the PV meter is not used (no I/O until then)
+    inverter = GuardedInverter(  # the daemon's last guard, on every write of the run
+        raw_inverter,
+        CommandLimits.from_battery(config.battery),
+        soc_max_age_s=config.daemon.stale_after_s,
+        clock=time.monotonic,
+    )
+    io_timeout_s = config.daemon.read_timeout_s + max(
+        config.devices.battery_inverter.timeout_s, config.devices.grid_meter.timeout_s
+    )
+    _say(f"battery-inverter {raw_inverter.driver.name}, grid meter {grid.driver.name}")
+    _say(
+        f"step {plan.step_w:g} W, hold {plan.hold_s:g} s: 0 W, charge, 0 W, discharge, then 0 W "
+        "(also on any error, Ctrl-C or SIGTERM)"
+    )
+    try:
+        out = await commission(
+            inverter, grid, plan, config.battery, stop, io_timeout_s=io_timeout_s, report=_say
+        )
+    finally:
+        for device in (pv, grid, raw_inverter):
+            with contextlib.suppress(Exception):
+                await device.close()
+
+    if out.revert_error is None and out.segments:
+        _say("0 W commanded: the inverter is back at 0 W")
+    elif out.revert_error is not None:
+        _say(
+            f"could not command 0 W ({_short(out.revert_error)}): the inverter falls back to 0 W by itself "
+            f"after its revert timeout ({config.plant.setpoint_timeout_s:g} s)"
+        )
+    if out.stopped:
+        why = stopped_by[0] if stopped_by else "a stop request"
+        where = f"during the {out.segments[-1].name} hold" if out.segments else "before the first step"
+        return _fail("commission", f"stopped by {why} {where}: no verdict", 1)
+    if out.error is not None:
+        return _fail("commission", out.error, 1)
+    verdict = judge(out.steps(), limits)
+    for line in format_verdict(verdict, out.offset_w):
+        print(line)
+    sys.stdout.flush()
+    if out.revert_error is not None:
+        return _fail("commission", "the inverter did not take 0 W at the end", 1)
+    if not verdict.passed:
+        failed = [c.name for c in verdict.checks if not c.passed]
+        why = f"{len(failed)} of {len(verdict.checks)} checks failed: {', '.join(failed)}"
+        return _fail("commission", why, 1)
     return 0
