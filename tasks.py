@@ -5,9 +5,11 @@
     python3 tasks.py test       # every check CI runs: ruff check and format, mypy --strict, pytest
     python3 tasks.py simulate   # the offline simulation of the demo week
     python3 tasks.py bench      # the benchmarks
+    python3 tasks.py lock       # regenerate deploy/requirements.lock (after a dependency change)
 
-Each task creates `.venv/` on first use and installs the project into it (editable, with its dev extras);
-later runs reuse it and reinstall only when pyproject.toml changed.
+Each task but `lock` creates `.venv/` on first use and installs the project into it (editable, with its
+dev extras); later runs reuse it and reinstall only when pyproject.toml changed. `lock` makes a fresh venv
+of its own in a temporary folder, from PyPI (deploy/lock.py).
 """
 
 from __future__ import annotations
@@ -66,6 +68,8 @@ def main(argv: list[str]) -> int:
         print(__doc__)
         return 0
     task, extra = argv[0], argv[1:]
+    if task == "lock":  # no .venv: the lock is made in a fresh venv of its own
+        return _run(sys.executable, ROOT / "deploy" / "lock.py", *extra)
     ensure_venv()
     cli = BIN / "vrfb-ems"
     if task == "test":
