@@ -1,18 +1,27 @@
-"""The reproducible install: deploy/requirements.lock against pyproject.toml."""
+"""The reproducible install: deploy/requirements.lock against pyproject.toml, deploy/install.sh's dry run in
+a temporary prefix (the locked set shown, nothing made), its checks of a wheel folder, and its rollback
+between two environments, as a real script. The install itself from a wheel folder with the network off
+is benchmarks/offline_install.py (it needs the wheels of the whole locked set: minutes, and the index to
+fetch them)."""
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
+import os
 import subprocess
 import sys
 from pathlib import Path
 from types import ModuleType
 
+import pytest
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
 REPO = Path(__file__).resolve().parents[1]
+INSTALL = REPO / "deploy" / "install.sh"
 LOCK = REPO / "deploy" / "requirements.lock"
+MAX_LINE = 300
 
 
 def lock_module() -> ModuleType:
@@ -21,6 +30,12 @@ def lock_module() -> ModuleType:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def install(*args: str | Path, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PYTHON": sys.executable}
+    return subprocess.run(["bash", str(INSTALL), *map(str, args)], capture_output=True, text=True,
+                          timeout=120, check=False, cwd=cwd, env=env)  # fmt: skip
 
 
 def locked() -> dict[str, str]:
@@ -66,3 +81,128 @@ def test_the_digest_follows_the_dependencies_and_not_their_layout(tmp_path: Path
     stale = tmp_path / "requirements.lock"
     stale.write_text(LOCK.read_text(encoding="utf-8").replace(lock.lock_digest(), "0" * 64), encoding="utf-8")
     assert lock.check(stale) == 1
+
+
+# --- install.sh --dry-run in a temporary prefix --------------------------------------------------------------
+
+
+def test_a_dry_run_shows_the_locked_install_and_makes_nothing(tmp_path: Path) -> None:
+    prefix = tmp_path / "opt"
+    done = install("--dry-run", "--prefix", prefix, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    out = done.stdout
+    pins = [line.strip() for line in out.splitlines() if line.startswith("    ")]
+    assert {canonicalize_name(p.split("==")[0]): p.split("==")[1] for p in pins} == locked()
+    assert f"= the locked set ({LOCK}, {len(locked())} packages):" in out
+    pip = f"{prefix}/envs/"
+    assert f"-m venv {pip}" in out
+    assert f"--no-deps --requirement {LOCK}" in out  # exactly the lock, nothing resolved
+    assert f"--no-deps --no-build-isolation {REPO}" in out  # the package, with the locked setuptools
+    assert "-m pip --disable-pip-version-check --no-input check" in out
+    assert f"mv -Tf {prefix}/venv.new {prefix}/venv" in out
+    assert f"with /opt/vrfb-ems replaced by {prefix}" in out  # the unit's ExecStart follows the prefix
+    assert out.rstrip().endswith("dry run: nothing was changed")
+    assert not prefix.exists()
+
+
+def wheel_folder(tmp_path: Path, lock_text: str | None = None) -> Path:
+    """A folder shaped as deploy/build-wheels.sh makes it (placeholder files: a dry run reads no wheel)."""
+    folder = tmp_path / "wheels"
+    folder.mkdir()
+    (folder / "requirements.lock").write_text(lock_text or LOCK.read_text(encoding="utf-8"), encoding="utf-8")
+    (folder / "pip-1-py3-none-any.whl").write_bytes(b"placeholder")
+    sums = [f"{hashlib.sha256(p.read_bytes()).hexdigest()}  {p.name}" for p in sorted(folder.iterdir())]
+    (folder / "SHA256SUMS").write_text("\n".join(sums) + "\n", encoding="utf-8")
+    return folder
+
+
+def test_a_dry_run_from_a_wheel_folder_installs_from_it_alone(tmp_path: Path) -> None:
+    folder = wheel_folder(tmp_path)
+    done = install("--dry-run", "--prefix", tmp_path / "opt", "--wheels", folder)
+    assert done.returncode == 0, done.stderr
+    assert f"offline: every package from {folder} (checksums verified), no package index" in done.stdout
+    assert f"--no-index --find-links {folder} --no-deps --requirement {LOCK}" in done.stdout
+
+
+@pytest.mark.parametrize(
+    ("spoil", "expected"),
+    [
+        (lambda f: (f / "pip-1-py3-none-any.whl").write_bytes(b"changed"), "does not match its SHA256SUMS"),
+        (lambda f: (f / "SHA256SUMS").unlink(), "has no SHA256SUMS or requirements.lock"),
+        (lambda f: None, "was made for another lock"),
+    ],
+    ids=["damaged", "unsigned", "other-lock"],
+)
+def test_a_wheel_folder_that_does_not_match_is_refused_before_any_change(
+    tmp_path: Path, spoil: object, expected: str
+) -> None:
+    other = None if "other" not in expected else LOCK.read_text(encoding="utf-8") + "extra==1.0\n"
+    folder = wheel_folder(tmp_path, other)
+    assert callable(spoil)
+    spoil(folder)
+    done = install("--dry-run", "--prefix", tmp_path / "opt", "--wheels", folder)
+    assert done.returncode == 1
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and len(lines[0]) < MAX_LINE and expected in lines[0], done.stderr
+    assert not (tmp_path / "opt").exists()
+
+
+@pytest.mark.parametrize(
+    "args",
+    [["--wheels"], ["--prefix"], ["--purge"], ["--rollback", "--wheels", "x"], ["--bogus"]],
+    ids=lambda a: " ".join(a),
+)
+def test_bad_options_are_refused_in_one_line_with_exit_2(args: list[str]) -> None:
+    done = install(*args)
+    assert done.returncode == 2
+    assert len(done.stderr.strip().splitlines()) == 1 and done.stdout == ""
+
+
+# --- rollback between two environments ---------------------------------------------------------------------
+
+
+def fake_env(prefix: Path, name: str) -> Path:
+    """An environment as install.sh leaves it, reduced to the entry point (which says which one it is)."""
+    env = prefix / "envs" / name
+    (env / "bin").mkdir(parents=True)
+    entry = env / "bin" / "vrfb-ems"
+    entry.write_text(f"#!/bin/sh\necho {name}\n", encoding="utf-8")
+    entry.chmod(0o755)
+    return env
+
+
+def which(prefix: Path) -> str:
+    return subprocess.run([str(prefix / "venv" / "bin" / "vrfb-ems")], capture_output=True, text=True,
+                          check=True, timeout=30).stdout.strip()  # fmt: skip
+
+
+def test_rollback_switches_to_the_previous_environment_and_back(tmp_path: Path) -> None:
+    prefix = tmp_path / "opt"
+    fake_env(prefix, "20260101T000000Z")
+    fake_env(prefix, "20260201T000000Z")
+    (prefix / "venv").symlink_to("envs/20260201T000000Z")
+    (prefix / "previous").symlink_to("envs/20260101T000000Z")
+    assert which(prefix) == "20260201T000000Z"
+
+    dry = install("--rollback", "--dry-run", "--program-only", "--prefix", prefix)
+    assert dry.returncode == 0, dry.stderr
+    assert which(prefix) == "20260201T000000Z" and "dry run: nothing was changed" in dry.stdout
+
+    done = install("--rollback", "--program-only", "--prefix", prefix)
+    assert done.returncode == 0, done.stderr
+    assert which(prefix) == "20260101T000000Z"
+    assert os.readlink(prefix / "previous") == "envs/20260201T000000Z"
+    assert "venv -> envs/20260101T000000Z; previous -> envs/20260201T000000Z" in done.stdout
+
+    again = install("--rollback", "--program-only", "--prefix", prefix)
+    assert again.returncode == 0 and which(prefix) == "20260201T000000Z"
+
+
+def test_rollback_without_a_previous_environment_is_refused(tmp_path: Path) -> None:
+    prefix = tmp_path / "opt"
+    fake_env(prefix, "20260101T000000Z")
+    (prefix / "venv").symlink_to("envs/20260101T000000Z")
+    done = install("--rollback", "--program-only", "--prefix", prefix)
+    assert done.returncode == 1
+    assert "no previous environment to roll back to" in done.stderr
+    assert which(prefix) == "20260101T000000Z"

@@ -380,9 +380,10 @@ def test_the_install_script_is_valid_shell_and_changes_nothing_in_dry_run(tmp_pa
     assert done.returncode == 0, done.stderr
     out = done.stdout
     assert "+ useradd --system" in out or "user vrfb-ems exists" in out
-    assert "-m venv /opt/vrfb-ems/venv" in out or "venv /opt/vrfb-ems/venv exists" in out
+    assert "-m venv /opt/vrfb-ems/envs/" in out  # a fresh environment, then the switch of the link
     for step in (
-        f"pip install --quiet --upgrade {REPO}",
+        f"--no-deps --no-build-isolation {REPO}",
+        "ln -sfn envs/",
         "/etc/vrfb-ems/site.yaml",
         "check-config",
         "install -m 0644",
@@ -390,7 +391,8 @@ def test_the_install_script_is_valid_shell_and_changes_nothing_in_dry_run(tmp_pa
         "systemctl enable vrfb-ems.service",
     ):
         assert step in out, step
-    assert all(line[:2] in ("+ ", "= ") for line in out.split("\n\ndry run")[0].splitlines())
+    steps = out.split("\n\ndry run")[0].splitlines()
+    assert all(line[:2] in ("+ ", "= ") or line.startswith("    ") for line in steps)  # the pins indented
     uninstall = subprocess.run(
         ["bash", str(script), "--dry-run", "--uninstall"],
         capture_output=True,
@@ -398,7 +400,9 @@ def test_the_install_script_is_valid_shell_and_changes_nothing_in_dry_run(tmp_pa
         timeout=60,
         check=False,
     )
-    assert uninstall.returncode == 0 and "rm -rf /opt/vrfb-ems/venv" in uninstall.stdout
+    assert (
+        uninstall.returncode == 0 and "rm -rf /opt/vrfb-ems/venv /opt/vrfb-ems/previous" in uninstall.stdout
+    )
     assert "kept /etc/vrfb-ems" in uninstall.stdout
     assert sorted(p.name for p in Path("/etc").iterdir()) == before
     bad = subprocess.run(
