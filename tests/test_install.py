@@ -71,13 +71,25 @@ def test_the_lock_pins_every_base_dependency_and_the_tools_that_build_the_packag
 
 def test_the_digest_follows_the_dependencies_and_not_their_layout(tmp_path: Path) -> None:
     lock = lock_module()
-    text = (REPO / "pyproject.toml").read_text(encoding="utf-8")
-    same = tmp_path / "same.toml"
-    same.write_text(text.replace('"pydantic>=2.7",', '"pydantic >= 2.7",'), encoding="utf-8")
-    assert lock.pyproject_digest(same) == lock.pyproject_digest()
-    more = tmp_path / "more.toml"
-    more.write_text(text.replace('"pyyaml>=6.0",', '"pyyaml>=6.0",\n    "requests>=2",'), encoding="utf-8")
-    assert lock.pyproject_digest(more) != lock.pyproject_digest()
+
+    def digest(
+        dependencies: str, build: str = '"setuptools>=77"', python: str = ">=3.11", sim: str = '"pandas"'
+    ) -> str:
+        path = tmp_path / "pyproject.toml"
+        path.write_text(
+            f'[project]\nname = "x"\nrequires-python = "{python}"\ndependencies = [{dependencies}]\n'
+            f"[project.optional-dependencies]\nsim = [{sim}]\n[build-system]\nrequires = [{build}]\n",
+            encoding="utf-8",
+        )
+        return str(lock.pyproject_digest(path))
+
+    base = digest('"numpy>=2.0", "pydantic>=2.7"')
+    assert digest('"pydantic >= 2.7",\n  "numpy>=2.0"') == base  # order and spaces do not count
+    assert digest('"numpy>=2.0", "pydantic>=2.7", "requests>=2"') != base  # a dependency added
+    assert digest('"numpy>=2.1", "pydantic>=2.7"') != base  # a bound moved
+    assert digest('"numpy>=2.0", "pydantic>=2.7"', build='"setuptools>=80"') != base
+    assert digest('"numpy>=2.0", "pydantic>=2.7"', python=">=3.12") != base
+    assert digest('"numpy>=2.0", "pydantic>=2.7"', sim='"pandas", "pvlib"') == base  # extras: not locked
     stale = tmp_path / "requirements.lock"
     stale.write_text(LOCK.read_text(encoding="utf-8").replace(lock.lock_digest(), "0" * 64), encoding="utf-8")
     assert lock.check(stale) == 1
