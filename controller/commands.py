@@ -45,11 +45,43 @@ def register(sub: Any) -> None:
         choices=["debug", "info", "warning", "error"],
         help="default: observability.log_level of the configuration",
     )
+    p.add_argument(
+        "--shadow",
+        action="store_true",
+        help="never write to the inverter: the commands it would send are logged and in telemetry",
+    )
     p.set_defaults(handler=run)
 
     p = sub.add_parser("check-config", help="validate a configuration file without running")
     p.add_argument("file", metavar="FILE")
     p.set_defaults(handler=check_config)
+
+    p = sub.add_parser("probe", help="read every register of a device's map once, raw and decoded")
+    p.add_argument("device", type=_device, metavar="DEVICE", help="pv-meter, grid-meter or battery-inverter")
+    p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
+    p.set_defaults(handler=probe)
+
+    p = sub.add_parser(
+        "commission", help="daemon stopped: a charge and a discharge step; sign, response time, error"
+    )
+    p.add_argument("inverter", type=_device, metavar="INVERTER", help="battery-inverter")
+    p.add_argument(
+        "--step", type=cliargs.positive("W", 1e6), required=True, metavar="W", help="step size [W]"
+    )
+    p.add_argument(
+        "--hold", type=cliargs.number(float, 1.0, 600.0, "1 to 600 s"), default=10.0, metavar="S",
+        help="each command held this long [s] (default 10)",
+    )  # fmt: skip
+    p.add_argument(
+        "--t90-max", type=cliargs.positive("s", 600.0), default=5.0, metavar="S",
+        help="response check: 90 %% of the step within this [s] (default 5)",
+    )  # fmt: skip
+    p.add_argument(
+        "--error-max-pct", type=cliargs.positive("%", 100.0), default=10.0, metavar="P",
+        help="steady-state check: error within this share of the step [%%] (default 10)",
+    )  # fmt: skip
+    p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
+    p.set_defaults(handler=commission)
 
     p = sub.add_parser("forecast", help="query the forecast and decide the night charge now (writes nothing)")
     p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
@@ -87,7 +119,26 @@ def run(args: argparse.Namespace) -> int:
         max_cycles=args.max_cycles,
         until=args.until,
         log_level=args.log_level,
+        shadow=args.shadow,
     )
+
+
+def _device(text: str) -> str:
+    from controller.commissioning.cli import device_arg
+
+    return device_arg(text)
+
+
+def probe(args: argparse.Namespace) -> int:
+    from controller.commissioning.cli import run_probe
+
+    return run_probe(args.device, args.config)
+
+
+def commission(args: argparse.Namespace) -> int:
+    from controller.commissioning.cli import run_commission
+
+    return run_commission(args.inverter, args.config, args.step, args.hold, args.t90_max, args.error_max_pct)
 
 
 def check_config(args: argparse.Namespace) -> int:

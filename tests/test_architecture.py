@@ -21,7 +21,14 @@ ALLOWED: dict[str, set[str]] = {
     "drivers": {"config"},
     "controller": {"config"},  # the decision core, ramps, KPIs, time: pure, no I/O
     "controller.daemon": {"config", "controller", "drivers"},
-    "controller.commands": {"config", "controller", "controller.daemon", "controller.cliargs"},
+    "controller.commissioning": {"config", "controller", "controller.daemon", "drivers"},  # probe, commission
+    "controller.commands": {
+        "config",
+        "controller",
+        "controller.daemon",
+        "controller.cliargs",
+        "controller.commissioning",
+    },
     "controller.cli": {"controller", "controller.commands", "controller.cliargs"},
     "controller.cliargs": {"controller"},
     "simulator": {"config", "controller", "controller.cliargs", "controller.daemon", "drivers"},

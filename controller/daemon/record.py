@@ -23,9 +23,16 @@ class Kind(enum.StrEnum):
     TRISTATE = "tristate"  # True / False / None stored 1 / 0 / NULL, read back as 1.0 / 0.0 / NaN
 
 
-def column(kind: Kind, doc: str, default: Any = dataclasses.MISSING, *, stored: bool = True) -> Any:
-    """A record field: how the telemetry stores it, and what it means (unit included)."""
-    metadata = {"kind": kind, "doc": doc, "stored": stored}
+def column(
+    kind: Kind, doc: str, default: Any = dataclasses.MISSING, *, stored: bool = True, added: bool = False
+) -> Any:
+    """A record field: how the telemetry stores it, and what it means (unit included).
+
+    `added`: a column that came after the first release; a database made before gets it when a writer
+    opens it (ALTER TABLE, with the column's default), and a reader of an untouched file reads the
+    default. The schema version stays: an older program still reads and writes such a file.
+    """
+    metadata = {"kind": kind, "doc": doc, "stored": stored, "added": added}
     if default is dataclasses.MISSING:
         return dataclasses.field(metadata=metadata)
     return dataclasses.field(default=default, metadata=metadata)
@@ -55,6 +62,9 @@ class CycleRecord:
     )
     p_discharge_avail_w: float | None = column(Kind.REAL, "discharge power it said it could give [W]", None)
     forecast_cloudy: bool | None = column(Kind.TRISTATE, "night-charge forecast; NULL = none", None)
+    shadow: bool = column(
+        Kind.FLAG, "run --shadow: battery_cmd_w is the command that would have been sent", False, added=True
+    )
     grid_ramp_violation: bool = column(
         Kind.FLAG,
         "the metered grid exchange's slope to the last cycle violated the limit",

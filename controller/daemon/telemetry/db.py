@@ -8,7 +8,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from controller.daemon.telemetry.schema import DDL, SCHEMA_VERSION
+from controller.daemon.telemetry.schema import ADDED_COLUMNS, DDL, SCHEMA_VERSION, column_definition
 from controller.errors import UserError
 from controller.timeutil import iso_utc
 
@@ -55,6 +55,8 @@ def open_db(
         try:
             for statement in DDL:
                 conn.execute(statement)
+            for name in ADDED_COLUMNS.keys() - table_columns(conn):  # a file made before these columns
+                conn.execute(f"ALTER TABLE cycles ADD COLUMN {column_definition(name)}")
             row = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
             if row is not None and int(row[0]) > SCHEMA_VERSION:
                 raise TelemetryError(
@@ -90,3 +92,8 @@ def delete_older_than(conn: sqlite3.Connection, cutoff_t_utc: float, chunk_rows:
         conn.execute("ROLLBACK")
         raise
     return max(cur.rowcount, 0)
+
+
+def table_columns(conn: sqlite3.Connection, table: str = "cycles") -> set[str]:
+    """The columns the file's table has."""
+    return {str(row[1]) for row in conn.execute(f"PRAGMA table_info({table})")}

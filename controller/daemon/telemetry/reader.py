@@ -11,8 +11,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from controller.daemon.telemetry.db import TelemetryError
-from controller.daemon.telemetry.schema import COLUMNS, FLAG_COLUMNS, REAL_COLUMNS
+from controller.daemon.telemetry.db import TelemetryError, table_columns
+from controller.daemon.telemetry.schema import ADDED_COLUMNS, COLUMNS, FLAG_COLUMNS, REAL_COLUMNS
 
 
 def _connect_readonly(db: str | Path) -> sqlite3.Connection:
@@ -92,6 +92,7 @@ def read_cycles(
     try:
         conn.execute("BEGIN")  # one snapshot for the count and the rows
         (n,) = conn.execute(f"SELECT COUNT(*) FROM cycles{clause}", args).fetchone()
+        missing = (ADDED_COLUMNS.keys() - table_columns(conn)) & set(wanted)  # a file made before them
         out: dict[str, npt.NDArray[Any]] = {}
         for c in wanted:
             if c in REAL_COLUMNS:
@@ -99,9 +100,10 @@ def read_cycles(
             elif c in FLAG_COLUMNS:
                 out[c] = np.zeros(n, dtype=np.bool_)
             else:
-                out[c] = np.empty(n, dtype=object)
+                out[c] = np.full(n, "", dtype=object) if c in missing else np.empty(n, dtype=object)
         interned: dict[str, str] = {}
-        cur = conn.execute(f"SELECT {', '.join(wanted)} FROM cycles{clause} ORDER BY t_utc, id", args)
+        stored = [c for c in wanted if c not in missing]  # the missing ones keep their default
+        cur = conn.execute(f"SELECT {', '.join(stored)} FROM cycles{clause} ORDER BY t_utc, id", args)
         i = 0
         while i < n:
             rows = cur.fetchmany(chunk_rows)
@@ -109,7 +111,7 @@ def read_cycles(
                 break
             k = min(len(rows), n - i)
             for j, values in enumerate(zip(*rows[:k], strict=True)):
-                c = wanted[j]
+                c = stored[j]
                 try:
                     if c in REAL_COLUMNS:
                         out[c][i : i + k] = np.array(values, dtype=np.float64)

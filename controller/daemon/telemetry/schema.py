@@ -26,6 +26,8 @@ KINDS: Final = {f.name: Kind(f.metadata["kind"]) for f in STORED}
 REAL_COLUMNS: Final = frozenset(n for n, k in KINDS.items() if k in (Kind.REAL, Kind.TRISTATE))
 """Read back as float64 with NaN for NULL (a tristate as 1.0, 0.0 or NaN)."""
 FLAG_COLUMNS: Final = frozenset(n for n, k in KINDS.items() if k is Kind.FLAG)
+ADDED_COLUMNS: Final = {f.name: f for f in STORED if f.metadata["added"]}
+"""Columns a database made before them gets in place (`column_definition`); readers default them."""
 
 _SQL: Final = {
     Kind.REAL: "REAL",
@@ -36,9 +38,14 @@ _SQL: Final = {
 }
 
 
+def column_definition(name: str) -> str:
+    """The column's name and SQL type with its constraints (as ``ALTER TABLE cycles ADD COLUMN`` takes it)."""
+    sql = "REAL NOT NULL" if name == "t_utc" else _SQL[KINDS[name]].format(name=name)
+    return f"{name} {sql}"
+
+
 def _column_sql(name: str, kind: Kind, doc: str) -> str:
-    sql = "REAL NOT NULL" if name == "t_utc" else _SQL[kind].format(name=name)
-    return f"{name} {sql}, -- {doc}"
+    return f"{column_definition(name)}, -- {doc}"
 
 
 def _table_sql() -> str:

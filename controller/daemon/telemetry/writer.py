@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import dataclasses
 import math
 import sqlite3
 import sys
@@ -443,10 +444,12 @@ class TelemetrySink:
     """The control loop's `Sink` (``cycle(record, decision)``) over a `TelemetryWriter`.
 
     Only queues the row: the disk is written by the writer's thread, and a failing disk never raises here.
+    `shadow` marks every row as a shadow run's (`vrfb-ems run --shadow`: the command was not sent).
     """
 
-    def __init__(self, writer: TelemetryWriter) -> None:
+    def __init__(self, writer: TelemetryWriter, *, shadow: bool = False) -> None:
         self.writer = writer
+        self.shadow = shadow
 
     def cycle(self, record: CycleRecord, decision: Decision) -> None:
-        self.writer.append(record)
+        self.writer.append(dataclasses.replace(record, shadow=True) if self.shadow else record)

@@ -1,0 +1,229 @@
+"""`vrfb-ems probe` and `vrfb-ems commission`: the values the command line parsed in, exit code out.
+
+Exit codes as every command: 0 done (probe: every register read and decoded; commission: every check
+passed); 2 bad input (the configuration, the device name, a command-line value), one line; 1 otherwise
+(a device that cannot be reached, a register that failed, a check that failed, a run stopped by a
+signal or an error, the daemon running), with one line on stderr saying which (a `UserError`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from controller.errors import UserError, one_line
+
+if TYPE_CHECKING:
+    from config import Config
+    from config.schema import DeviceEndpoint
+    from controller.commissioning.analysis import Limits
+    from controller.commissioning.procedure import Plan
+
+__all__ = ["DEVICES", "device_arg", "run_commission", "run_probe"]
+
+# The devices as the commands name them -> their key in the configuration's `devices:` section.
+DEVICES = {"pv-meter": "pv_meter", "grid-meter": "grid_meter", "battery-inverter": "battery_inverter"}
+PROBE_DEADLINE_S = 120.0  # a hang guard: every request has its own timeout already
+
+
+def device_arg(text: str) -> str:
+    """argparse type: a device name (pv-meter or pv_meter ...) -> its configuration key."""
+    key = text.strip().replace("-", "_")
+    if key not in DEVICES.values():
+        shown = text if len(text) <= 40 else text[:35] + "[...]"
+        raise argparse.ArgumentTypeError(f"expected one of {', '.join(DEVICES)}, got {shown!r}")
+    return key
+
+
+def _label(key: str) -> str:
+    return key.replace("_", "-")
+
+
+def _quiet_logging() -> None:
+    """The drivers log faults for the daemon's journal; here the printed lines say it all."""
+    from controller.daemon.logging import configure_logging
+
+    configure_logging(logging.CRITICAL, json=False, stream=sys.stderr)
+    logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
+
+
+# -- probe ---------------------------------------------------------------------------------------------
+
+
+def run_probe(key: str, config_path: str | None) -> int:
+    """`vrfb-ems probe DEVICE [--config FILE]`: every register of the device's map, raw and decoded."""
+    from config import ConfigError, load_config
+    from drivers.errors import DriverError
+    from drivers.modbus import ModbusDriver
+    from drivers.probe import ProbeError, format_probe, probe
+    from drivers.registermap import load_register_map
+
+    try:
+        config = load_config(config_path)
+        endpoint: DeviceEndpoint = getattr(config.devices, key)
+        rmap = load_register_map(endpoint.map)
+    except ConfigError as exc:
+        raise UserError(exc, exit_code=2) from exc
+    except DriverError as exc:  # the map cannot be found or is invalid
+        raise UserError(f"devices.{key}.map: {exc}", exit_code=2) from exc
+    _quiet_logging()
+    # A short backoff: after a register that times out, the next request goes out at once.
+    driver = ModbusDriver(endpoint, rmap, backoff_initial_s=0.01, backoff_max_s=0.01)
+
+    async def main() -> list[Any]:
+        try:
+            async with asyncio.timeout(PROBE_DEADLINE_S):
+                return await probe(driver)
+        finally:
+            await driver.close()
+
+    try:
+        results = asyncio.run(main())
+    except ProbeError as exc:
+        raise UserError(f"cannot read {_label(key)}: {exc}", exit_code=1) from exc
+    except TimeoutError:
+        raise UserError(f"{driver.name}: no end within {PROBE_DEADLINE_S:g} s", exit_code=1) from None
+    except DriverError as exc:  # no SunSpec marker, a map that does not match the device
+        raise UserError(f"{_label(key)}: {exc}", exit_code=1) from exc
+    print(f"probe: {_label(key)}  {driver.name}  map {driver.register_map.device}  (read only)")
+    for line in format_probe(results):
+        print(line)
+    failed = sum(not r.ok for r in results)
+    if failed:
+        print(f"probe: {failed} of {len(results)} registers failed (ERROR above)", flush=True)
+        return 1
+    print(f"probe: all {len(results)} registers read and decoded", flush=True)
+    return 0
+
+
+# -- commission ----------------------------------------------------------------------------------------
+
+
+def run_commission(
+    inverter: str,
+    config_path: str | None,
+    step_w: float,
+    hold_s: float,
+    t90_max_s: float,
+    error_max_pct: float,
+) -> int:
+    """`vrfb-ems commission INVERTER --step W [--hold S]`: with the daemon stopped, a charge then a
+    discharge step; sign, response time and steady-state error; 0 W at the end whatever happens."""
+    from config import ConfigError, load_config
+    from controller.commissioning.analysis import Limits
+    from controller.commissioning.procedure import Plan
+    from controller.daemon.app import check_devices
+    from controller.daemon.lock import DataDirInUse, DataDirLock
+
+    if inverter != "battery_inverter":
+        what = f"{_label(inverter)} is not an inverter: expected battery-inverter"
+        raise UserError(what, exit_code=2)
+    try:
+        config = load_config(config_path)
+        check_devices(config, config_path or "embedded defaults")
+    except ConfigError as exc:
+        raise UserError(exc, exit_code=2) from exc
+    bat = config.battery
+    step = float(step_w)
+    for what, limit in (("charge", bat.charge_power_max_w), ("discharge", bat.discharge_power_max_w)):
+        if step > limit:
+            why = f"--step {step:g} W exceeds battery.{what}_power_max_w ({limit:g} W)"
+            raise UserError(why, exit_code=2)
+    plan = Plan(step_w=step, hold_s=float(hold_s))
+    limits = Limits(t90_max_s=float(t90_max_s), error_max_pct=float(error_max_pct))
+
+    data_dir = Path(config.daemon.data_dir)
+    try:
+        data_dir.mkdir(parents=True, exist_ok=True)
+        lock = DataDirLock(data_dir)  # held to the end: no daemon starts meanwhile
+    except DataDirInUse as exc:
+        raise UserError(f"{exc} (systemctl stop vrfb-ems)", exit_code=1) from exc
+    except OSError as exc:
+        raise UserError(
+            f"cannot lock the data folder {data_dir}: {exc.strerror or exc}", exit_code=1
+        ) from exc
+    _quiet_logging()
+    try:
+        return asyncio.run(_commission(config, plan, limits))
+    finally:
+        lock.release()
+
+
+def _say(line: str) -> None:
+    print(f"commission: {line}", flush=True)
+
+
+async def _commission(config: Config, plan: Plan, limits: Limits) -> int:
+    from controller.commissioning.analysis import format_verdict, judge
+    from controller.commissioning.procedure import commission
+    from controller.daemon.app import make_devices
+    from controller.daemon.guard import CommandLimits, GuardedInverter
+
+    stop = asyncio.Event()
+    stopped_by: list[str] = []
+
+    def on_signal(sig: signal.Signals) -> None:
+        if not stopped_by:
+            stopped_by.append(sig.name)
+        stop.set()
+
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, on_signal, sig)
+
+    pv, grid, raw_inverter = make_devices(config)  # the PV meter is not used (no I/O until then)
+    inverter = GuardedInverter(  # the daemon's last guard, on every write of the run
+        raw_inverter,
+        CommandLimits.from_battery(config.battery),
+        soc_max_age_s=config.daemon.stale_after_s,
+        clock=time.monotonic,
+    )
+    io_timeout_s = config.daemon.read_timeout_s + max(
+        config.devices.battery_inverter.timeout_s, config.devices.grid_meter.timeout_s
+    )
+    _say(f"battery-inverter {raw_inverter.driver.name}, grid meter {grid.driver.name}")
+    _say(
+        f"step {plan.step_w:g} W, hold {plan.hold_s:g} s: 0 W, charge, 0 W, discharge, then 0 W "
+        "(also on any error, Ctrl-C or SIGTERM)"
+    )
+    try:
+        out = await commission(
+            inverter, grid, plan, config.battery, stop, io_timeout_s=io_timeout_s, report=_say
+        )
+    finally:
+        for device in (pv, grid, raw_inverter):
+            with contextlib.suppress(Exception):
+                await device.close()
+
+    if out.revert_error is None and out.segments:
+        _say("0 W commanded: the inverter is back at 0 W")
+    elif out.revert_error is not None:
+        _say(
+            f"could not command 0 W ({one_line(out.revert_error)}): the inverter falls back to 0 W by itself "
+            f"after its revert timeout ({config.plant.setpoint_timeout_s:g} s)"
+        )
+    if out.stopped:
+        why = stopped_by[0] if stopped_by else "a stop request"
+        where = f"during the {out.segments[-1].name} hold" if out.segments else "before the first step"
+        raise UserError(f"stopped by {why} {where}: no verdict", exit_code=1)
+    if out.error is not None:
+        raise UserError(out.error, exit_code=1)
+    verdict = judge(out.steps(), limits)
+    for line in format_verdict(verdict, out.offset_w):
+        print(line)
+    sys.stdout.flush()
+    if out.revert_error is not None:
+        raise UserError("the inverter did not take 0 W at the end", exit_code=1)
+    if not verdict.passed:
+        failed = [c.name for c in verdict.checks if not c.passed]
+        why = f"{len(failed)} of {len(verdict.checks)} checks failed: {', '.join(failed)}"
+        raise UserError(why, exit_code=1)
+    return 0
