@@ -167,12 +167,18 @@ def _first_cycle_seen(log_path: Path) -> bool:
 
 
 def run_period(
-    config_path: str | None, period_s: float, cycles: int, out: Path, warmup: int = 1
+    config_path: str | None,
+    period_s: float,
+    cycles: int,
+    out: Path,
+    warmup: int = 1,
+    daemon_python: str | None = None,
 ) -> dict[str, Any]:
     """Plant + daemon at `period_s` for `cycles` cycles in folder `out`; the figures of the run.
 
     Latency and jitter percentiles leave out the first `warmup` cycles (the first one opens the Modbus
     connections); `first_cycle_ms` reports the first on its own. Overruns count every cycle.
+    `daemon_python`: the interpreter of another environment to run the daemon with (a daemon-only install).
     """
     from simulator.profiles import demo_weather_path, read_weather_file
 
@@ -206,6 +212,8 @@ def run_period(
             daemon_cmd = cli_command(
                 "run", "--config", str(cfg_path), "--clock", "system", "--max-cycles", str(cycles)
             )
+            if daemon_python is not None:
+                daemon_cmd[0] = daemon_python
             with run_process(daemon_cmd, daemon_log) as daemon:
                 sampler = ProcSampler(daemon.pid)
                 deadline = time.monotonic() + START_TIMEOUT_S
