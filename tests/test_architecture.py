@@ -9,6 +9,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 from tests.ipma_server import IpmaServer
 from tests.test_daemon import config_doc, sunny_plant, write_yaml
 
@@ -176,3 +178,36 @@ def test_a_simulator_command_without_the_simulation_stack_names_the_extra(tmp_pa
     assert line.startswith("vrfb-ems simulate: needs the simulation stack, not installed here (")
     assert line.endswith("): pip install 'vrfb-ems[sim]'")
     assert not (tmp_path / "out").exists()
+
+
+UNDER_MDWE = textwrap.dedent(
+    """
+    import ctypes, sys
+    PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN = 65, 1  # what systemd's MemoryDenyWriteExecute=yes enforces
+    if ctypes.CDLL(None, use_errno=True).prctl(PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN, 0, 0, 0) != 0:
+        print("no-mdwe"); sys.exit(0)
+    from controller.cli import main
+    sys.exit(main(sys.argv[1:]))
+    """
+)
+
+
+async def test_the_daemon_runs_under_memory_deny_write_execute(
+    tmp_path: Path, ipma_server: IpmaServer
+) -> None:
+    """deploy/vrfb-ems.service sets MemoryDenyWriteExecute=yes: no page of the daemon may be writable and
+    executable (numba's JIT compiler could not run there; the daemon does not import it)."""
+    import asyncio
+
+    async with sunny_plant() as plant:
+        cfg = write_yaml(tmp_path / "site.yaml", config_doc(plant, tmp_path / "data", ipma_server.base_url))
+        cmd = [sys.executable, "-c", UNDER_MDWE, "run", "--config", str(cfg), "--clock", "stepped",
+               "--max-cycles", "5"]  # fmt: skip
+        res = await asyncio.to_thread(
+            subprocess.run, cmd, capture_output=True, text=True, timeout=120, cwd=ROOT, check=False
+        )
+        if res.stdout.strip() == "no-mdwe":
+            pytest.skip("this kernel has no PR_SET_MDWE (Linux 6.3 or newer)")
+        assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+        assert plant.state.tick == 5
+    assert "MemoryDenyWriteExecute=yes" in (ROOT / "deploy" / "vrfb-ems.service").read_text(encoding="utf-8")
