@@ -280,8 +280,8 @@ def _line_of(node: yaml.Node | None, loc: tuple[Any, ...]) -> int | None:
                     break
             else:
                 return line
-        elif isinstance(node, yaml.SequenceNode) and isinstance(key, int) and key < len(node.value):
-            node = node.value[key]
+        elif isinstance(node, yaml.SequenceNode) and str(key).isdigit() and int(key) < len(node.value):
+            node = node.value[int(key)]  # an int from pydantic, a digit string from a RuleError's path
             line = node.start_mark.line + 1
         else:
             return line

@@ -238,35 +238,247 @@ class DeviceEndpoint(_Strict):
         return self
 
 
-class Devices(_Strict):
-    """The devices of the site; the defaults point at the software plant on loopback."""
+Phase = Literal["L1", "L2", "L3"]
+UNIT_NAME_PATTERN = r"^[a-z0-9](?:[a-z0-9_-]{0,30}[a-z0-9])?$"
+_UNIT_NAME = Field(
+    None,
+    pattern=UNIT_NAME_PATTERN,
+    description="the unit's name in logs, faults and telemetry (lower case, digits, - and _; up to 32 "
+    "characters); default the role and the position, e.g. inverter-2",
+)
 
-    pv_meter: DeviceEndpoint = DeviceEndpoint(map="circutor-cvm-1d", port=5020, device_id=1)
-    grid_meter: DeviceEndpoint = DeviceEndpoint(map="circutor-cvm-1d", port=5020, device_id=2)
-    battery_inverter: DeviceEndpoint = DeviceEndpoint(map="ingeteam-sun-storage", port=5021, device_id=1)
+
+class MeterUnit(DeviceEndpoint):
+    """One meter of a role given as a list (`devices.pv_meters`, `devices.grid_meters`)."""
+
+    name: str | None = _UNIT_NAME
+    phase: Phase | None = Field(
+        None, description="the phase it measures (a single-phase analyser on a three-phase site); null = all"
+    )
+    nameplate_w: float | None = Field(
+        None, gt=0, description="PV meters: nameplate DC power of the array behind it [W] (the plant splits "
+        "the PV between the meters in proportion); give it on every PV meter or on none"
+    )  # fmt: skip
+
+
+class InverterUnit(DeviceEndpoint):
+    """One battery inverter of `devices.battery_inverters`: its endpoint, name, phase and limits."""
+
+    name: str | None = _UNIT_NAME
+    phase: Phase | None = Field(None, description="the phase it feeds (a single-phase unit); null = all")
+    rated_power_w: float | None = Field(
+        None, gt=0, description="rated AC power of the unit, both ways [W]; the default of the two limits"
+    )
+    charge_power_max_w: float | None = Field(
+        None, gt=0, description="AC charge limit of the unit [W]; default rated_power_w, else "
+        "battery.charge_power_max_w over the number of units"
+    )  # fmt: skip
+    discharge_power_max_w: float | None = Field(
+        None, gt=0, description="AC discharge limit of the unit [W]; default rated_power_w, else "
+        "battery.discharge_power_max_w over the number of units"
+    )  # fmt: skip
+    capacity_share: float | None = Field(
+        None, gt=0, le=1, description="soc_source per-unit: its battery's share of battery.capacity_wh "
+        "[0..1]; give it on every unit or on none (equal shares)"
+    )  # fmt: skip
+
+    def limits_w(self, battery: Battery, units: int) -> tuple[float, float]:
+        """(charge, discharge) limits of the unit [W]: its own, else its rating, else an equal share of
+        the battery's limits among `units` units."""
+        rated = self.rated_power_w
+        charge = self.charge_power_max_w or rated or battery.charge_power_max_w / units
+        discharge = self.discharge_power_max_w or rated or battery.discharge_power_max_w / units
+        return charge, discharge
+
+
+# role: (the singular field, the list field, the name of the one device, the prefix of a unit's name)
+DEVICE_ROLES: dict[str, tuple[str, str, str]] = {
+    "pv_meter": ("pv_meters", "pv-meter", "pv-meter"),
+    "grid_meter": ("grid_meters", "grid-meter", "grid-meter"),
+    "battery_inverter": ("battery_inverters", "inverter", "inverter"),
+}
+
+
+class Devices(_Strict):
+    """The devices of the site; the defaults point at the software plant on loopback.
+
+    Each role is given either as one device (`pv_meter`, `grid_meter`, `battery_inverter`: the
+    configuration of a single-device site) or as a list of units (`pv_meters`, `grid_meters`,
+    `battery_inverters`), never both. `meters(role)` and `inverters()` give the units either way, named.
+    """
+
+    pv_meter: DeviceEndpoint | None = DeviceEndpoint(map="circutor-cvm-1d", port=5020, device_id=1)
+    grid_meter: DeviceEndpoint | None = DeviceEndpoint(map="circutor-cvm-1d", port=5020, device_id=2)
+    battery_inverter: DeviceEndpoint | None = DeviceEndpoint(
+        map="ingeteam-sun-storage", port=5021, device_id=1
+    )
+    pv_meters: tuple[MeterUnit, ...] | None = Field(
+        None, min_length=1, description="several PV meters (or PV inverters' own measurements): summed"
+    )
+    grid_meters: tuple[MeterUnit, ...] | None = Field(
+        None, min_length=1, description="several grid meters, e.g. one per phase: summed for the total"
+    )
+    battery_inverters: tuple[InverterUnit, ...] | None = Field(
+        None, min_length=1, description="several battery inverters (on one battery or on several)"
+    )
+    soc_source: Literal["shared", "per-unit"] = Field(
+        "shared",
+        description="shared: one battery (one BMS) seen by every unit, SOC = median of the units' SOCs; "
+        "per-unit: each unit on its own battery, SOC = mean weighted by capacity_share",
+    )
+    on_unit_fault: Literal["redistribute", "fallback"] = Field(
+        "redistribute",
+        description="a faulty inverter unit is taken out and the others carry what they can "
+        "(redistribute), or the whole battery takes setpoints.fallback_power_w (fallback)",
+    )
+    split: Literal["available-power", "per-phase"] = Field(
+        "available-power",
+        description="how the battery command is split across the units: by each unit's available power, "
+        "or per phase against the per-phase grid readings (needs a phase on every inverter and grid meter)",
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _one_form_per_role(cls, data: object) -> object:
+        """A role as one device or as a list, not both; a list given replaces the one-device default."""
+        if not isinstance(data, dict):
+            return data
+        out = dict(data)
+        broken = []
+        for single, (plural, _, _) in DEVICE_ROLES.items():
+            if out.get(plural) is None:
+                if single in out and out[single] is None:
+                    broken.append((single, f"null needs the list form {plural}"))
+                continue
+            if out.get(single) is not None:
+                broken.append((single, f"give either {single} or {plural}, not both"))
+            else:
+                out[single] = None
+        if broken:
+            raise RuleError(broken)
+        return out
+
+    def meters(self, role: str) -> tuple[MeterUnit, ...]:
+        """The meters of a role, each named (the one device of the singular form is `pv-meter` or
+        `grid-meter`, as in the faults of a single-device site)."""
+        return self._units[role]  # type: ignore[return-value]
+
+    def inverters(self) -> tuple[InverterUnit, ...]:
+        """The battery inverters, each named (the one device of the singular form is `inverter`)."""
+        return self._units["battery_inverter"]  # type: ignore[return-value]
+
+    def unit_field(self, role: str, index: int) -> str:
+        """The configuration path of a unit, relative to `devices` (`battery_inverters.1`)."""
+        single, (plural, _, _) = role, DEVICE_ROLES[role]
+        return plural + f".{index}" if getattr(self, plural) is not None else single
+
+    @property
+    def multi(self) -> bool:
+        """Whether any role is given as a list."""
+        return any(getattr(self, plural) is not None for plural, _, _ in DEVICE_ROLES.values())
+
+    @property
+    def _units(self) -> dict[str, tuple[MeterUnit | InverterUnit, ...]]:
+        # computed on each use, never cached: model_copy(update=...) would carry a stale cache along
+        out: dict[str, tuple[MeterUnit | InverterUnit, ...]] = {}
+        for role, (plural, one_name, prefix) in DEVICE_ROLES.items():
+            kind = InverterUnit if role == "battery_inverter" else MeterUnit
+            listed = getattr(self, plural)
+            if listed is None:
+                single: DeviceEndpoint | None = getattr(self, role)
+                assert single is not None  # the before-validator filled one form in
+                out[role] = (kind.model_validate({**single.model_dump(), "name": one_name}),)
+            else:
+                out[role] = tuple(
+                    u if u.name else u.model_copy(update={"name": f"{prefix}-{i + 1}"})
+                    for i, u in enumerate(listed)
+                )
+        return out
 
     @model_validator(mode="after")
-    def _one_id_per_device_on_a_link(self) -> Devices:
+    def _units_rules(self) -> Devices:
+        broken = self._unique_names() + self._one_id_per_device_on_a_link() + self._shares() + self._phases()
+        if broken:
+            raise RuleError(broken)
+        return self
+
+    def _all_units(self) -> list[tuple[str, str, MeterUnit | InverterUnit]]:
+        """(role, field path, unit) of every unit, in the order of the file."""
+        units = self._units
+        return [(role, self.unit_field(role, i), u) for role in units for i, u in enumerate(units[role])]
+
+    def _unique_names(self) -> list[tuple[str, str]]:
+        seen: dict[str, str] = {}
+        broken = []
+        for _, field, unit in self._all_units():
+            assert unit.name is not None
+            if unit.name.endswith("-write"):
+                broken.append((f"{field}.name", f"{unit.name!r}: a name may not end in -write (the name of "
+                                                "a setpoint write's fault)"))  # fmt: skip
+            other = seen.setdefault(unit.name, field)
+            if other != field:
+                broken.append((f"{field}.name", f"{other} is named {unit.name!r} too: each device needs its "
+                                                "own name"))  # fmt: skip
+        return broken
+
+    def _one_id_per_device_on_a_link(self) -> list[tuple[str, str]]:
         """Devices behind one gateway (or on one serial line) are told apart by their id alone."""
         seen: dict[tuple[object, ...], str] = {}
         broken = []
-        for name in ("pv_meter", "grid_meter", "battery_inverter"):
-            ep: DeviceEndpoint = getattr(self, name)
+        for _, field, ep in self._all_units():
             link: tuple[object, ...]
             if ep.transport == "rtu":
                 link, where = ("rtu", ep.serial_port), f"serial line {ep.serial_port}"
             else:
                 link, where = (ep.transport, ep.host.lower(), ep.port), f"{ep.transport} {ep.host}:{ep.port}"
-            other = seen.setdefault((*link, ep.device_id), name)
-            if other != name:
+            other = seen.setdefault((*link, ep.device_id), field)
+            if other != field:
                 broken.append((
-                    f"{name}.device_id",
-                    f"{other} and {name} both use device id {ep.device_id} on {where}: "
+                    f"{field}.device_id",
+                    f"{other} and {field} both use device id {ep.device_id} on {where}: "
                     "each device on a link needs its own id",
                 ))  # fmt: skip
-        if broken:
-            raise RuleError(broken)
-        return self
+        return broken
+
+    def _shares(self) -> list[tuple[str, str]]:
+        broken = []
+        for plural, units, attr in (
+            ("battery_inverters", self.battery_inverters, "capacity_share"),
+            ("pv_meters", self.pv_meters, "nameplate_w"),
+        ):
+            given = [getattr(u, attr) is not None for u in units or ()]
+            if any(given) and not all(given):
+                i = given.index(False)
+                broken.append((f"{plural}.{i}.{attr}", f"given on some units only: give {attr} on every "
+                                                       "unit or on none"))  # fmt: skip
+        shares = [u.capacity_share for u in self.battery_inverters or ()]
+        if shares and all(s is not None for s in shares):
+            total = sum(s for s in shares if s is not None)
+            if abs(total - 1.0) > 1e-3:
+                broken.append(("battery_inverters.0.capacity_share",
+                               f"the capacity shares add up to {total:g}, not 1"))  # fmt: skip
+        return broken
+
+    def _phases(self) -> list[tuple[str, str]]:
+        broken = []
+        grid_phases: dict[str, str] = {}
+        for i, m in enumerate(self.grid_meters or ()):
+            if m.phase is not None:
+                other = grid_phases.setdefault(m.phase, f"grid_meters.{i}")
+                if other != f"grid_meters.{i}":
+                    broken.append((f"grid_meters.{i}.phase", f"{other} measures {m.phase} too: one grid "
+                                                             "meter per phase"))  # fmt: skip
+        if self.split != "per-phase":
+            return broken
+        if self.grid_meters is None or any(m.phase is None for m in self.grid_meters):
+            broken.append(("split", "per-phase needs grid_meters with a phase each (one per phase)"))
+        for i, u in enumerate(self.inverters()):
+            field = self.unit_field("battery_inverter", i)
+            if u.phase is None:
+                broken.append((f"{field}.phase", "split per-phase needs the phase of every inverter"))
+            elif grid_phases and u.phase not in grid_phases:
+                broken.append((f"{field}.phase", f"no grid meter measures {u.phase} (split per-phase)"))
+        return broken
 
 
 class Forecast(_Strict):

@@ -169,7 +169,7 @@ class Response:
         return cls(
             "lagged",
             float(config.plant.response_time_constant_s),
-            soc_register_resolution(config.devices.battery_inverter.map) or 0.0,
+            soc_register_resolution(config.devices.inverters()[0].map) or 0.0,
         )
 
 

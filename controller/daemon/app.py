@@ -88,10 +88,9 @@ def make_clock(config: Config, options: RunOptions) -> Clock:
 DEVICE_ROLES = ("pv_meter", "grid_meter", "battery_inverter")
 
 
-def _make_device(config: Config, role: str, kw: dict[str, Any], *, revert: bool = True) -> Any:
+def _make_unit(config: Config, role: str, endpoint: Any, kw: dict[str, Any], *, revert: bool = True) -> Any:
     from drivers.devices import make_inverter, make_meter
 
-    endpoint = getattr(config.devices, role)
     if role != "battery_inverter":
         return make_meter(endpoint, **kw)
     return make_inverter(
@@ -105,15 +104,38 @@ def _make_device(config: Config, role: str, kw: dict[str, Any], *, revert: bool 
 def make_devices(config: Config, monotonic: Callable[[], float] | None = None) -> list[Any]:
     """The PV meter, the grid meter and the battery inverter of `config` (no I/O yet).
 
-    The PV and the grid meter share one gateway: one connection pool, so one connection and one lock.
+    A role given as a list (`devices.pv_meters`, ...) is a group of its units (`controller.daemon.units`):
+    the loop sees one device per role either way. Devices on one link (the meters behind one gateway,
+    inverters behind one gateway) share one connection pool, so one connection and one lock per link.
     Raises DeviceMisconfigured for a map that cannot be found or used; `check_devices` lists them all.
     """
+    import time
+
+    from controller.daemon.units import InverterGroup, MeterGroup
     from drivers.modbus import ConnectionPool
 
     kw: dict[str, Any] = {"pool": ConnectionPool()}
     if monotonic is not None:
         kw["clock"] = monotonic
-    return [_make_device(config, role, kw) for role in DEVICE_ROLES]
+    clock = monotonic if monotonic is not None else time.monotonic
+    devs = config.devices
+    out: list[Any] = []
+    for role in ("pv_meter", "grid_meter"):
+        units = devs.meters(role)
+        made = [(u, _make_unit(config, role, u, kw)) for u in units]
+        if getattr(devs, role) is not None:  # the one-device form: the device itself, as ever
+            out.append(made[0][1])
+        else:
+            out.append(MeterGroup(role, made, config, clock))
+    inverters = [(u, _make_unit(config, "battery_inverter", u, kw)) for u in devs.inverters()]
+    if devs.battery_inverter is not None:
+        out.append(inverters[0][1])
+    else:
+        grid = out[1]
+        phase_grid = grid.phase_powers if isinstance(grid, MeterGroup) else None
+        revert = config.plant.setpoint_timeout_s
+        out.append(InverterGroup(inverters, config, clock, revert_s=revert, phase_grid=phase_grid))
+    return out
 
 
 def check_devices(config: Config, file: str) -> None:
@@ -129,11 +151,14 @@ def check_devices(config: Config, file: str) -> None:
     if keepalive >= revert:
         why = f"{keepalive:g} s must be below the inverter's revert timeout plant.setpoint_timeout_s"
         issues.append(ConfigIssue("daemon.setpoint_keepalive_s", f"{why} ({revert:g} s)"))
+    devs = config.devices
     for role in DEVICE_ROLES:
-        try:
-            _make_device(config, role, {"pool": ConnectionPool()}, revert=False)
-        except DeviceMisconfigured as exc:
-            issues.append(ConfigIssue(f"devices.{role}.map", exc.message))
+        units = devs.inverters() if role == "battery_inverter" else devs.meters(role)
+        for i, unit in enumerate(units):
+            try:
+                _make_unit(config, role, unit, {"pool": ConnectionPool()}, revert=False)
+            except DeviceMisconfigured as exc:
+                issues.append(ConfigIssue(f"devices.{devs.unit_field(role, i)}.map", exc.message))
     if issues:
         first = issues[0]
         raise ConfigError(file, first.field, first.reason, more=issues[1:])

@@ -30,6 +30,7 @@ from controller.daemon.clock import Clock
 from controller.daemon.guard import Clamp, CommandLimits, GuardedInverter
 from controller.daemon.readings import ReadingValidator
 from controller.daemon.record import CycleRecord
+from controller.daemon.units import UnitReport
 from controller.decision import (
     CoreState,
     Decision,
@@ -134,9 +135,16 @@ class ControlLoop:
         self._readings.apply_config(config)
         self.inverter.limits = CommandLimits.from_battery(config.battery)
         self.inverter.soc_max_age_s = config.daemon.stale_after_s
+        for group in self._groups():
+            group.apply_config(config)
         new_n = config.setpoints.moving_average_samples
         if new_n != old_n:
             self.state = self.state.with_ring(new_n)
+
+    def _groups(self) -> list[UnitReport]:
+        """The devices that are groups of units (`controller.daemon.units`)."""
+        devices: tuple[object, ...] = (self.pv_meter, self.grid_meter, self.inverter.inner)
+        return [d for d in devices if isinstance(d, UnitReport)]
 
     @property
     def period_s(self) -> float:
@@ -229,6 +237,10 @@ class ControlLoop:
         command = decision.command_w if clamp is None else clamp.written_w  # what the inverter was told
         if clamp is not None and clamp.bit:
             faults["inverter:clamped"] = clamp.describe()
+        unit_cmd_w = None
+        for group in self._groups():  # each unit's faults by its own name (inverter-2, inverter-2:frozen)
+            faults.update(group.unit_faults())
+            unit_cmd_w = group.unit_summary() or unit_cmd_w
         self.last_command_w = command
         self._faults.update(faults)
         for name in faults:
@@ -262,6 +274,7 @@ class ControlLoop:
             overrun=lateness_s > self.period_s,
             strategy=sp.strategy.value,
             grid_ramp_violation=grid_violation,
+            unit_cmd_w=unit_cmd_w,
         )
         for sink in self.sinks:
             try:

@@ -93,6 +93,24 @@ class ReadingValidator:
         p_dis = _nonneg(_get(bat_r, "available_discharge_w"))
         return Validated(pv_w, grid_w, battery_w, soc, p_ch, p_dis)
 
+    def check_power(
+        self,
+        name: str,
+        reading: MeterReading | BatteryReading | None,
+        lo: float,
+        hi: float,
+        now: float,
+        faults: dict[str, str],
+        command_w: float | None = None,
+    ) -> float | None:
+        """One device's power [W], None when missing, outside [lo, hi] or frozen (the reason in `faults`
+        as ``name``, ``name:implausible`` or ``name:frozen``). `command_w`: an inverter's command in force
+        while it was read (default: the battery's, as given to `validate`). For one unit of several
+        (`controller.daemon.units`); `validate` checks the site's three roles with it."""
+        if command_w is not None:
+            self.last_command_w = command_w
+        return self._check(name, reading, lo, hi, now, faults)
+
     def _check(
         self,
         name: str,

@@ -55,6 +55,12 @@ class CycleRecord:
     )
     p_discharge_avail_w: float | None = column(Kind.REAL, "discharge power it said it could give [W]", None)
     forecast_cloudy: bool | None = column(Kind.TRISTATE, "night-charge forecast; NULL = none", None)
+    unit_cmd_w: str | None = column(
+        Kind.TEXT,
+        "several battery inverters: each unit's command [W] as name=W, comma-separated ('out': out of "
+        "service, 'failed': the write failed); NULL with one inverter",
+        None,
+    )
     grid_ramp_violation: bool = column(
         Kind.FLAG,
         "the metered grid exchange's slope to the last cycle violated the limit",

@@ -227,16 +227,13 @@ class Plant:
             inverter_map = load_register_map(cfg.plant.inverter_map)
         except DriverError as exc:
             raise PlantError(str(exc)) from exc
-        pv_id, grid_id, inv_id = (
-            devs.pv_meter.device_id,
-            devs.grid_meter.device_id,
-            devs.battery_inverter.device_id,
-        )
+        pv_ep, grid_ep, inv_ep = devs.meters("pv_meter")[0], devs.meters("grid_meter")[0], devs.inverters()[0]
+        pv_id, grid_id, inv_id = pv_ep.device_id, grid_ep.device_id, inv_ep.device_id
         if pv_id == grid_id:
             raise PlantError(f"the PV meter and the grid meter share device id {pv_id} on the gateway")
         # Serve what a device configured as in `devices` sends: a negated endpoint gets negated values.
-        pv_sign = -1.0 if devs.pv_meter.invert_power else 1.0
-        grid_sign = -1.0 if devs.grid_meter.invert_power else 1.0
+        pv_sign = -1.0 if pv_ep.invert_power else 1.0
+        grid_sign = -1.0 if grid_ep.invert_power else 1.0
         ctx = InverterContext(
             device_id=inv_id,
             ocv_v=self.physics.model.ocv_v,  # the battery model's Nernst voltage: one formula
@@ -244,7 +241,7 @@ class Plant:
             standby_w=bat.standby_w,
             charge_power_max_w=bat.charge_power_max_w,
             discharge_power_max_w=bat.discharge_power_max_w,
-            battery_sign=-1.0 if devs.battery_inverter.invert_power else 1.0,
+            battery_sign=-1.0 if inv_ep.invert_power else 1.0,
         )
         inv_regs = DeviceRegisters(inverter_map, inv_id)
         controls: InverterControls

@@ -8,7 +8,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from controller.daemon.telemetry.schema import DDL, SCHEMA_VERSION
+from controller.daemon.telemetry.schema import COLUMNS, DDL, SCHEMA_VERSION, added_column_sql
 from controller.errors import UserError
 from controller.timeutil import iso_utc
 
@@ -55,6 +55,11 @@ def open_db(
         try:
             for statement in DDL:
                 conn.execute(statement)
+            # a column added to the record since the file was made (NULL in the rows before)
+            present = {str(r[1]) for r in conn.execute("PRAGMA table_info(cycles)")}
+            for name in COLUMNS:
+                if name not in present:
+                    conn.execute(f"ALTER TABLE cycles ADD COLUMN {added_column_sql(name)}")
             row = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
             if row is not None and int(row[0]) > SCHEMA_VERSION:
                 raise TelemetryError(

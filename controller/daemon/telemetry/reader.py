@@ -99,9 +99,11 @@ def read_cycles(
             elif c in FLAG_COLUMNS:
                 out[c] = np.zeros(n, dtype=np.bool_)
             else:
-                out[c] = np.empty(n, dtype=object)
+                out[c] = np.full(n, "", dtype=object)
         interned: dict[str, str] = {}
-        cur = conn.execute(f"SELECT {', '.join(wanted)} FROM cycles{clause} ORDER BY t_utc, id", args)
+        present = {str(r[1]) for r in conn.execute("PRAGMA table_info(cycles)")}
+        selected = [c for c in wanted if c in present]  # a file older than a column reads it as NULL
+        cur = conn.execute(f"SELECT {', '.join(selected)} FROM cycles{clause} ORDER BY t_utc, id", args)
         i = 0
         while i < n:
             rows = cur.fetchmany(chunk_rows)
@@ -109,7 +111,7 @@ def read_cycles(
                 break
             k = min(len(rows), n - i)
             for j, values in enumerate(zip(*rows[:k], strict=True)):
-                c = wanted[j]
+                c = selected[j]
                 try:
                     if c in REAL_COLUMNS:
                         out[c][i : i + k] = np.array(values, dtype=np.float64)

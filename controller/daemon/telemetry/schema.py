@@ -36,17 +36,22 @@ _SQL: Final = {
 }
 
 
-def _column_sql(name: str, kind: Kind, doc: str) -> str:
-    sql = "REAL NOT NULL" if name == "t_utc" else _SQL[kind].format(name=name)
-    return f"{name} {sql}, -- {doc}"
+def _column_definition(name: str) -> str:
+    """``name TYPE ...`` of a stored column."""
+    return f"{name} {'REAL NOT NULL' if name == 't_utc' else _SQL[KINDS[name]].format(name=name)}"
+
+
+def added_column_sql(name: str) -> str:
+    """The column's definition for ``ALTER TABLE cycles ADD COLUMN`` (a database older than the column)."""
+    return _column_definition(name)
 
 
 def _table_sql() -> str:
     lines = ["id INTEGER PRIMARY KEY,"] + [
-        _column_sql(f.name, KINDS[f.name], f.metadata["doc"]) for f in STORED
+        f"{_column_definition(f.name)}{',' if i < len(STORED) - 1 else ''} -- {f.metadata['doc']}"
+        for i, f in enumerate(STORED)
     ]
     body = "\n        ".join(lines)
-    body = body[: body.rindex(",")] + body[body.rindex(",") + 1 :]  # no comma after the last column
     return f"CREATE TABLE IF NOT EXISTS cycles (\n        {body}\n    )"
 
 
