@@ -321,6 +321,13 @@ def _driver(
     return ModbusDriver(endpoint, rmap, **driver_kw)
 
 
+def _stamp_clock(driver_kw: dict[str, Any]) -> Callable[[], float]:
+    """The monotonic clock readings are stamped with: the driver's (`clock`), so that a reading's age is
+    measured on the clock of whoever reads it (a simulated clock in HIL runs and tests)."""
+    clock: Callable[[], float] = driver_kw.get("clock", time.monotonic)
+    return clock
+
+
 def make_meter(
     endpoint: DeviceEndpoint, *, register_map: RegisterMap | None = None, **driver_kw: Any
 ) -> ModbusMeter:
@@ -335,7 +342,7 @@ def make_meter(
                 "or name the power register 'active_power'"
             )
         roles = METER_ROLES["circutor-cvm-1d"]
-    return ModbusMeter(driver, roles, invert=endpoint.invert_power)
+    return ModbusMeter(driver, roles, invert=endpoint.invert_power, monotonic=_stamp_clock(driver_kw))
 
 
 def make_inverter(
@@ -363,8 +370,9 @@ def make_inverter(
             )
     driver = _driver(endpoint, register_map, driver_kw)
     rmap = driver.register_map
+    stamp = _stamp_clock(driver_kw)
     if rmap.sunspec is not None:
-        return SunSpecInverter(driver, invert=endpoint.invert_power, revert_s=revert_s)
+        return SunSpecInverter(driver, invert=endpoint.invert_power, revert_s=revert_s, monotonic=stamp)
     roles = INVERTER_ROLES.get(rmap.device, INVERTER_ROLES["ingeteam-sun-storage"])
     missing = [n for n in (roles.soc, roles.power, roles.setpoint) if n not in rmap]
     if missing:
@@ -372,4 +380,4 @@ def make_inverter(
             f"map {rmap.device!r} has no battery-inverter role: missing registers {missing} "
             f"(known maps: {sorted(INVERTER_ROLES)} and sunspec)"
         )
-    return RegisterInverter(driver, roles, invert=endpoint.invert_power)
+    return RegisterInverter(driver, roles, invert=endpoint.invert_power, monotonic=stamp)

@@ -85,10 +85,17 @@ def register(sub: Any) -> None:
         "--control-port", type=cliargs.PORT, metavar="PORT", help="control HTTP port (0 = any free)"
     )
     p.add_argument("--ports-file", metavar="FILE", help="write the bound ports there as JSON once serving")
+    p.add_argument(
+        "--fault-at", action="append", metavar="H:DEVICE:KIND",
+        help="switch a fault on by itself at H hours of plant time, e.g. 0.5:inverter-2:silent (repeatable)",
+    )  # fmt: skip
     p.set_defaults(handler=plant)
 
     p = sub.add_parser("plant-fault", help="inject a fault into a running plant")
-    p.add_argument("device", choices=["pv-meter", "grid-meter", "inverter", "all"])
+    p.add_argument(
+        "device", metavar="DEVICE",
+        help="pv-meter, grid-meter, inverter, a unit's name on a site with several (inverter-2), or all",
+    )  # fmt: skip
     p.add_argument("kind", choices=["silent", "drop", "exception", "freeze", "garbage", "clear"])
     p.add_argument(
         "--port", type=cliargs.REMOTE_PORT, default=5029, help="the plant's control port (default: 5029)"
@@ -270,6 +277,7 @@ def plant(args: argparse.Namespace) -> int:
         control_port=args.control_port,
         truth=args.truth,
         ports_file=args.ports_file,
+        faults_at=args.fault_at,
     )
 
 

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, TextIO
 
 from controller.errors import UserError
 from simulator.plant.control_http import ControlClient, ControlError
-from simulator.plant.faults import DeviceName, FaultError, FaultKind, make_fault
+from simulator.plant.faults import FaultError, FaultKind, ScheduledFault, parse_fault
 
 if TYPE_CHECKING:
     from simulator.plant.plant import PlantPorts
@@ -29,6 +29,7 @@ def serve_plant(
     control_port: int | None = None,
     truth: str | Path | None = None,
     ports_file: str | Path | None = None,
+    faults_at: list[str] | None = None,
     duration_s: float | None = None,
     out: TextIO | None = None,
 ) -> int:
@@ -36,9 +37,11 @@ def serve_plant(
 
     Ports default to config.plant; 0 picks a free port (the printed lines say which, and `ports_file`, when
     given, receives them as JSON once they are bound: ``{"meters": .., "inverter": .., "control": ..}``,
-    written whole or not at all). `truth` names the truth log (CSV, or SQLite for .sqlite/.sqlite3/.db),
-    flushed when the plant stops. Exit codes: 0 after a clean stop, 2 for an invalid configuration, clock
-    or start, 1 when a port or the truth log cannot be served or written.
+    written whole or not at all, with every served device's port under ``"devices"``). `truth` names the
+    truth log (CSV, or SQLite for .sqlite/.sqlite3/.db), flushed when the plant stops. `faults_at`:
+    faults the plant switches on by itself, each ``H:DEVICE:KIND`` (at H hours of plant time). Exit
+    codes: 0 after a clean stop, 2 for an invalid configuration, clock, start or fault schedule, 1 when a
+    port or the truth log cannot be served or written.
     """
     from config import ConfigError, load_config
     from simulator.plant.clock import ClockSpecError, plant_clock
@@ -56,8 +59,9 @@ def serve_plant(
             inverter_port=inverter_port,
             control_port=control_port,
             truth=truth,
+            faults_at=[ScheduledFault.parse(f) for f in faults_at or ()],
         )
-    except (ConfigError, ClockSpecError, PlantError) as exc:
+    except (ConfigError, ClockSpecError, PlantError, FaultError) as exc:
         raise UserError(exc) from exc
 
     async def serve() -> int:
@@ -96,7 +100,8 @@ def _write_ports(path: Path, ports: PlantPorts) -> None:
     """The bound ports as JSON, renamed into place so that a reader never sees half a file."""
     partial = path.with_name(path.name + ".partial")
     partial.write_text(json.dumps({"meters": ports.meters, "inverter": ports.inverter,
-                                   "control": ports.control}), encoding="utf-8")  # fmt: skip
+                                   "control": ports.control, "devices": ports.devices}),
+                       encoding="utf-8")  # fmt: skip
     partial.replace(path)
 
 
@@ -117,9 +122,9 @@ def switch_fault(
     0 done, 2 invalid request (refused locally or by the plant), 1 no plant answering.
     """
     stream = out if out is not None else sys.stdout
-    try:
+    try:  # the kind, code and pattern here; the device by the plant, which knows what it serves
         if device.strip().lower() != "all":
-            make_fault(device, kind, code, pattern)
+            parse_fault(kind, code, pattern, inverter=True)  # the plant picks a default code by the role
         else:
             FaultKind(kind.strip().lower())
     except (FaultError, ValueError) as exc:
@@ -138,10 +143,7 @@ def switch_fault(
     except ConnectionError as exc:
         raise UserError(exc, exit_code=1) from exc
     faults = answer.get("faults", {})
-    parts = []
-    for name in DeviceName:
-        f = faults.get(name.value)
-        parts.append(f"{name.value}={'ok' if not f else _fault_text(f)}")
+    parts = [f"{name}={'ok' if not f else _fault_text(f)}" for name, f in faults.items()]
     print("plant faults: " + ", ".join(parts), file=stream)
     return 0
 

@@ -7,11 +7,13 @@ running its physics whatever the faults: a fault changes only what a Modbus clie
 from __future__ import annotations
 
 import enum
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 
 class DeviceName(enum.StrEnum):
-    """The devices the plant serves, as named on the control interface."""
+    """The devices of a one-device site, as named on the control interface (a site with several devices
+    per role names each unit by its configured name, e.g. ``inverter-2``)."""
 
     PV_METER = "pv-meter"
     GRID_METER = "grid-meter"
@@ -49,9 +51,10 @@ EXCEPTION_CODES = frozenset(
 )  # fmt: skip
 
 
-def default_exception_code(device: DeviceName) -> int:
-    """A meter sits behind the RS-485 gateway, which reports 0x0B; the inverter itself reports 0x04."""
-    return EXC_DEVICE_FAILURE if device is DeviceName.INVERTER else EXC_GATEWAY_TARGET_FAILED
+def default_exception_code(device: DeviceName | str, *, inverter: bool | None = None) -> int:
+    """A meter sits behind the RS-485 gateway, which reports 0x0B; an inverter itself reports 0x04."""
+    is_inverter = device == DeviceName.INVERTER if inverter is None else inverter
+    return EXC_DEVICE_FAILURE if is_inverter else EXC_GATEWAY_TARGET_FAILED
 
 
 @dataclass(frozen=True)
@@ -82,12 +85,78 @@ class FaultError(ValueError):
     """An invalid fault request: unknown device, kind, code or pattern."""
 
 
-def parse_device(text: str) -> DeviceName:
+@dataclass(frozen=True)
+class ScheduledFault:
+    """A fault that switches itself on at a plant time: `at_s` plant seconds after the start."""
+
+    at_s: float
+    device: str
+    kind: FaultKind
+
+    @classmethod
+    def parse(cls, text: str) -> ScheduledFault:
+        """``H:DEVICE:KIND``: at H hours (a decimal number, >= 0), the device's fault `kind` (``silent``,
+        ``drop``, ``exception``, ``freeze``, ``garbage`` or ``clear``)."""
+        parts = text.split(":")
+        if len(parts) != 3 or not all(p.strip() for p in parts):
+            raise FaultError(f"expected H:DEVICE:KIND (e.g. 0.5:inverter-2:silent), got {text!r}")
+        hours, device, kind = (p.strip() for p in parts)
+        try:
+            at_h = float(hours)
+        except ValueError:
+            raise FaultError(f"{text!r}: the hours {hours!r} are not a number") from None
+        if not 0.0 <= at_h < 1e6:
+            raise FaultError(f"{text!r}: the hours must be 0 or more, got {hours}")
+        return cls(at_h * 3600.0, device, _kind(kind))
+
+
+def parse_device(text: str, names: Iterable[str] = tuple(DeviceName)) -> str:
+    """The device named `text` (case and spaces ignored) among `names`; FaultError otherwise."""
+    wanted = text.strip().lower()
+    known = list(names)
+    for name in known:
+        if name == wanted:
+            return name
+    raise FaultError(f"unknown device {text!r}: expected one of {', '.join(known)}") from None
+
+
+def _kind(kind: FaultKind | str) -> FaultKind:
     try:
-        return DeviceName(text.strip().lower())
+        return kind if isinstance(kind, FaultKind) else FaultKind(str(kind).strip().lower())
     except ValueError:
-        names = ", ".join(d.value for d in DeviceName)
-        raise FaultError(f"unknown device {text!r}: expected one of {names}") from None
+        kinds = ", ".join(f.value for f in FaultKind)
+        raise FaultError(f"unknown fault kind {kind!r}: expected one of {kinds}") from None
+
+
+def parse_fault(
+    kind: FaultKind | str,
+    code: int | None = None,
+    pattern: GarbagePattern | str | None = None,
+    *,
+    inverter: bool,
+) -> Fault | None:
+    """Validate a fault request for a meter or an inverter; the fault, None for `clear`."""
+    k = _kind(kind)
+    if code is not None and k is not FaultKind.EXCEPTION:
+        raise FaultError(f"a code goes with kind 'exception' only, not {k.value!r}")
+    if pattern is not None and k is not FaultKind.GARBAGE:
+        raise FaultError(f"a pattern goes with kind 'garbage' only, not {k.value!r}")
+    if k is FaultKind.CLEAR:
+        return None
+    if k is FaultKind.EXCEPTION:
+        c = default_exception_code("", inverter=inverter) if code is None else code
+        if isinstance(c, bool) or not isinstance(c, int) or c not in EXCEPTION_CODES:
+            allowed = ", ".join(f"0x{x:02X}" for x in sorted(EXCEPTION_CODES))
+            raise FaultError(f"exception code {code!r} is not a Modbus exception code ({allowed})")
+        return Fault(k, code=c)
+    if k is FaultKind.GARBAGE:
+        try:
+            p = GarbagePattern.MIXED if pattern is None else GarbagePattern(str(pattern).strip().lower())
+        except ValueError:
+            pats = ", ".join(x.value for x in GarbagePattern)
+            raise FaultError(f"unknown garbage pattern {pattern!r}: expected one of {pats}") from None
+        return Fault(k, pattern=p)
+    return Fault(k)
 
 
 def make_fault(
@@ -96,30 +165,7 @@ def make_fault(
     code: int | None = None,
     pattern: GarbagePattern | str | None = None,
 ) -> tuple[DeviceName, Fault | None]:
-    """Validate a fault request; returns the device and the fault, None for `clear`."""
-    dev = device if isinstance(device, DeviceName) else parse_device(device)
-    try:
-        k = kind if isinstance(kind, FaultKind) else FaultKind(str(kind).strip().lower())
-    except ValueError:
-        kinds = ", ".join(f.value for f in FaultKind)
-        raise FaultError(f"unknown fault kind {kind!r}: expected one of {kinds}") from None
-    if code is not None and k is not FaultKind.EXCEPTION:
-        raise FaultError(f"a code goes with kind 'exception' only, not {k.value!r}")
-    if pattern is not None and k is not FaultKind.GARBAGE:
-        raise FaultError(f"a pattern goes with kind 'garbage' only, not {k.value!r}")
-    if k is FaultKind.CLEAR:
-        return dev, None
-    if k is FaultKind.EXCEPTION:
-        c = default_exception_code(dev) if code is None else code
-        if isinstance(c, bool) or not isinstance(c, int) or c not in EXCEPTION_CODES:
-            allowed = ", ".join(f"0x{x:02X}" for x in sorted(EXCEPTION_CODES))
-            raise FaultError(f"exception code {code!r} is not a Modbus exception code ({allowed})")
-        return dev, Fault(k, code=c)
-    if k is FaultKind.GARBAGE:
-        try:
-            p = GarbagePattern.MIXED if pattern is None else GarbagePattern(str(pattern).strip().lower())
-        except ValueError:
-            pats = ", ".join(x.value for x in GarbagePattern)
-            raise FaultError(f"unknown garbage pattern {pattern!r}: expected one of {pats}") from None
-        return dev, Fault(k, pattern=p)
-    return dev, Fault(k)
+    """Validate a fault request for a device of a one-device site; the device and the fault (None for
+    `clear`)."""
+    dev = DeviceName(parse_device(device))
+    return dev, parse_fault(kind, code, pattern, inverter=dev is DeviceName.INVERTER)

@@ -1,11 +1,18 @@
-"""The software plant: Modbus TCP servers for the PV meter, the grid meter and the battery inverter, backed
-by the VRFB model and a replay of the PV and load profiles, with fault injection.
+"""The software plant: Modbus TCP servers for the PV meters, the grid meters and the battery inverters,
+backed by the VRFB model and a replay of the PV and load profiles, with fault injection.
+
+It serves the devices of `config.devices`, one or several per role: every meter behind the meters'
+gateway (each its own device id), every inverter unit on the inverter port (each its own id, as behind a
+gateway), except units whose endpoint is another link (host and port): those get a port of their own.
+All units share the one VRFB battery (their total AC power moves its SOC), each with its own setpoint,
+lag, revert timeout, limits and faults; the PV is shared between the PV meters by their nameplate, the
+grid meters of the phases see their phase.
 
     async with Plant(config, clock="stepped", meters_port=0, inverter_port=0, control_port=0) as plant:
         plant.ports            # the bound ports (0 = a free port was picked)
         plant.tick()           # stepped clock: one control period
         plant.state            # plant time, SOC, powers, setpoint, faults
-        plant.inject("inverter", "silent"); plant.clear("inverter")
+        plant.inject("inverter", "silent"); plant.clear("inverter")   # a unit by its name: "inverter-2"
         plant.registers("pv-meter").set("active_power", -1234)
 
 With `truth=FILE` the plant writes its true state once per control period of plant time (see
@@ -22,28 +29,37 @@ import contextlib
 import datetime as dt
 import logging
 import math
-from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from config.schema import Config
+from config.schema import Config, DeviceEndpoint, MeterUnit
 from controller.timeutil import iso_utc, parse_instant
 from drivers.errors import DriverError, InvalidValue
 from drivers.registermap import load_register_map
 from simulator.plant.clock import ClockKind, ClockSpec, WallClock, plant_clock
 from simulator.plant.control_http import ControlError, ControlServer
 from simulator.plant.devices import (
+    GRID_REACTIVE_PER_LOAD,
     DeviceRegisters,
     InverterContext,
+    MeteredValues,
     circutor_values,
     grid_meter_reading,
     ingeteam_values,
-    pv_meter_reading,
     sunspec_values,
 )
-from simulator.plant.faults import DeviceName, Fault, FaultError, FaultKind, make_fault
+from simulator.plant.faults import (
+    DeviceName,
+    Fault,
+    FaultError,
+    FaultKind,
+    ScheduledFault,
+    parse_device,
+    parse_fault,
+)
 from simulator.plant.image import RegisterTable
 from simulator.plant.inverter_commands import (
     EXC_ILLEGAL_VALUE,
@@ -51,7 +67,7 @@ from simulator.plant.inverter_commands import (
     InverterControls,
     SunSpecControls,
 )
-from simulator.plant.physics import Physics, PhysicsError, ReplayedProfiles, Snapshot
+from simulator.plant.physics import GridShare, Physics, PhysicsError, ReplayedProfiles, Snapshot, UnitSpec
 from simulator.plant.server import PlantModbusServer
 from simulator.plant.truth import TruthLog, TruthLogError
 
@@ -71,7 +87,7 @@ class PlantError(RuntimeError):
 class ServedDevice:
     """One device the plant serves."""
 
-    name: DeviceName
+    name: str  # pv-meter, grid-meter, inverter on a one-device site; a unit's name (inverter-2) otherwise
     host: str
     port: int
     device_id: int
@@ -79,10 +95,10 @@ class ServedDevice:
 
     def describe(self) -> str:
         where = f"{self.host}:{self.port}"
-        return f"{self.name.value:<10}  modbus-tcp {where}  device id {self.device_id}  map {self.map}"
+        return f"{self.name:<10}  modbus-tcp {where}  device id {self.device_id}  map {self.map}"
 
     def to_json(self) -> dict[str, Any]:
-        return {"name": self.name.value, "host": self.host, "port": self.port, "device_id": self.device_id,
+        return {"name": self.name, "host": self.host, "port": self.port, "device_id": self.device_id,
                 "map": self.map}  # fmt: skip
 
 
@@ -91,6 +107,7 @@ class PlantPorts:
     meters: int
     inverter: int
     control: int | None  # None: no control interface
+    devices: dict[str, int] = field(default_factory=dict)  # every served device's port, by name
 
 
 @dataclass(frozen=True)
@@ -99,7 +116,8 @@ class PlantState:
 
     clock: str
     snapshot: Snapshot
-    faults: dict[DeviceName, Fault]
+    faults: dict[str, Fault]
+    devices: tuple[str, ...] = tuple(DeviceName)  # the served devices' names, in order
 
     def __getattr__(self, name: str) -> Any:  # state.soc, state.grid_w, ... straight from the snapshot
         return getattr(self.snapshot, name)
@@ -112,7 +130,7 @@ class PlantState:
         out: dict[str, Any] = {"clock": self.clock, "t_iso": self.t_iso}
         out.update({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                     for k, v in asdict(self.snapshot).items()})  # fmt: skip
-        out["faults"] = {d.value: (f.to_json() if (f := self.faults.get(d)) else None) for d in DeviceName}
+        out["faults"] = {d: (f.to_json() if (f := self.faults.get(d)) else None) for d in self.devices}
         return out
 
 
@@ -133,11 +151,19 @@ class _Device:
     """A served device: its registers, its fault, and how it renders a snapshot."""
 
     def __init__(
-        self, name: DeviceName, regs: DeviceRegisters, render: Callable[[Snapshot], dict[str, float]]
+        self,
+        name: str,
+        regs: DeviceRegisters,
+        render: Callable[[Snapshot], dict[str, float]],
+        *,
+        inverter: bool = False,
+        server: int = 0,
     ) -> None:
         self.name = name
         self.regs = regs
         self.render = render
+        self.inverter = inverter
+        self.server = server  # index of the server that serves it (0: the meters' gateway)
         self.fault: Fault | None = None
 
     def publish(self, snapshot: Snapshot) -> None:
@@ -167,6 +193,8 @@ class Plant:
         control_port is 0 and no control_port is given.
     truth : a file for the truth log (CSV, or SQLite for .sqlite/.sqlite3/.db), opened at start, one row
         at start and one per control period of plant time, flushed and closed at stop.
+    faults_at : faults switched on by themselves at a plant time (`ScheduledFault`; HIL runs), exactly
+        on the control period that reaches it.
     """
 
     def __init__(
@@ -183,6 +211,7 @@ class Plant:
         control_port: int | None = None,
         control: bool = True,
         truth: str | Path | None = None,
+        faults_at: Sequence[ScheduledFault] = (),
     ) -> None:
         self.config = config if config is not None else Config()
         self.clock = plant_clock(clock)
@@ -201,15 +230,26 @@ class Plant:
 
                 profiles = demo_week(self.period_s, self.config.site)
             start_utc = parse_start(start)
-            self.physics = Physics(self.config, profiles, start_utc, initial_soc)
+            devs = self.config.devices
+            self._inverter_units = devs.inverters()
+            n = len(self._inverter_units)
+            unit_specs = [UnitSpec(*u.limits_w(self.config.battery, n)) for u in self._inverter_units]
+            self._grid_units = devs.meters("grid_meter")
+            self.physics = Physics(self.config, profiles, start_utc, initial_soc, units=unit_specs,
+                                   grid_meters=self._grid_shares())  # fmt: skip
         except (PhysicsError, ValueError) as exc:  # ProfileError is a ValueError
             raise PlantError(str(exc)) from exc
-        self._devices = self._build_devices()
         self._servers: list[PlantModbusServer] = []
+        self._server_ports: list[int] = []  # the port each server is asked to bind (0: a free one)
+        self._unit_controls: list[tuple[InverterControls, DeviceRegisters]] = []
+        self._devices = self._build_devices()
         self._control: ControlServer | None = None
         self._task: asyncio.Task[None] | None = None
-        self._reverted_applied = False
+        self._reverted_applied = [False] * n
         self._started = False
+        for f in faults_at:
+            parse_device(f.device, self._devices)
+        self._schedule = sorted(faults_at, key=lambda f: f.at_s)
         self.truth_path = None if truth is None else Path(truth)
         self._truth: TruthLog | None = None
         self.truth_error: str | None = None  # why the truth log stopped, when it failed while running
@@ -218,7 +258,43 @@ class Plant:
 
     # -- construction ----------------------------------------------------------------------------------
 
-    def _build_devices(self) -> dict[DeviceName, _Device]:
+    def _grid_shares(self) -> list[GridShare]:
+        """What each grid meter sees: with a phase each, its phase (the load shared evenly between the
+        phases, the PV meters and the units of a phase on it, the others shared evenly); else an even
+        share of the whole site's exchange."""
+        grid = self._grid_units
+        units = self._inverter_units
+        if len(grid) == 1:
+            return [GridShare(units=None if len(units) == 1 else (1.0,) * len(units))]
+        phases = [m.phase for m in grid]
+        if any(p is None for p in phases):
+            k = 1.0 / len(grid)
+            return [GridShare(k, k, (k,) * len(units)) for _ in grid]
+        pv = self._pv_shares()
+        pv_units = self.config.devices.meters("pv_meter")
+
+        def on(phase: str | None, item_phase: str | None) -> float:
+            return (1.0 if item_phase == phase else 0.0) if item_phase in phases else 1.0 / len(phases)
+
+        return [
+            GridShare(
+                1.0 / len(phases),
+                math.fsum(w * on(p, m.phase) for w, m in zip(pv, pv_units, strict=True)),
+                tuple(on(p, u.phase) for u in units),
+            )
+            for p in phases
+        ]
+
+    def _pv_shares(self) -> list[float]:
+        """Each PV meter's share of the PV: by the nameplate behind it, else even."""
+        meters = self.config.devices.meters("pv_meter")
+        plates = [m.nameplate_w for m in meters]
+        if all(p is not None for p in plates):
+            total = math.fsum(p for p in plates if p is not None)
+            return [float(p) / total for p in plates if p is not None]
+        return [1.0 / len(meters)] * len(meters)
+
+    def _build_devices(self) -> dict[str, _Device]:
         cfg = self.config
         devs = cfg.devices
         bat = cfg.battery
@@ -227,62 +303,125 @@ class Plant:
             inverter_map = load_register_map(cfg.plant.inverter_map)
         except DriverError as exc:
             raise PlantError(str(exc)) from exc
-        pv_ep, grid_ep, inv_ep = devs.meters("pv_meter")[0], devs.meters("grid_meter")[0], devs.inverters()[0]
-        pv_id, grid_id, inv_id = pv_ep.device_id, grid_ep.device_id, inv_ep.device_id
-        if pv_id == grid_id:
-            raise PlantError(f"the PV meter and the grid meter share device id {pv_id} on the gateway")
-        # Serve what a device configured as in `devices` sends: a negated endpoint gets negated values.
-        pv_sign = -1.0 if pv_ep.invert_power else 1.0
-        grid_sign = -1.0 if grid_ep.invert_power else 1.0
-        ctx = InverterContext(
-            device_id=inv_id,
-            ocv_v=self.physics.model.ocv_v,  # the battery model's Nernst voltage: one formula
-            efficiency=bat.ac_dc_efficiency,
-            standby_w=bat.standby_w,
-            charge_power_max_w=bat.charge_power_max_w,
-            discharge_power_max_w=bat.discharge_power_max_w,
-            battery_sign=-1.0 if inv_ep.invert_power else 1.0,
-        )
-        inv_regs = DeviceRegisters(inverter_map, inv_id)
-        controls: InverterControls
-        if cfg.plant.inverter_map == "sunspec":
-            controls = SunSpecControls(bat.charge_power_max_w, cfg.plant.setpoint_timeout_s)
+        out: dict[str, _Device] = {}
+        # the meters' gateway: every meter, each its own id
+        self._server_ports = [self._want_ports[0]]
+        gateway_ids: dict[int, str] = {}
+        meters = [(m, "pv_meter", i) for i, m in enumerate(devs.meters("pv_meter"))]
+        meters += [(m, "grid_meter", i) for i, m in enumerate(devs.meters("grid_meter"))]
+        pv_shares = self._pv_shares()
+        for unit, role, index in meters:
+            name = _served_name(str(unit.name))
+            other = gateway_ids.setdefault(unit.device_id, name)
+            if other != name:
+                raise PlantError(
+                    f"the {other} and the {name} share device id {unit.device_id} on the gateway"
+                )
+            out[name] = _Device(name, DeviceRegisters(meter_map, unit.device_id),
+                                self._meter_render(role, index, unit, pv_shares))  # fmt: skip
+        # the inverters: the port of the first unit's link, and a port for each further link
+        links: dict[tuple[object, ...], int] = {}
+        ids: dict[tuple[int, int], str] = {}
+        n = len(self._inverter_units)
+        for index, inv in enumerate(self._inverter_units):
+            name = _served_name(str(inv.name))
+            link = _link(inv)
+            if link not in links:
+                links[link] = len(self._server_ports)
+                first = len(self._server_ports) == 1
+                want = self._want_ports[1]
+                self._server_ports.append(want if first or want == 0 else inv.port)
+            server = links[link]
+            other = ids.setdefault((server, inv.device_id), name)
+            if other != name:
+                raise PlantError(f"the {other} and the {name} share device id {inv.device_id} on one port")
+            charge_w, discharge_w = inv.limits_w(bat, n)
+            ctx = InverterContext(
+                device_id=inv.device_id,
+                ocv_v=self.physics.model.ocv_v,  # the battery model's Nernst voltage: one formula
+                efficiency=bat.ac_dc_efficiency,
+                standby_w=bat.standby_w / n,
+                charge_power_max_w=charge_w,
+                discharge_power_max_w=discharge_w,
+                battery_sign=-1.0 if inv.invert_power else 1.0,
+            )
+            regs = DeviceRegisters(inverter_map, inv.device_id)
+            controls: InverterControls
+            if cfg.plant.inverter_map == "sunspec":
+                controls = SunSpecControls(charge_w, cfg.plant.setpoint_timeout_s)
+            else:
+                controls = IngeteamControls(max_charge_current_a=round(charge_w / ctx.ocv_v(0.5)))
+            controls.initialise(regs)
+            regs.image.on_client_write(self._write_hook(index, name, controls, regs))
+            out[name] = _Device(name, regs, self._inverter_render(index, ctx), inverter=True, server=server)
+            self._unit_controls.append((controls, regs))
+        return out
 
-            def render_inverter(s: Snapshot) -> dict[str, float]:
-                return sunspec_values(s, ctx)
-        else:
-            controls = IngeteamControls(max_charge_current_a=round(bat.charge_power_max_w / ctx.ocv_v(0.5)))
+    def _meter_render(
+        self, role: str, index: int, unit: MeterUnit, pv_shares: list[float]
+    ) -> Callable[[Snapshot], dict[str, float]]:
+        """Serve what a device configured as in `devices` sends: a negated endpoint gets negated values."""
+        sign = -1.0 if unit.invert_power else 1.0
+        if role == "pv_meter":
+            share = pv_shares[index]
 
-            def render_inverter(s: Snapshot) -> dict[str, float]:
-                return ingeteam_values(s, ctx)
+            def render_pv(s: Snapshot) -> dict[str, float]:
+                # the plant's PV profile has no separate night-consumption counter
+                return circutor_values(MeteredValues(sign * share * s.pv_w, 0.0, 0.0, share * s.pv_wh))
 
-        controls.initialise(inv_regs)
-        self._controls = controls
-        self._inverter_regs = inv_regs
-        inv_regs.image.on_client_write(self._on_inverter_write)
-        return {
-            DeviceName.PV_METER: _Device(
-                DeviceName.PV_METER,
-                DeviceRegisters(meter_map, pv_id),
-                lambda s: circutor_values(pv_meter_reading(s, pv_sign)),
-            ),
-            DeviceName.GRID_METER: _Device(
-                DeviceName.GRID_METER,
-                DeviceRegisters(meter_map, grid_id),
-                lambda s: circutor_values(grid_meter_reading(s, grid_sign)),
-            ),
-            DeviceName.INVERTER: _Device(DeviceName.INVERTER, inv_regs, render_inverter),
-        }
+            return render_pv
+        load_share = 1.0 / len(self._grid_units)
+
+        def render_grid(s: Snapshot) -> dict[str, float]:
+            if len(s.grid_meters) <= 1:
+                return circutor_values(grid_meter_reading(s, sign))
+            m = s.grid_meters[index]
+            load = load_share * max(s.load_w, 0.0)
+            return circutor_values(MeteredValues(sign * m.power_w, GRID_REACTIVE_PER_LOAD * load, m.import_wh,
+                                                 m.export_wh))  # fmt: skip
+
+        return render_grid
+
+    def _inverter_render(self, index: int, ctx: InverterContext) -> Callable[[Snapshot], dict[str, float]]:
+        sunspec = self.config.plant.inverter_map == "sunspec"
+
+        def render(s: Snapshot) -> dict[str, float]:
+            if len(s.units) > 1:  # the unit's own power and limits; the battery's SOC
+                u = s.units[index]
+                s = replace(s, battery_w=u.battery_w, charge_max_w=u.charge_max_w,
+                            discharge_max_w=u.discharge_max_w)  # fmt: skip
+            return sunspec_values(s, ctx) if sunspec else ingeteam_values(s, ctx)
+
+        return render
+
+    def _write_hook(
+        self, index: int, name: str, controls: InverterControls, regs: DeviceRegisters
+    ) -> Callable[[RegisterTable, int, list[int]], int | None]:
+        def on_write(table: RegisterTable, address: int, values: list[int]) -> int | None:
+            try:
+                cmd = controls.on_write(regs, table, address, len(values))
+            except InvalidValue as exc:
+                log.info("plant: %s refuses a write to %s %d: %s", name, table.value, address, exc)
+                return EXC_ILLEGAL_VALUE
+            if cmd.floor_soc is not None:
+                self.physics.set_discharge_floor(cmd.floor_soc, unit=index)
+            if cmd.setpoint_w is not None:
+                self.physics.write_setpoint(cmd.setpoint_w, cmd.timeout_s, unit=index)
+                self._reverted_applied[index] = False
+            if cmd.floor_soc is not None:  # the available discharge power the inverter reports changes
+                self._devices[name].publish(self.physics.snapshot)
+            return None
+
+        return on_write
 
     # -- life cycle ------------------------------------------------------------------------------------
 
     async def start(self) -> None:
         if self._started:
             return
-        meters = [self._devices[DeviceName.PV_METER], self._devices[DeviceName.GRID_METER]]
-        inverter = [self._devices[DeviceName.INVERTER]]
         try:
-            for devices, port in zip((meters, inverter), self._want_ports, strict=True):
+            for k, port in enumerate(self._server_ports):
+                devices = [d for d in self._devices.values() if d.server == k]
                 server = PlantModbusServer(
                     [d.regs.image.sim_device(d.regs.device_id) for d in devices],
                     self.host,
@@ -308,7 +447,10 @@ class Plant:
                     ) from exc
             if self.truth_path is not None:
                 try:
-                    self._truth = TruthLog(self.truth_path)
+                    units = (
+                        [str(u.name) for u in self._inverter_units] if len(self._inverter_units) > 1 else []
+                    )
+                    self._truth = TruthLog(self.truth_path, units=units)
                 except TruthLogError as exc:
                     raise PlantError(str(exc)) from exc
                 self._truth.append(self.physics.snapshot)
@@ -370,19 +512,13 @@ class Plant:
             self._servers[0].port,
             self._servers[1].port,
             None if self._control is None else self._control.port,
+            {d.name: d.port for d in self.served()},
         )
 
     def served(self) -> list[ServedDevice]:
-        ports = (self._servers[0].port, self._servers[1].port) if self._servers else self._want_ports
-        out = []
-        for name, port in (
-            (DeviceName.PV_METER, ports[0]),
-            (DeviceName.GRID_METER, ports[0]),
-            (DeviceName.INVERTER, ports[1]),
-        ):
-            d = self._devices[name]
-            out.append(ServedDevice(name, self.host, port, d.regs.device_id, d.regs.map.device))
-        return out
+        ports = [s.port for s in self._servers] if self._servers else self._server_ports
+        return [ServedDevice(d.name, self.host, ports[d.server], d.regs.device_id, d.regs.map.device)
+                for d in self._devices.values()]  # fmt: skip
 
     def describe(self) -> list[str]:
         """One line per served device, then the control interface, the truth log and the clock."""
@@ -400,20 +536,25 @@ class Plant:
         )
         return lines
 
-    def registers(self, device: DeviceName | str) -> DeviceRegisters:
+    def registers(self, device: str) -> DeviceRegisters:
         """The register store of a device (tests: write values in, read what clients wrote)."""
         return self._device(device).regs
 
-    def connection_count(self, device: DeviceName | str) -> int:
-        server = self._server_of(self._device(device).name)
+    def connection_count(self, device: str) -> int:
+        server = self._server_of(self._device(device))
         return server.connection_count if server is not None else 0
+
+    @property
+    def devices(self) -> tuple[str, ...]:
+        """The names of the served devices: the meters, then the inverter units."""
+        return tuple(self._devices)
 
     # -- state -----------------------------------------------------------------------------------------
 
     @property
     def state(self) -> PlantState:
         faults = {n: d.fault for n, d in self._devices.items() if d.fault is not None}
-        return PlantState(str(self.clock), self.physics.snapshot, faults)
+        return PlantState(str(self.clock), self.physics.snapshot, faults, self.devices)
 
     # -- time ------------------------------------------------------------------------------------------
 
@@ -440,6 +581,7 @@ class Plant:
                 self.physics.advance(max(boundary - self.physics.t_s, 0.0))
                 self._after_advance()
                 self._truth_periods += 1
+                self._due_faults()
                 self._log_truth()
             else:
                 self.physics.advance(remaining)
@@ -462,12 +604,22 @@ class Plant:
             with contextlib.suppress(TruthLogError):
                 truth.close()
 
+    def _due_faults(self) -> None:
+        """Switch the scheduled faults whose time has come (on a control-period boundary)."""
+        while self._schedule and self._schedule[0].at_s <= self.physics.t_s + 1e-6:
+            f = self._schedule.pop(0)
+            log.warning("plant: scheduled fault at %g h of plant time", f.at_s / 3600.0)
+            self.inject(f.device, f.kind)
+
     def _after_advance(self) -> None:
         s = self.physics.snapshot
-        if s.reverted and not self._reverted_applied:
-            self._controls.revert(self._inverter_regs)
-            self._reverted_applied = True
-            log.info("plant: setpoint %.0f W not refreshed within the timeout: reverted to 0 W", s.setpoint_w)
+        for index, (unit, (controls, regs)) in enumerate(zip(s.units, self._unit_controls, strict=True)):
+            if unit.reverted and not self._reverted_applied[index]:
+                controls.revert(regs)
+                self._reverted_applied[index] = True
+                name = str(self._inverter_units[index].name)
+                log.info("plant: %s setpoint %.0f W not refreshed within the timeout: reverted to 0 W", name,
+                         unit.setpoint_w)  # fmt: skip
 
     async def _run_wall_clock(self) -> None:
         wall = WallClock(self.clock.factor)
@@ -498,28 +650,11 @@ class Plant:
         for d in self._devices.values():
             d.publish(snapshot)
 
-    # -- writes from clients -------------------------------------------------------------------------
-
-    def _on_inverter_write(self, table: RegisterTable, address: int, values: list[int]) -> int | None:
-        try:
-            cmd = self._controls.on_write(self._inverter_regs, table, address, len(values))
-        except InvalidValue as exc:
-            log.info("plant: inverter refuses a write to %s %d: %s", table.value, address, exc)
-            return EXC_ILLEGAL_VALUE
-        if cmd.floor_soc is not None:
-            self.physics.set_discharge_floor(cmd.floor_soc)
-        if cmd.setpoint_w is not None:
-            self.physics.write_setpoint(cmd.setpoint_w, cmd.timeout_s)
-            self._reverted_applied = False
-        if cmd.floor_soc is not None:  # the available discharge power the inverter reports changes
-            self._devices[DeviceName.INVERTER].publish(self.physics.snapshot)
-        return None
-
     # -- faults ----------------------------------------------------------------------------------------
 
     def inject(
         self,
-        device: DeviceName | str,
+        device: str,
         kind: FaultKind | str,
         *,
         code: int | None = None,
@@ -527,16 +662,17 @@ class Plant:
     ) -> None:
         """Switch a device's fault (kind `clear` removes it); device "all" applies to every device."""
         if isinstance(device, str) and device.strip().lower() == "all":
-            for name in DeviceName:
+            for name in self._devices:
                 self.inject(name, kind, code=code, pattern=pattern)
             return
-        name, fault = make_fault(device, kind, code, pattern)
+        name = parse_device(device, self._devices)
         d = self._devices[name]
+        fault = parse_fault(kind, code, pattern, inverter=d.inverter)
         if d.fault == fault:
             return
         d.fault = fault
-        log.warning("plant: %s fault: %s", name.value, "cleared" if fault is None else fault)
-        server = self._server_of(name)
+        log.warning("plant: %s fault: %s", name, "cleared" if fault is None else fault)
+        server = self._server_of(d)
         if (
             fault is not None
             and fault.kind is FaultKind.DROP
@@ -547,16 +683,15 @@ class Plant:
         if fault is None or fault.kind is not FaultKind.FREEZE:
             d.publish(self.physics.snapshot)
 
-    def clear(self, device: DeviceName | str = "all") -> None:
+    def clear(self, device: str = "all") -> None:
         self.inject(device, FaultKind.CLEAR)
 
     @property
-    def faults(self) -> dict[DeviceName, Fault]:
+    def faults(self) -> dict[str, Fault]:
         return {n: d.fault for n, d in self._devices.items() if d.fault is not None}
 
-    def _device(self, device: DeviceName | str) -> _Device:
-        name = device if isinstance(device, DeviceName) else make_fault(device, FaultKind.CLEAR)[0]
-        return self._devices[name]
+    def _device(self, device: str) -> _Device:
+        return self._devices[parse_device(device, self._devices)]
 
     def _fault_lookup(self, devices: list[_Device]) -> Callable[[int], Fault | None]:
         by_id = {d.regs.device_id: d for d in devices}
@@ -567,16 +702,18 @@ class Plant:
 
         return lookup
 
-    def _server_of(self, name: DeviceName) -> PlantModbusServer | None:
-        if not self._servers:
-            return None
-        return self._servers[1] if name is DeviceName.INVERTER else self._servers[0]
+    def _server_of(self, device: _Device) -> PlantModbusServer | None:
+        return self._servers[device.server] if self._servers else None
 
     # -- the control interface (JSON) ------------------------------------------------------------------
 
     def state_json(self) -> dict[str, Any]:
         out = self.state.to_json()
         out["devices"] = [d.to_json() for d in self.served()]
+        units = out.pop("units", [])
+        if len(units) > 1:  # each inverter unit by its name
+            out["inverters"] = {str(u.name): v for u, v in zip(self._inverter_units, units, strict=True)}
+        out.pop("grid_meters", None)
         return out
 
     def faults_json(self) -> dict[str, Any]:
@@ -588,7 +725,8 @@ class Plant:
             raise ControlError(f"unknown keys {sorted(unknown)}; expected device, kind, code, pattern")
         device, kind = request.get("device"), request.get("kind")
         if not isinstance(device, str) or not isinstance(kind, str):
-            raise ControlError('expected {"device": "pv-meter|grid-meter|inverter|all", "kind": "..."}')
+            names = "|".join((*self._devices, "all"))
+            raise ControlError(f'expected {{"device": "{names}", "kind": "..."}}')
         code = request.get("code")
         if code is not None and (isinstance(code, bool) or not isinstance(code, int)):
             raise ControlError(f"code must be an integer, got {code!r}")
@@ -616,3 +754,15 @@ __all__ = [
     "PlantState",
     "ServedDevice",
 ]
+
+
+def _link(endpoint: DeviceEndpoint) -> tuple[object, ...]:
+    """The link an endpoint is on: its serial line, or its transport, host and port."""
+    if endpoint.transport == "rtu":
+        return ("rtu", endpoint.serial_port)
+    return (endpoint.transport, endpoint.host.lower(), endpoint.port)
+
+
+def _served_name(name: str) -> str:
+    """A device's name; a `DeviceName` for the three of a one-device site (as callers have known them)."""
+    return DeviceName(name) if name in DeviceName._value2member_map_ else name

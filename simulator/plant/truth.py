@@ -4,6 +4,9 @@ One row per control period of plant time (per tick on the stepped clock), the in
 
     tick, t_utc, soc, pv_w, load_w, grid_w, battery_w, setpoint_w, setpoint_effective_w, inverter_w
 
+and, for a plant of several inverter units, each unit's own after these (the columns above are the
+battery's: the sums over the units): ``NAME:setpoint_w``, ``NAME:setpoint_effective_w``, ``NAME:battery_w``.
+
 t_utc in UTC seconds; soc as a fraction 0..1; powers in W, battery + = discharge, grid + = import;
 setpoint_w is the last setpoint a client wrote, setpoint_effective_w what the inverter followed (0 after a
 revert). The file is a CSV or, for a name ending .sqlite / .sqlite3 / .db, an SQLite database with a
@@ -17,6 +20,7 @@ import csv
 import math
 import sqlite3
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TextIO
 
@@ -45,11 +49,25 @@ class TruthLogError(OSError):
     """The truth log cannot be opened or written."""
 
 
-def _row(s: Snapshot) -> Row:
+UNIT_COLUMNS = ("setpoint_w", "setpoint_effective_w", "battery_w")  # of each unit, NAME:column
+
+
+def unit_columns(units: Sequence[str]) -> tuple[str, ...]:
+    """The per-unit columns of a plant with these units (none for one unit)."""
+    return tuple(f"{name}:{c}" for name in units for c in UNIT_COLUMNS)
+
+
+def _finite(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
+
+def _row(s: Snapshot, per_unit: bool) -> Row:
     values: list[int | float | None] = [s.tick]
     for name in COLUMNS[1:]:
-        v = float(getattr(s, name))
-        values.append(v if math.isfinite(v) else None)
+        values.append(_finite(float(getattr(s, name))))
+    if per_unit:
+        for u in s.units:
+            values.extend(_finite(float(getattr(u, c))) for c in UNIT_COLUMNS)
     return tuple(values)
 
 
@@ -59,8 +77,10 @@ class TruthLog:
     An existing file is replaced: a truth log describes one run.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, units: Sequence[str] = ()) -> None:
         self.path = Path(path)
+        self.columns = COLUMNS + unit_columns(units)
+        self._per_unit = bool(units)
         self.rows = 0
         self._pending: list[Row] = []
         self._last_flush = time.monotonic()
@@ -73,13 +93,13 @@ class TruthLog:
                 self.path.unlink()
             if self.sqlite:
                 self._db = sqlite3.connect(self.path)
-                cols = ", ".join(f"{c} {'INTEGER' if c == 'tick' else 'REAL'}" for c in COLUMNS)
+                cols = ", ".join(f'"{c}" {"INTEGER" if c == "tick" else "REAL"}' for c in self.columns)
                 self._db.execute(f"CREATE TABLE truth ({cols})")
                 self._db.commit()
             else:
                 self._csv_file = self.path.open("w", newline="", encoding="utf-8")
                 self._writer = csv.writer(self._csv_file)
-                self._writer.writerow(COLUMNS)
+                self._writer.writerow(self.columns)
         except (OSError, sqlite3.Error) as exc:
             self.close()
             raise TruthLogError(f"cannot write the truth log {self.path}: {exc}") from exc
@@ -87,7 +107,7 @@ class TruthLog:
     def append(self, snapshot: Snapshot) -> None:
         if self._closed:
             raise TruthLogError(f"the truth log {self.path} is closed")
-        self._pending.append(_row(snapshot))
+        self._pending.append(_row(snapshot, self._per_unit))
         self.rows += 1
         if len(self._pending) >= FLUSH_EVERY_ROWS or time.monotonic() - self._last_flush >= FLUSH_EVERY_S:
             self.flush()
@@ -98,7 +118,7 @@ class TruthLog:
         try:
             if self._db is not None:
                 if rows:
-                    marks = ", ".join("?" * len(COLUMNS))
+                    marks = ", ".join("?" * len(self.columns))
                     self._db.executemany(f"INSERT INTO truth VALUES ({marks})", rows)
                     self._db.commit()
             elif self._csv_file is not None:
@@ -128,9 +148,10 @@ def read_truth(path: str | Path) -> list[dict[str, float]]:
     p = Path(path)
     if p.suffix.lower() in SQLITE_SUFFIXES:
         with contextlib.closing(sqlite3.connect(p)) as db:
-            cur = db.execute(f"SELECT {', '.join(COLUMNS)} FROM truth ORDER BY rowid")
+            cur = db.execute("SELECT * FROM truth ORDER BY rowid")
+            names = [d[0] for d in cur.description]
             return [
-                {c: (math.nan if v is None else float(v)) for c, v in zip(COLUMNS, r, strict=True)}
+                {c: (math.nan if v is None else float(v)) for c, v in zip(names, r, strict=True)}
                 for r in cur.fetchall()
             ]
     with p.open(newline="", encoding="utf-8") as f:
