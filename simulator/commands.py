@@ -125,6 +125,10 @@ def register(sub: Any) -> None:
         "--hours", type=cliargs.positive("hours", cliargs.HOURS_MAX), default=3.0, help="(default: 3)"
     )
     p.add_argument("--out", metavar="DIR", required=True, help="the run folder")
+    p.add_argument(
+        "--fault-at", action="append", metavar="H:DEVICE:KIND",
+        help="a plant fault at H hours into the run, e.g. 0.5:inverter-2:silent (repeatable)",
+    )  # fmt: skip
     p.set_defaults(handler=hil)
 
     p = sub.add_parser("demo", help="plant + daemon on the demo week, as fast as they go, live status, KPIs")
@@ -306,6 +310,7 @@ def _hil_spec(args: argparse.Namespace, *, live: bool) -> Any:
         hours=args.hours,
         out=Path(args.out),
         live_status=live,
+        faults_at=tuple(getattr(args, "fault_at", None) or ()),
     )
 
 

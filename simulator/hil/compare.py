@@ -4,6 +4,7 @@ run's counts. The inputs are read by `simulator.hil.run`; this computes and form
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -127,6 +128,78 @@ def hil_vs_sim(run: RunRecord, sim: Simulated, rests: list[float], expected_cycl
     }
 
 
+def simulated_site(cfg: Config, units_out: set[str]) -> tuple[Config, dict[str, float]]:
+    """The configuration the offline simulation of a several-inverter site runs: the battery's limits
+    within the sum of the ratings of the units that stay in service (with `units_out` out); the limits
+    used [W]. With N+1 ratings (any one unit out, the others still carry the battery's limits) it is the
+    site's own configuration, and the comparison is fair before and after the fault alike."""
+    bat = cfg.battery
+    units = cfg.devices.inverters()
+    kept = [u.limits_w(bat, len(units)) for u in units if str(u.name) not in units_out]
+    charge = min(bat.charge_power_max_w, math.fsum(c for c, _ in kept))
+    discharge = min(bat.discharge_power_max_w, math.fsum(d for _, d in kept))
+    limits = {"charge_w": charge, "discharge_w": discharge}
+    if (charge, discharge) == (bat.charge_power_max_w, bat.discharge_power_max_w):
+        return cfg, limits
+    if charge <= 0.0 or discharge <= 0.0:
+        return cfg, limits  # no unit left on a side: nothing the simulation could follow
+    battery = bat.model_copy(update={"charge_power_max_w": charge, "discharge_power_max_w": discharge})
+    return cfg.model_copy(update={"battery": battery}), limits
+
+
+UNIT_TOLERANCE_W = 1.0  # the setpoint register's resolution
+
+
+def unit_limits_report(
+    truth: dict[str, np.ndarray] | None, cfg: Config, units_out: set[str]
+) -> dict[str, dict[str, Any]]:
+    """Per inverter unit, from the plant's truth log: the range of its setpoints and of its AC power [W]
+    against its limits, and whether it stayed within them (a unit's power includes its share of the
+    standby draw). Empty for a one-inverter site or without a truth log."""
+    units = cfg.devices.inverters()
+    if truth is None or len(units) < 2:
+        return {}
+    standby = cfg.battery.standby_w / len(units)
+    out: dict[str, dict[str, Any]] = {}
+    for u in units:
+        name = str(u.name)
+        setpoint, power = truth.get(f"{name}:setpoint_w"), truth.get(f"{name}:battery_w")
+        if setpoint is None or power is None or not setpoint.size:
+            continue
+        charge, discharge = u.limits_w(cfg.battery, len(units))
+        lo, hi = -charge - UNIT_TOLERANCE_W, discharge + UNIT_TOLERANCE_W
+        out[name] = {
+            "charge_limit_w": charge,
+            "discharge_limit_w": discharge,
+            "setpoint_min_w": _round(float(np.nanmin(setpoint))),
+            "setpoint_max_w": _round(float(np.nanmax(setpoint))),
+            "power_min_w": _round(float(np.nanmin(power))),
+            "power_max_w": _round(float(np.nanmax(power))),
+            "within_limits": bool(
+                np.nanmin(setpoint) >= lo and np.nanmax(setpoint) <= hi
+                and np.nanmin(power) >= lo - standby and np.nanmax(power) <= hi
+            ),
+            "faulted": name in units_out,
+        }  # fmt: skip
+    return out
+
+
+def fault_started_counts(log_lines: list[str]) -> dict[str, int]:
+    """How often each fault was logged as started, from the daemon's JSON log lines."""
+    counts: dict[str, int] = {}
+    for line in log_lines:
+        if '"fault_started"' not in line:
+            continue
+        try:
+            event = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(event, dict) and event.get("event") == "fault_started":
+            name = str(event.get("fault"))
+            counts[name] = counts.get(name, 0) + 1
+    return counts
+
+
 def _round(x: float) -> float:
     return round(x, 4) if math.isfinite(x) else x
 
@@ -151,5 +224,27 @@ def format_result(r: dict[str, Any]) -> str:
             f"60 s interval averages {hil['interval-average']} vs {sim['interval-average']}",
             f"CRR (raw-PV violations the grid did not see): HIL {pct(r['crr_hil'])}, "
             f"simulation {pct(r['crr_sim'])}",
+            *_unit_lines(r),
         ]
     )
+
+
+def _unit_lines(r: dict[str, Any]) -> list[str]:
+    """The inverter units' lines of a several-inverter run: setpoint ranges, limits, faults logged."""
+    units = r.get("units")
+    if not units and not r.get("faults_at"):
+        return []
+    parts = [
+        f"{name} {u['setpoint_min_w']:g}..{u['setpoint_max_w']:g} W of -{u['charge_limit_w']:g}.."
+        f"{u['discharge_limit_w']:g}{' (faulted)' if u['faulted'] else ''}"
+        for name, u in (units or {}).items()
+    ]
+    within = all(u["within_limits"] for u in (units or {}).values())
+    started = ", ".join(f"{k} x{v}" for k, v in (r.get("fault_started") or {}).items()) or "none"
+    limits = r.get("sim_limits_w") or {}
+    return [
+        f"units (plant truth): {'; '.join(parts) or 'n/a'}; {'all within' if within else 'NOT all within'} "
+        "their limits",
+        f"faults scheduled {', '.join(r.get('faults_at') or []) or 'none'}; fault_started logged: {started}; "
+        f"simulated with the limits -{limits.get('charge_w', 0):g}..{limits.get('discharge_w', 0):g} W",
+    ]

@@ -45,7 +45,8 @@ def wait_for_ports(proc: subprocess.Popen[bytes], ports_file: Path, log_path: Pa
     while time.monotonic() < deadline:
         if ports_file.is_file():
             ports = json.loads(ports_file.read_text(encoding="utf-8"))
-            return PlantPorts(int(ports["meters"]), int(ports["inverter"]), ports.get("control"))
+            devices = {str(k): int(v) for k, v in (ports.get("devices") or {}).items()}
+            return PlantPorts(int(ports["meters"]), int(ports["inverter"]), ports.get("control"), devices)
         if proc.poll() is not None:
             tail = log_path.read_text(encoding="utf-8", errors="replace")[-2000:]
             raise HilError(f"the plant exited with code {proc.returncode} at start-up:\n{tail}")

@@ -17,7 +17,16 @@ import numpy as np
 import yaml
 
 from config import Config, Strategy, load_config
-from simulator.hil.compare import HIL_RAMP_DEFINITIONS, RunRecord, Simulated, hil_vs_sim, resting_levels
+from simulator.hil.compare import (
+    HIL_RAMP_DEFINITIONS,
+    RunRecord,
+    Simulated,
+    fault_started_counts,
+    hil_vs_sim,
+    resting_levels,
+    simulated_site,
+    unit_limits_report,
+)
 from simulator.hil.processes import (
     HilError,
     cli_command,
@@ -27,6 +36,7 @@ from simulator.hil.processes import (
     wait_for_plant,
 )
 from simulator.ipma_standin import IpmaServer, ipma_daily_document
+from simulator.plant.faults import FaultError, FaultKind, ScheduledFault, parse_device
 from simulator.plant.plant import PlantPorts
 
 DEFAULT_START = "2018-01-03T10:00:00+00:00"
@@ -41,6 +51,7 @@ class HilSpec:
     hours: float
     out: Path
     live_status: bool = False
+    faults_at: tuple[str, ...] = ()  # plant faults H:DEVICE:KIND, H hours into the run
 
 
 def run_config(base: Config, spec: HilSpec, ipma_url: str, ports: PlantPorts | None = None) -> dict[str, Any]:
@@ -48,20 +59,51 @@ def run_config(base: Config, spec: HilSpec, ipma_url: str, ports: PlantPorts | N
     loopback ports for the daemon's devices (`plant_process` starts the plant on ports it picks)."""
     doc = base.model_dump(mode="json")
     doc["plant"]["gateway_host"] = "127.0.0.1"
+    devs = base.devices
     if ports is not None:
         doc["plant"].update(meters_port=ports.meters, inverter_port=ports.inverter,
                             control_port=ports.control or 0)  # fmt: skip
-        for name, port in (("pv_meter", ports.meters), ("grid_meter", ports.meters),
-                           ("battery_inverter", ports.inverter)):  # fmt: skip
-            doc["devices"][name].update(host="127.0.0.1", port=port, transport="tcp")
+        fallback = {"pv_meter": ports.meters, "grid_meter": ports.meters, "battery_inverter": ports.inverter}
+        for role, units in _roles(devs):
+            for i, unit in enumerate(units):
+                port = ports.devices.get(str(unit.name), fallback[role])  # where the plant serves it
+                _unit_doc(doc, devs.unit_field(role, i)).update(host="127.0.0.1", port=port, transport="tcp")
     if base.plant.inverter_map == "sunspec":
-        doc["devices"]["battery_inverter"]["map"] = "sunspec"
+        for i, _ in enumerate(devs.inverters()):
+            _unit_doc(doc, devs.unit_field("battery_inverter", i))["map"] = "sunspec"
     doc["observability"]["metrics_port"] = 0
     doc["daemon"]["data_dir"] = str((spec.out / "daemon-data").resolve())
     doc["telemetry"]["database"] = str((spec.out / "telemetry.sqlite").resolve())
     doc["forecast"]["base_url"] = ipma_url
     doc["setpoints"]["strategy"] = spec.strategy.value
     return doc
+
+
+def _roles(devs: Any) -> list[tuple[str, tuple[Any, ...]]]:
+    return [("pv_meter", devs.meters("pv_meter")), ("grid_meter", devs.meters("grid_meter")),
+            ("battery_inverter", devs.inverters())]  # fmt: skip
+
+
+def _unit_doc(doc: dict[str, Any], field: str) -> dict[str, Any]:
+    """The mapping of a unit in a dumped configuration, by its path under `devices`."""
+    name, _, index = field.partition(".")
+    node = doc["devices"][name]
+    unit: dict[str, Any] = node[int(index)] if index else node
+    return unit
+
+
+def check_faults_at(config: Config, faults_at: tuple[str, ...]) -> list[ScheduledFault]:
+    """The run's scheduled faults, each on a device the site has; HilError naming the bad one."""
+    names = [str(u.name) for _, units in _roles(config.devices) for u in units]
+    out = []
+    for text in faults_at:
+        try:
+            fault = ScheduledFault.parse(text)
+            parse_device(fault.device, names)
+        except FaultError as exc:
+            raise HilError(f"--fault-at: {exc}") from None
+        out.append(fault)
+    return out
 
 
 def _status_line(state: dict[str, Any], tz: dt.tzinfo) -> str:
@@ -106,6 +148,7 @@ def run_hil(spec: HilSpec) -> dict[str, Any]:
     steps = round(spec.hours * 3600.0 / period)
     if steps < 2:
         raise HilError("--hours is shorter than two control periods")
+    check_faults_at(base, spec.faults_at)
     start_iso = spec.start.isoformat()
     end = spec.start + dt.timedelta(seconds=steps * period)
 
@@ -117,6 +160,8 @@ def run_hil(spec: HilSpec) -> dict[str, Any]:
         plant_clock, daemon_clock = _clock_args(spec.clock, start_iso)
         truth = spec.out / "plant-truth.csv"
         plant_args = [*plant_clock, "--start", start_iso, "--truth", str(truth)]
+        for fault in spec.faults_at:
+            plant_args += ["--fault-at", fault]
         wall0 = time.perf_counter()
         plant_doc = run_config(base, spec, ipma.base_url)
         with plant_process(plant_doc, spec.out, plant_args, spec.out / "plant.log") as (plant, ports):
@@ -180,7 +225,9 @@ def evaluate_run(cfg: Config, spec: HilSpec, steps: int, wall_s: float) -> dict[
     profiles = demo_week(period, cfg.site).window(start, end)
     forecast = load_forecast(None, cfg, profiles, demo=True)
     response = Response.for_site(cfg)
-    sim = simulate(cfg, profiles, spec.strategy, forecast, response=response)
+    units_out = {f.device for f in check_faults_at(cfg, spec.faults_at) if f.kind is not FaultKind.CLEAR}
+    sim_cfg, sim_limits = simulated_site(cfg, units_out)
+    sim = simulate(sim_cfg, profiles, spec.strategy, forecast, response=response)
     sim_kpis = {d: evaluate(sim, cfg, d) for d in HIL_RAMP_DEFINITIONS}
     sim.kpis = sim_kpis["paper"]
     write_kpis_json({spec.strategy.value: sim}, spec.out / "kpis-sim.json")
@@ -193,7 +240,11 @@ def evaluate_run(cfg: Config, spec: HilSpec, steps: int, wall_s: float) -> dict[
     with contextlib.suppress(OSError, ValueError):
         summary = json.loads((spec.out / "daemon-data" / "run-summary.json").read_text(encoding="utf-8"))
 
-    run = RunRecord(tel, hil_kpis, read_truth(spec.out / "plant-truth.csv"), summary)
+    truth = read_truth(spec.out / "plant-truth.csv")
+    run = RunRecord(tel, hil_kpis, truth, summary)
+    log_lines: list[str] = []
+    with contextlib.suppress(OSError):
+        log_lines = (spec.out / "daemon.log").read_text(encoding="utf-8", errors="replace").splitlines()
     simulated = Simulated(np.asarray(sim.soc), float(sim.soc_end), sim_kpis, float(profiles.t_utc[0]), period,
                           response.soc_resolution)  # fmt: skip
     result: dict[str, Any] = {
@@ -207,6 +258,13 @@ def evaluate_run(cfg: Config, spec: HilSpec, steps: int, wall_s: float) -> dict[
         **hil_vs_sim(run, simulated, resting_levels(cfg, spec.strategy), steps),
         "wall_s": round(wall_s, 2),
     }
+    if len(cfg.devices.inverters()) > 1 or spec.faults_at:
+        result.update({
+            "faults_at": list(spec.faults_at),
+            "fault_started": fault_started_counts(log_lines),
+            "sim_limits_w": sim_limits,
+            "units": unit_limits_report(truth, cfg, units_out),
+        })  # fmt: skip
     write_json(spec.out / "hil_vs_sim.json", result)
     return result
 
@@ -232,7 +290,5 @@ def read_truth(path: Path) -> dict[str, np.ndarray] | None:
         rows = list(csv.DictReader(f))
     if not rows:
         return None
-    return {
-        "t_utc": np.array([float(r["t_utc"]) for r in rows]),
-        "soc": np.array([float(r["soc"]) for r in rows]),
-    }
+    wanted = ["t_utc", "soc", *(c for c in rows[0] if ":" in c)]  # and each unit's columns
+    return {c: np.array([float(r[c]) if r[c] != "" else np.nan for r in rows]) for c in wanted}
