@@ -57,14 +57,24 @@ def register(sub: Any) -> None:
     p.set_defaults(handler=check_config)
 
     p = sub.add_parser("probe", help="read every register of a device's map once, raw and decoded")
-    p.add_argument("device", type=_device, metavar="DEVICE", help="pv-meter, grid-meter or battery-inverter")
+    p.add_argument(
+        "device",
+        type=_device,
+        metavar="DEVICE",
+        help="pv-meter, grid-meter, battery-inverter, or a unit by its name (inverter-2)",
+    )
     p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
     p.set_defaults(handler=probe)
 
     p = sub.add_parser(
         "commission", help="daemon stopped: a charge and a discharge step; sign, response time, error"
     )
-    p.add_argument("inverter", type=_device, metavar="INVERTER", help="battery-inverter")
+    p.add_argument(
+        "inverter",
+        type=_device,
+        metavar="INVERTER",
+        help="battery-inverter, or an inverter unit by its name (inverter-2)",
+    )
     p.add_argument(
         "--step", type=cliargs.positive("W", 1e6), required=True, metavar="W", help="step size [W]"
     )

@@ -85,10 +85,17 @@ def register(sub: Any) -> None:
         "--control-port", type=cliargs.PORT, metavar="PORT", help="control HTTP port (0 = any free)"
     )
     p.add_argument("--ports-file", metavar="FILE", help="write the bound ports there as JSON once serving")
+    p.add_argument(
+        "--fault-at", action="append", metavar="H:DEVICE:KIND",
+        help="switch a fault on by itself at H hours of plant time, e.g. 0.5:inverter-2:silent (repeatable)",
+    )  # fmt: skip
     p.set_defaults(handler=plant)
 
     p = sub.add_parser("plant-fault", help="inject a fault into a running plant")
-    p.add_argument("device", choices=["pv-meter", "grid-meter", "inverter", "all"])
+    p.add_argument(
+        "device", metavar="DEVICE",
+        help="pv-meter, grid-meter, inverter, a unit's name on a site with several (inverter-2), or all",
+    )  # fmt: skip
     p.add_argument("kind", choices=["silent", "drop", "exception", "freeze", "garbage", "clear"])
     p.add_argument(
         "--port", type=cliargs.REMOTE_PORT, default=5029, help="the plant's control port (default: 5029)"
@@ -118,6 +125,10 @@ def register(sub: Any) -> None:
         "--hours", type=cliargs.positive("hours", cliargs.HOURS_MAX), default=3.0, help="(default: 3)"
     )
     p.add_argument("--out", metavar="DIR", required=True, help="the run folder")
+    p.add_argument(
+        "--fault-at", action="append", metavar="H:DEVICE:KIND",
+        help="a plant fault at H hours into the run, e.g. 0.5:inverter-2:silent (repeatable)",
+    )  # fmt: skip
     p.set_defaults(handler=hil)
 
     p = sub.add_parser("demo", help="plant + daemon on the demo week, as fast as they go, live status, KPIs")
@@ -270,6 +281,7 @@ def plant(args: argparse.Namespace) -> int:
         control_port=args.control_port,
         truth=args.truth,
         ports_file=args.ports_file,
+        faults_at=args.fault_at,
     )
 
 
@@ -298,6 +310,7 @@ def _hil_spec(args: argparse.Namespace, *, live: bool) -> Any:
         hours=args.hours,
         out=Path(args.out),
         live_status=live,
+        faults_at=tuple(getattr(args, "fault_at", None) or ()),
     )
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 
 from config import Config
 from controller.daemon.lock import DataDirLock
@@ -256,3 +257,74 @@ async def test_an_unreachable_inverter_is_one_line(tmp_path: Path) -> None:
     )
     assert code == 1
     assert "cannot connect" in one_line(err)
+
+
+# -- one unit of a several-inverter site ----------------------------------------------------------------
+
+THREE = Path(__file__).resolve().parents[1] / "config" / "examples" / "three-inverters.yaml"
+
+
+def three_inverter_site(plant: Plant, data_dir: Path) -> dict[str, Any]:
+    """The three-inverter example pointed at `plant`, with its own data folder."""
+    doc = plant.config.model_dump(mode="json")
+    for plural in ("pv_meters", "grid_meters", "battery_inverters"):
+        for unit in doc["devices"][plural]:
+            unit.update(host="127.0.0.1", port=plant.ports.devices[unit["name"]])
+    doc["observability"]["metrics_port"] = 0
+    doc["daemon"]["data_dir"] = str(data_dir)
+    Config.model_validate(doc)
+    return doc
+
+
+async def test_one_unit_of_three_is_commissioned_alone(tmp_path: Path) -> None:
+    from config import load_config
+
+    doc = load_config(THREE).model_dump(mode="json")
+    doc["plant"]["response_time_constant_s"] = 0.3
+    async with realtime_plant(Config.model_validate(doc)) as plant:
+        cfg = write_site(tmp_path / "site.yaml", three_inverter_site(plant, tmp_path / "data"))
+        seen: dict[str, set[float]] = {u: set() for u in ("inverter-1", "inverter-2", "inverter-3")}
+        stop = asyncio.Event()
+
+        async def watch() -> None:
+            while not stop.is_set():
+                for name, unit in plant.state_json()["inverters"].items():
+                    seen[name].add(unit["setpoint_w"])
+                await asyncio.sleep(0.02)
+
+        task = asyncio.create_task(watch())
+        try:
+            code, out, err = await run_command(
+                "commission", "inverter-2", "--config", str(cfg), "--step", "1000", "--hold", "2"
+            )
+        finally:
+            stop.set()
+            await task
+        final = plant.state_json()["inverters"]
+    assert code == 0, out + err
+    assert "commission: inverter-2 " in out and "verdict: PASS" in out, out
+    assert {-1000.0, 1000.0} <= seen["inverter-2"]  # both steps reached that unit ...
+    assert seen["inverter-1"] == {0.0} and seen["inverter-3"] == {0.0}  # ... and no other
+    assert final["inverter-2"]["setpoint_w"] == 0.0
+
+
+@pytest.mark.parametrize(
+    ("device", "step", "expected"),
+    [
+        ("battery-inverter", "1000", "devices.battery_inverters has 3 units: name one of inverter-1, "
+                                     "inverter-2, inverter-3"),
+        ("grid-l2", "1000", "grid-l2 is not an inverter"),
+        ("inverter-9", "1000", "no device 'inverter-9' in this configuration (it has pv-poly, pv-mono"),
+        ("inverter-2", "3500", "--step 3500 W exceeds the charge limit of inverter-2 (3000 W)"),
+    ],
+)  # fmt: skip
+async def test_a_several_unit_site_names_the_unit(
+    tmp_path: Path, device: str, step: str, expected: str
+) -> None:
+    cfg = tmp_path / "site.yaml"
+    doc = yaml.safe_load(THREE.read_text(encoding="utf-8"))
+    doc["daemon"] = {"data_dir": str(tmp_path / "data")}
+    write_site(cfg, doc)
+    code, out, err = await run_command("commission", device, "--config", str(cfg), "--step", step)
+    assert code == 2, out + err
+    assert expected in one_line(err)

@@ -121,7 +121,12 @@ async def test_garbage_is_shown_with_the_pattern_the_device_sent(tmp_path: Path,
 @pytest.mark.parametrize(
     ("args", "code", "expected"),
     [
-        (["probe", "inverter"], 2, "expected one of pv-meter, grid-meter, battery-inverter"),
+        (
+            ["probe", "pv-poly"],
+            2,
+            "no device 'pv-poly' in this configuration (it has pv-meter, grid-meter, battery-inverter)",
+        ),
+        (["probe", "inverter 2"], 2, "expected a role (pv-meter, grid-meter, battery-inverter) or a unit's"),
         (["probe", "battery-inverter"], 1, "cannot read battery-inverter"),
     ],
 )
@@ -134,3 +139,25 @@ async def test_probe_refuses_in_one_line(tmp_path: Path, args: list[str], code: 
     assert len(lines) == 1 and len(lines[0]) < MAX_LINE and "Traceback" not in err, err
     assert expected in lines[0]
     assert out == ""
+
+
+THREE = Path(__file__).resolve().parents[1] / "config" / "examples" / "three-inverters.yaml"
+
+
+async def test_a_unit_of_several_is_probed_by_its_name(tmp_path: Path) -> None:
+    from config import load_config
+
+    async with Plant(load_config(THREE), "stepped", profiles=flat_profiles(), meters_port=0,
+                     inverter_port=0, control=False) as plant:  # fmt: skip
+        plant.tick()
+        doc = plant.config.model_dump(mode="json")
+        for plural in ("pv_meters", "grid_meters", "battery_inverters"):
+            for unit in doc["devices"][plural]:
+                unit.update(host="127.0.0.1", port=plant.ports.devices[unit["name"]])
+        cfg = write_site(tmp_path / "site.yaml", doc)
+        code, out, err = await run_command("probe", "inverter-3", "--config", str(cfg))
+        code_pv, out_pv, err_pv = await run_command("probe", "pv-mono", "--config", str(cfg))
+    assert code == 0, out + err
+    assert out.splitlines()[0].startswith("probe: inverter-3  ")
+    assert code_pv == 0, out_pv + err_pv
+    assert out_pv.splitlines()[0].startswith("probe: pv-mono  ")

@@ -15,9 +15,11 @@ import logging
 import signal
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from config.schema import DEVICE_ROLES
 from controller.errors import UserError, one_line
 
 if TYPE_CHECKING:
@@ -26,20 +28,57 @@ if TYPE_CHECKING:
     from controller.commissioning.analysis import Limits
     from controller.commissioning.procedure import Plan
 
-__all__ = ["DEVICES", "device_arg", "run_commission", "run_probe"]
+__all__ = ["DEVICES", "Target", "device_arg", "run_commission", "run_probe", "target"]
 
-# The devices as the commands name them -> their key in the configuration's `devices:` section.
+# The roles as the commands name them -> their key in the configuration's `devices:` section.
 DEVICES = {"pv-meter": "pv_meter", "grid-meter": "grid_meter", "battery-inverter": "battery_inverter"}
 PROBE_DEADLINE_S = 120.0  # a hang guard: every request has its own timeout already
+NAME_MAX = 40
 
 
 def device_arg(text: str) -> str:
-    """argparse type: a device name (pv-meter or pv_meter ...) -> its configuration key."""
-    key = text.strip().replace("-", "_")
-    if key not in DEVICES.values():
-        shown = text if len(text) <= 40 else text[:35] + "[...]"
-        raise argparse.ArgumentTypeError(f"expected one of {', '.join(DEVICES)}, got {shown!r}")
-    return key
+    """argparse type: a device as the command line names it: a role (pv-meter, battery_inverter, ...) or
+    a unit's name (inverter-2); which device it is is known once the configuration is read (`target`)."""
+    name = text.strip()
+    if not name or len(name) > NAME_MAX or not all(c.isalnum() or c in "-_" for c in name):
+        shown = text if len(text) <= NAME_MAX else text[:35] + "[...]"
+        raise argparse.ArgumentTypeError(
+            f"expected a role ({', '.join(DEVICES)}) or a unit's name, got {shown!r}"
+        )
+    key = name.replace("-", "_")
+    return key if key in DEVICES.values() else name
+
+
+@dataclass(frozen=True)
+class Target:
+    """The one device a command works on: its label, its place in the configuration, its endpoint."""
+
+    label: str  # as printed: the role (battery-inverter) or the unit's name (inverter-2)
+    field: str  # its path in the configuration: devices.battery_inverter, devices.battery_inverters.2
+    role: str  # pv_meter | grid_meter | battery_inverter
+    endpoint: DeviceEndpoint
+    units: int  # how many devices the role has
+
+
+def target(config: Config, name: str) -> Target:
+    """The device `name` (from `device_arg`) names in `config`; UserError (exit 2) naming the devices there
+    when it names none, or names a role of several units."""
+    devs = config.devices
+    known: list[str] = []
+    for role, (plural, _, _) in DEVICE_ROLES.items():
+        units = devs.inverters() if role == "battery_inverter" else devs.meters(role)
+        single = getattr(devs, role) is not None
+        if name == role:
+            if single:
+                return Target(_label(role), f"devices.{role}", role, units[0], 1)
+            names = ", ".join(str(getattr(u, "name", "")) for u in units)
+            raise UserError(f"devices.{plural} has {len(units)} units: name one of {names}", exit_code=2)
+        for i, unit in enumerate(units):
+            if getattr(unit, "name", None) == name:
+                field = f"devices.{role}" if single else f"devices.{plural}.{i}"
+                return Target(name, field, role, unit, len(units))
+        known += [_label(role)] if single else [str(getattr(u, "name", "")) for u in units]
+    raise UserError(f"no device {name!r} in this configuration (it has {', '.join(known)})", exit_code=2)
 
 
 def _label(key: str) -> str:
@@ -57,7 +96,7 @@ def _quiet_logging() -> None:
 # -- probe ---------------------------------------------------------------------------------------------
 
 
-def run_probe(key: str, config_path: str | None) -> int:
+def run_probe(name: str, config_path: str | None) -> int:
     """`vrfb-ems probe DEVICE [--config FILE]`: every register of the device's map, raw and decoded."""
     from config import ConfigError, load_config
     from drivers.errors import DriverError
@@ -67,12 +106,14 @@ def run_probe(key: str, config_path: str | None) -> int:
 
     try:
         config = load_config(config_path)
-        endpoint: DeviceEndpoint = getattr(config.devices, key)
-        rmap = load_register_map(endpoint.map)
     except ConfigError as exc:
         raise UserError(exc, exit_code=2) from exc
+    device = target(config, name)
+    endpoint, key = device.endpoint, device.label
+    try:
+        rmap = load_register_map(endpoint.map)
     except DriverError as exc:  # the map cannot be found or is invalid
-        raise UserError(f"devices.{key}.map: {exc}", exit_code=2) from exc
+        raise UserError(f"{device.field}.map: {exc}", exit_code=2) from exc
     _quiet_logging()
     # A short backoff: after a register that times out, the next request goes out at once.
     driver = ModbusDriver(endpoint, rmap, backoff_initial_s=0.01, backoff_max_s=0.01)
@@ -87,12 +128,12 @@ def run_probe(key: str, config_path: str | None) -> int:
     try:
         results = asyncio.run(main())
     except ProbeError as exc:
-        raise UserError(f"cannot read {_label(key)}: {exc}", exit_code=1) from exc
+        raise UserError(f"cannot read {key}: {exc}", exit_code=1) from exc
     except TimeoutError:
         raise UserError(f"{driver.name}: no end within {PROBE_DEADLINE_S:g} s", exit_code=1) from None
     except DriverError as exc:  # no SunSpec marker, a map that does not match the device
-        raise UserError(f"{_label(key)}: {exc}", exit_code=1) from exc
-    print(f"probe: {_label(key)}  {driver.name}  map {driver.register_map.device}  (read only)")
+        raise UserError(f"{key}: {exc}", exit_code=1) from exc
+    print(f"probe: {key}  {driver.name}  map {driver.register_map.device}  (read only)")
     for line in format_probe(results):
         print(line)
     failed = sum(not r.ok for r in results)
@@ -122,19 +163,22 @@ def run_commission(
     from controller.daemon.app import check_devices
     from controller.daemon.lock import DataDirInUse, DataDirLock
 
-    if inverter != "battery_inverter":
-        what = f"{_label(inverter)} is not an inverter: expected battery-inverter"
-        raise UserError(what, exit_code=2)
     try:
         config = load_config(config_path)
         check_devices(config, config_path or "embedded defaults")
     except ConfigError as exc:
         raise UserError(exc, exit_code=2) from exc
-    bat = config.battery
+    unit = target(config, inverter)
+    if unit.role != "battery_inverter":
+        raise UserError(
+            f"{unit.label} is not an inverter: expected battery-inverter or a unit's name", exit_code=2
+        )
+    limits_w = _unit_limits(config, unit)
     step = float(step_w)
-    for what, limit in (("charge", bat.charge_power_max_w), ("discharge", bat.discharge_power_max_w)):
+    for what, limit in zip(("charge", "discharge"), limits_w, strict=True):
         if step > limit:
-            why = f"--step {step:g} W exceeds battery.{what}_power_max_w ({limit:g} W)"
+            whose = f"battery.{what}_power_max_w" if unit.units == 1 else f"the {what} limit of {unit.label}"
+            why = f"--step {step:g} W exceeds {whose} ({limit:g} W)"
             raise UserError(why, exit_code=2)
     plan = Plan(step_w=step, hold_s=float(hold_s))
     limits = Limits(t90_max_s=float(t90_max_s), error_max_pct=float(error_max_pct))
@@ -151,19 +195,38 @@ def run_commission(
         ) from exc
     _quiet_logging()
     try:
-        return asyncio.run(_commission(config, plan, limits))
+        return asyncio.run(_commission(config, unit, plan, limits))
     finally:
         lock.release()
+
+
+def _name(device: Any) -> str:
+    """A device's driver name, or its units' names for a group."""
+    driver = getattr(device, "driver", None)
+    if driver is not None:
+        return str(driver.name)
+    return ", ".join(str(unit.name) for unit, _ in getattr(device, "units", ())) or "group"
 
 
 def _say(line: str) -> None:
     print(f"commission: {line}", flush=True)
 
 
-async def _commission(config: Config, plan: Plan, limits: Limits) -> int:
+def _unit_limits(config: Config, unit: Target) -> tuple[float, float]:
+    """(charge, discharge) limits of the inverter commissioned [W]: the battery's, or the unit's own."""
+    from config.schema import InverterUnit
+
+    bat = config.battery
+    if isinstance(unit.endpoint, InverterUnit) and unit.units > 1:
+        charge, discharge = unit.endpoint.limits_w(bat, unit.units)
+        return min(charge, bat.charge_power_max_w), min(discharge, bat.discharge_power_max_w)
+    return bat.charge_power_max_w, bat.discharge_power_max_w
+
+
+async def _commission(config: Config, unit: Target, plan: Plan, limits: Limits) -> int:
     from controller.commissioning.analysis import format_verdict, judge
     from controller.commissioning.procedure import commission
-    from controller.daemon.app import make_devices
+    from controller.daemon.app import make_devices, make_unit
     from controller.daemon.guard import CommandLimits, GuardedInverter
 
     stop = asyncio.Event()
@@ -179,17 +242,21 @@ async def _commission(config: Config, plan: Plan, limits: Limits) -> int:
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, on_signal, sig)
 
-    pv, grid, raw_inverter = make_devices(config)  # the PV meter is not used (no I/O until then)
+    # The whole site's devices (the grid meter may be a group of one per phase), then the one inverter
+    # commissioned: with several units, that unit alone (the others keep their 0 W or revert to it).
+    pv, grid, site_inverter = make_devices(config)  # no I/O until used; the PV meter is not used
+    raw_inverter = site_inverter if unit.units == 1 else make_unit(config, "battery_inverter", unit.endpoint)
+    bat = config.battery
+    charge_w, discharge_w = _unit_limits(config, unit)
     inverter = GuardedInverter(  # the daemon's last guard, on every write of the run
         raw_inverter,
-        CommandLimits.from_battery(config.battery),
+        CommandLimits(charge_w, discharge_w, bat.soc_min, bat.soc_max),
         soc_max_age_s=config.daemon.stale_after_s,
         clock=time.monotonic,
     )
-    io_timeout_s = config.daemon.read_timeout_s + max(
-        config.devices.battery_inverter.timeout_s, config.devices.grid_meter.timeout_s
-    )
-    _say(f"battery-inverter {raw_inverter.driver.name}, grid meter {grid.driver.name}")
+    grid_timeout_s = max(u.timeout_s for u in config.devices.meters("grid_meter"))
+    io_timeout_s = config.daemon.read_timeout_s + max(unit.endpoint.timeout_s, grid_timeout_s)
+    _say(f"{unit.label} {raw_inverter.driver.name}, grid meter {_name(grid)}")
     _say(
         f"step {plan.step_w:g} W, hold {plan.hold_s:g} s: 0 W, charge, 0 W, discharge, then 0 W "
         "(also on any error, Ctrl-C or SIGTERM)"
@@ -199,7 +266,7 @@ async def _commission(config: Config, plan: Plan, limits: Limits) -> int:
             inverter, grid, plan, config.battery, stop, io_timeout_s=io_timeout_s, report=_say
         )
     finally:
-        for device in (pv, grid, raw_inverter):
+        for device in {id(d): d for d in (pv, grid, site_inverter, raw_inverter)}.values():
             with contextlib.suppress(Exception):
                 await device.close()
 

@@ -65,6 +65,13 @@ class CycleRecord:
     shadow: bool = column(
         Kind.FLAG, "run --shadow: battery_cmd_w is the command that would have been sent", False, added=True
     )
+    unit_cmd_w: str | None = column(
+        Kind.TEXT,
+        "several battery inverters: each unit's command [W] as name=W, comma-separated ('out': out of "
+        "service, 'failed': the write failed); NULL with one inverter",
+        None,
+        added=True,
+    )
     grid_ramp_violation: bool = column(
         Kind.FLAG,
         "the metered grid exchange's slope to the last cycle violated the limit",

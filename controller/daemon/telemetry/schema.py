@@ -44,16 +44,12 @@ def column_definition(name: str) -> str:
     return f"{name} {sql}"
 
 
-def _column_sql(name: str, kind: Kind, doc: str) -> str:
-    return f"{column_definition(name)}, -- {doc}"
-
-
 def _table_sql() -> str:
     lines = ["id INTEGER PRIMARY KEY,"] + [
-        _column_sql(f.name, KINDS[f.name], f.metadata["doc"]) for f in STORED
+        f"{column_definition(f.name)}{',' if i < len(STORED) - 1 else ''} -- {f.metadata['doc']}"
+        for i, f in enumerate(STORED)
     ]
     body = "\n        ".join(lines)
-    body = body[: body.rindex(",")] + body[body.rindex(",") + 1 :]  # no comma after the last column
     return f"CREATE TABLE IF NOT EXISTS cycles (\n        {body}\n    )"
 
 
