@@ -125,8 +125,11 @@ def test_fetch_daily_translates_failures(
     ipma_server: IpmaServer, reply: Reply, kind: ForecastErrorKind, fragment: str
 ) -> None:
     ipma_server.daily(reply)
+    # a short deadline only where the timeout is the point: any other answer must not race it on a
+    # loaded machine
+    timeout_s = 0.15 if kind is ForecastErrorKind.TIMEOUT else 10.0
     with pytest.raises(ForecastError) as caught:
-        asyncio.run(fetch_daily(ipma_server.base_url, EVORA, 0.15))
+        asyncio.run(fetch_daily(ipma_server.base_url, EVORA, timeout_s))
     assert caught.value.kind is kind
     assert fragment in caught.value.reason
     assert caught.value.reason.startswith(f"{kind.value}: ")
@@ -283,7 +286,8 @@ def test_forecast_command_never_raises_for_network_or_data_problems(
     ipma_server: IpmaServer, tmp_path: Path, reply: Reply, kind: str
 ) -> None:
     ipma_server.daily(reply)
-    config = make_config(ipma_server, tmp_path, timeout_s=0.1, fallback="charge")
+    timeout_s = 0.1 if kind == "timeout" else 10.0  # as above: only the timeout case races its deadline
+    config = make_config(ipma_server, tmp_path, timeout_s=timeout_s, fallback="charge")
     result = asyncio.run(decide_now(config, NIGHT)).summary()
     assert result["fallback_used"] is True and result["cloudy"] is True
     assert result["reason"].startswith(f"{kind}: ") and result["reason"].endswith("fallback charge")

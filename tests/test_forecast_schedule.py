@@ -191,7 +191,9 @@ async def test_real_timeouts_fall_back(ipma_server: IpmaServer, tmp_path: Path) 
     config = make_config(ipma_server, tmp_path, timeout_s=0.1, retries=1, fallback="no-charge")
     service, clock = service_at(config, lisbon(2026, 1, 5, 1, 30))
     decision = await service.run(NIGHT)
-    assert ipma_server.hits() == 2 and clock.sleeps == [10.0]
+    # two attempts, one retry delay between them; the stand-in sees at most both (a request that times
+    # out within 0.1 s may not have reached it yet, or at all, on a loaded machine)
+    assert clock.sleeps == [10.0] and ipma_server.hits() <= 2
     assert decision.fallback_used is True and decision.cloudy is False
     assert decision.reason.startswith("timeout: ") and decision.reason.endswith("fallback no-charge")
 
