@@ -27,6 +27,7 @@ from simulator.plant import ControlClient, Plant, PlantPorts
 from simulator.plant.testing import T0_UTC, free_port, ramp_profiles
 from simulator.profiles import demo_weather_path, read_weather_file
 from tests.ipma_server import IpmaServer
+from tests.ports import refused_port
 
 WAIT_S = 60.0  # generous: a loaded 2-core machine; nothing here asserts on speed
 START_PV_S = 1000.0  # ramp profile at 2 W/s: 2000 W of PV at the start, load 1000 W, so the battery charges
@@ -405,15 +406,16 @@ async def test_a_restart_during_the_night_charge_resumes_from_the_persisted_deci
     assert first_rows[-1]["mode"] == "night-charge" and first_rows[-1]["forecast_cloudy"] == 1
     assert (data / "run-summary.json").is_file()
 
-    ipma.close()  # IPMA is down from now on
     again = dt.datetime(2018, 1, 3, 3, 0, tzinfo=dt.UTC)
-    async with Plant(Config(), "stepped", start=again, initial_soc=0.25, meters_port=0, inverter_port=0,
-                     control_port=0) as plant:  # fmt: skip
-        cfg = write_yaml(tmp_path / "site.yaml", config_doc(plant, data, ipma.base_url, "scm-rr-wf"))
-        async with daemon(cfg, tmp_path / "second.log", "--max-cycles", "15") as second:
-            async with asyncio.timeout(WAIT_S):
-                assert await second.proc.wait() == 0, second.log_text()
-        assert plant.state.setpoint_w == 0.0  # the shutdown setpoint after the last cycle
+    with refused_port() as down:  # IPMA is down from now on
+        async with Plant(Config(), "stepped", start=again, initial_soc=0.25, meters_port=0, inverter_port=0,
+                         control_port=0) as plant:  # fmt: skip
+            ipma_down = f"http://127.0.0.1:{down}/open-data"
+            cfg = write_yaml(tmp_path / "site.yaml", config_doc(plant, data, ipma_down, "scm-rr-wf"))
+            async with daemon(cfg, tmp_path / "second.log", "--max-cycles", "15") as second:
+                async with asyncio.timeout(WAIT_S):
+                    assert await second.proc.wait() == 0, second.log_text()
+            assert plant.state.setpoint_w == 0.0  # the shutdown setpoint after the last cycle
 
     second_rows = [r for r in rows(data / "telemetry.sqlite") if r["t_utc"] >= again.timestamp()]
     assert len(second_rows) == 15
@@ -534,19 +536,18 @@ async def test_a_bad_clock_or_config_is_refused_with_exit_code_2(tmp_path: Path)
 
 
 async def test_no_plant_to_step_the_clock_is_a_one_line_start_error(tmp_path: Path) -> None:
-    from simulator.plant.testing import free_port
-
     cfg = tmp_path / "site.yaml"
-    cfg.write_text(
-        f"daemon:\n  data_dir: {tmp_path / 'data'}\nobservability:\n  metrics_port: 0\n"
-        f"plant:\n  control_port: {free_port()}\n",
-        encoding="utf-8",
-    )
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "controller.cli", "run", "--config", str(cfg), "--clock", "stepped",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
-    )  # fmt: skip
-    _, err = await proc.communicate()
+    with refused_port() as control_port:  # no plant control interface there
+        cfg.write_text(
+            f"daemon:\n  data_dir: {tmp_path / 'data'}\nobservability:\n  metrics_port: 0\n"
+            f"plant:\n  control_port: {control_port}\n",
+            encoding="utf-8",
+        )
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "controller.cli", "run", "--config", str(cfg), "--clock", "stepped",
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+        )  # fmt: skip
+        _, err = await proc.communicate()
     assert proc.returncode == 1
     lines = err.decode().strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("vrfb-ems run: cannot start:")
@@ -620,9 +621,7 @@ async def test_sigterm_ends_the_daemon_in_time_while_its_forecast_worker_is_stuc
     from tests.ipma_server import Reply
 
     ipma_server.daily(Reply.trickle(ipma_document(), 2.0))  # the whole deadline long, and more
-    with socket.socket() as refused:  # bound, never listening: the devices refuse (the fallback covers it)
-        refused.bind(("127.0.0.1", 0))
-        port = refused.getsockname()[1]
+    with refused_port() as port:  # the devices refuse (the fallback covers it)
         doc = config_doc(PlantPorts(port, port, port), tmp_path / "data", ipma_server.base_url, "scm-rr-wf")
         doc["devices"]["battery_inverter"]["device_id"] = 3  # one port for all: each its own id
         doc["forecast"]["timeout_s"] = 120.0  # the request alone would outlive the test

@@ -28,6 +28,7 @@ from drivers.errors import DeviceMisconfigured, DeviceRejected, DeviceUnavailabl
 from drivers.modbus import Backoff, ConnectionPool, ModbusDriver
 from drivers.protocols import BatteryInverter, PowerMeter
 from drivers.registermap import Register, RegisterMap, load_register_map, map_names
+from tests.ports import refused_port
 
 FAST: dict[str, Any] = {"backoff_initial_s": 0.05, "backoff_max_s": 0.2}
 
@@ -282,11 +283,12 @@ async def test_garbage_and_out_of_range_values_read_as_none(pool: ConnectionPool
 
 
 async def test_unknown_register_is_misconfigured(pool: ConnectionPool) -> None:
-    driver = ModbusDriver(DeviceEndpoint(map="circutor-cvm-1d", port=free_port()), pool=pool)
-    with pytest.raises(DeviceMisconfigured):
-        await driver.read(["frequency"])
-    with pytest.raises(DeviceMisconfigured):
-        await driver.write("active_power", 1)  # read-only, refused before any I/O would matter
+    with refused_port() as port:
+        driver = ModbusDriver(DeviceEndpoint(map="circutor-cvm-1d", port=port), pool=pool)
+        with pytest.raises(DeviceMisconfigured):
+            await driver.read(["frequency"])
+        with pytest.raises(DeviceMisconfigured):
+            await driver.write("active_power", 1)  # read-only, refused before any I/O would matter
 
 
 # -- writes --------------------------------------------------------------------------------------------
@@ -405,9 +407,10 @@ async def test_modbus_exception_is_rejected(pool: ConnectionPool) -> None:
 
 
 async def test_connection_refused_is_unavailable(pool: ConnectionPool) -> None:
-    driver = ModbusDriver(DeviceEndpoint(map="circutor-cvm-1d", port=free_port(), timeout_s=0.2), pool=pool)
-    with pytest.raises(DeviceUnavailable, match="cannot connect"):
-        await driver.read(["active_power"])
+    with refused_port() as port:
+        driver = ModbusDriver(DeviceEndpoint(map="circutor-cvm-1d", port=port, timeout_s=0.2), pool=pool)
+        with pytest.raises(DeviceUnavailable, match="cannot connect"):
+            await driver.read(["active_power"])
 
 
 async def test_server_restart_is_survived_by_reconnecting(pool: ConnectionPool) -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import datetime as dt
 import json
-import socket
 import subprocess
 import sys
 import zoneinfo
@@ -35,6 +34,7 @@ from controller.daemon.forecast import (
     parse_daily,
 )
 from tests.ipma_server import EVORA, IpmaServer, Reply, daily_path, fixture_bytes, fixture_json
+from tests.ports import refused_port
 
 LISBON = zoneinfo.ZoneInfo("Europe/Lisbon")
 NIGHT = dt.date(2026, 1, 5)  # the night being prepared: decision 2026-01-05 01:30 local
@@ -84,12 +84,6 @@ def test_fetch_daily_tolerates_extra_and_missing_optional_fields(ipma_server: Ip
     raw = forecast.raw()
     assert raw["newTopLevelField"] == {"x": 1} and raw["data"][1]["uvIndex"] == "3.0"
     assert IpmaDaily.model_validate(raw) == forecast  # what is persisted reads back the same
-
-
-def _refused_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.mark.parametrize(
@@ -142,8 +136,8 @@ def test_fetch_daily_unknown_location_is_an_http_error(ipma_server: IpmaServer) 
 
 
 def test_fetch_daily_network_tls_and_url_errors(ipma_server: IpmaServer) -> None:
-    with pytest.raises(ForecastError) as caught:
-        asyncio.run(fetch_daily(f"http://127.0.0.1:{_refused_port()}/open-data", EVORA, 0.5))
+    with refused_port() as port, pytest.raises(ForecastError) as caught:
+        asyncio.run(fetch_daily(f"http://127.0.0.1:{port}/open-data", EVORA, 0.5))
     assert caught.value.kind is ForecastErrorKind.NETWORK
     assert isinstance(caught.value.__cause__, Exception)  # raised from the original
 
@@ -363,8 +357,8 @@ def test_run_forecast_cli_fails_only_on_configuration(
     assert "--ipma-base-url" in capsys.readouterr().err
 
     # an unreachable service is not a configuration error
-    refused = f"http://127.0.0.1:{_refused_port()}/open-data"
-    assert run_forecast_cli(good, refused, "2026-01-05") == 0
+    with refused_port() as port:
+        assert run_forecast_cli(good, f"http://127.0.0.1:{port}/open-data", "2026-01-05") == 0
     line = json.loads(capsys.readouterr().out)
     assert line["fallback_used"] is True and line["reason"].startswith("network: ")
 

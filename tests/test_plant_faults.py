@@ -17,7 +17,8 @@ from drivers.codec import decode, garbage_words
 from drivers.errors import InvalidValue
 from simulator.plant import ControlClient, ControlError, FaultError, Plant
 from simulator.plant.cli import switch_fault
-from simulator.plant.testing import free_port, ramp_profiles
+from simulator.plant.testing import ramp_profiles
+from tests.ports import refused_port
 
 PV, GRID, INVERTER = "pv-meter", "grid-meter", "inverter"
 ACTIVE_POWER = 4  # Circutor input register, int32
@@ -262,8 +263,8 @@ async def test_plant_fault_command_errors(plant: Plant) -> None:
     with pytest.raises(UserError, match="unknown fault kind") as refused:
         await asyncio.to_thread(switch_fault, PV, "explode", plant.ports.control)
     assert refused.value.exit_code == 2
-    with pytest.raises(UserError, match="no plant control interface") as absent:
-        await asyncio.to_thread(switch_fault, PV, "silent", free_port())
+    with refused_port() as port, pytest.raises(UserError, match="no plant control interface") as absent:
+        await asyncio.to_thread(switch_fault, PV, "silent", port)
     assert absent.value.exit_code == 1
 
 
