@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import socket
 import time
 from collections.abc import AsyncIterator, Awaitable
 from typing import Any
@@ -162,18 +161,16 @@ def _sf_of(rmap: RegisterMap, reg: Register, i: int) -> int | None:
     return -1 if idx % 2 else -2
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 class Server:
-    """A pymodbus TCP server on 127.0.0.1 serving FakeDevices; can be stopped and restarted."""
+    """A pymodbus TCP server on 127.0.0.1 serving FakeDevices; can be stopped and restarted.
+
+    The first start binds port 0 (the kernel picks a free port: none is picked here and bound later);
+    a restart binds the port the first start got.
+    """
 
     def __init__(self, devices: list[FakeDevice], *, framer: FramerType = FramerType.SOCKET) -> None:
         self.devices, self.framer = devices, framer
-        self.port = free_port()
+        self.port = 0  # the bound port once started
         self._server: ModbusTcpServer | None = None
 
     async def start(self) -> None:
@@ -181,6 +178,9 @@ class Server:
             [d.simdevice() for d in self.devices], framer=self.framer, address=("127.0.0.1", self.port)
         )
         await self._server.serve_forever(background=True)
+        listening = self._server.transport  # an asyncio.Server once serving
+        assert isinstance(listening, asyncio.Server) and listening.sockets, "the test server is not serving"
+        self.port = int(listening.sockets[0].getsockname()[1])
 
     async def stop(self) -> None:
         if self._server is not None:
