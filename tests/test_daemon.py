@@ -24,7 +24,7 @@ import yaml
 from config import Config
 from simulator.hil import ipma_daily_document
 from simulator.plant import ControlClient, Plant, PlantPorts
-from simulator.plant.testing import T0_UTC, free_port, ramp_profiles
+from simulator.plant.testing import T0_UTC, ramp_profiles
 from simulator.profiles import demo_weather_path, read_weather_file
 from tests.ipma_server import IpmaServer
 from tests.ports import refused_port
@@ -323,33 +323,45 @@ async def test_a_killed_plant_process_restarted_on_the_same_ports_is_survived(
     tmp_path: Path, ipma: IpmaServer
 ) -> None:
     data = tmp_path / "data"
-    ports = PlantPorts(free_port(), free_port(), free_port())
-    cfg = write_yaml(tmp_path / "site.yaml", config_doc(ports, data, ipma.base_url))
-    control = ControlClient("127.0.0.1", ports.control or 0)
+    plant_cfg = write_yaml(tmp_path / "plant.yaml", Config().model_dump(mode="json"))
+    children: list[asyncio.subprocess.Process] = []
 
-    async def plant_process(start: str, log: Path) -> asyncio.subprocess.Process:
+    async def plant_process(start: str, ports: PlantPorts | None, name: str) -> asyncio.subprocess.Process:
+        """`vrfb-ems plant` as a child, on `ports` or else on ports it binds itself (port 0: none is picked
+        here and bound later by the child); returns once it serves, its ports in `{name}-ports.json`."""
+        log, ports_file = tmp_path / f"{name}.log", tmp_path / f"{name}-ports.json"
+        want = ports or PlantPorts(0, 0, 0)
         fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         try:
             proc = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "controller.cli", "plant", "--config", str(cfg), "--clock", "stepped",
-                "--start", start, stdout=fd, stderr=asyncio.subprocess.STDOUT,
+                sys.executable, "-m", "controller.cli", "plant", "--config", str(plant_cfg),
+                "--clock", "stepped", "--start", start, "--meters-port", str(want.meters),
+                "--inverter-port", str(want.inverter), "--control-port", str(want.control),
+                "--ports-file", str(ports_file), stdout=fd, stderr=asyncio.subprocess.STDOUT,
             )  # fmt: skip
         finally:
             os.close(fd)
+        children.append(proc)
         async with asyncio.timeout(WAIT_S):
-            while True:
-                with contextlib.suppress(ConnectionError, OSError):
-                    await asyncio.to_thread(control.state)
-                    return proc
+            while not ports_file.is_file():  # written once every port is bound
                 assert proc.returncode is None, tail(log)
-                await asyncio.sleep(0.1)
+                await asyncio.sleep(0.05)
+        return proc
 
-    async def plant_state() -> dict[str, Any]:
-        state: dict[str, Any] = await asyncio.to_thread(control.state)
-        return state
+    def ports_of(name: str) -> PlantPorts:
+        bound = json.loads((tmp_path / f"{name}-ports.json").read_text(encoding="utf-8"))
+        return PlantPorts(bound["meters"], bound["inverter"], bound["control"])
 
-    plant = await plant_process("2018-01-03T12:00:00Z", tmp_path / "plant-1.log")
     try:
+        plant = await plant_process("2018-01-03T12:00:00Z", None, "plant-1")
+        ports = ports_of("plant-1")
+        cfg = write_yaml(tmp_path / "site.yaml", config_doc(ports, data, ipma.base_url))
+        control = ControlClient("127.0.0.1", ports.control or 0)
+
+        async def plant_state() -> dict[str, Any]:
+            state: dict[str, Any] = await asyncio.to_thread(control.state)
+            return state
+
         async with daemon(cfg, tmp_path / "daemon.log") as d:
             async with asyncio.timeout(WAIT_S):
                 while (await plant_state())["tick"] < 10:
@@ -360,7 +372,8 @@ async def test_a_killed_plant_process_restarted_on_the_same_ports_is_survived(
             await plant.wait()
             await asyncio.sleep(3.0)  # longer than a period: the daemon's reads fail meanwhile
             restart = dt.datetime.fromtimestamp(t_down, dt.UTC).isoformat()
-            plant = await plant_process(restart, tmp_path / "plant-2.log")
+            plant = await plant_process(restart, ports, "plant-2")  # the same ports again
+            assert ports_of("plant-2") == ports
             async with asyncio.timeout(WAIT_S):
                 while (await plant_state())["tick"] < 20:
                     assert d.proc.returncode is None, d.log_text()
@@ -368,10 +381,11 @@ async def test_a_killed_plant_process_restarted_on_the_same_ports_is_survived(
             assert await d.stop() == 0, d.log_text()
         assert (await plant_state())["setpoint_w"] == 0.0
     finally:
-        if plant.returncode is None:
-            plant.send_signal(signal.SIGTERM)
-            async with asyncio.timeout(WAIT_S):
-                await plant.wait()
+        for child in children:
+            if child.returncode is None:
+                child.send_signal(signal.SIGTERM)
+                async with asyncio.timeout(WAIT_S):
+                    await child.wait()
 
     telemetry = rows(data / "telemetry.sqlite")
     assert len(telemetry) == summary(data)["cycles"]
