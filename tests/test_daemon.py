@@ -24,9 +24,9 @@ import yaml
 from config import Config
 from simulator.hil import ipma_daily_document
 from simulator.plant import ControlClient, Plant, PlantPorts
-from simulator.plant.testing import T0_UTC, ramp_profiles
 from simulator.profiles import demo_weather_path, read_weather_file
 from tests.ipma_server import IpmaServer
+from tests.plant_helpers import T0_UTC, ramp_profiles
 from tests.ports import refused_port
 
 WAIT_S = 60.0  # generous: a loaded 2-core machine; nothing here asserts on speed

@@ -15,7 +15,7 @@ import pytest
 
 from config.schema import Config
 from simulator.plant import Plant
-from simulator.plant.testing import flat_profiles
+from tests.plant_helpers import flat_profiles
 
 MBPOLL = shutil.which("mbpoll")
 pytestmark = pytest.mark.skipif(

@@ -25,8 +25,8 @@ from drivers.registermap import Register, load_register_map, map_names
 from simulator.plant import ControlClient, ControlError, Plant, PlantError
 from simulator.plant.clock import ClockSpecError, plant_clock
 from simulator.plant.devices import DeviceRegisters
-from simulator.plant.testing import flat_profiles, ramp_profiles
 from simulator.plant.truth import COLUMNS, read_truth
+from tests.plant_helpers import flat_profiles, ramp_profiles
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -17,7 +17,7 @@ from drivers.codec import decode, garbage_words
 from drivers.errors import InvalidValue
 from simulator.plant import ControlClient, ControlError, FaultError, Plant
 from simulator.plant.cli import switch_fault
-from simulator.plant.testing import ramp_profiles
+from tests.plant_helpers import ramp_profiles
 from tests.ports import refused_port
 
 PV, GRID, INVERTER = "pv-meter", "grid-meter", "inverter"

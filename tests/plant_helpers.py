@@ -1,8 +1,6 @@
-"""Helpers for tests and HIL scripts that drive the plant: synthetic profiles and free ports."""
+"""Synthetic profiles for tests that drive the plant: constant, and a ramp where every sample differs."""
 
 from __future__ import annotations
-
-import socket
 
 import numpy as np
 
@@ -35,10 +33,3 @@ def ramp_profiles(
     n = max(2, round(hours * 3600.0 / period_s))
     t = t0_utc + period_s * np.arange(n, dtype=np.float64)
     return Profiles(t, period_s, pv_w_per_s * (t - t0_utc), np.full(n, float(load_w)), "ramp", "flat")
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port free right now (for a subprocess that must be told its port)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
