@@ -159,6 +159,21 @@ def summary(data_dir: Path) -> dict[str, Any]:
     return data
 
 
+DEVICES = {"pv-meter", "grid-meter", "inverter"}
+
+
+def saw_the_outage(d: DaemonProcess, since: int) -> Callable[[], bool]:
+    """Whether the daemon logged, after its first `since` log events, what a plant outage does to it: its
+    stepped clock could not tick the plant, and a cycle found every device unreachable."""
+
+    def seen() -> bool:
+        events = d.events()[since:]
+        faulted = {e.get("fault") for e in events if e.get("event") == "fault_started"}
+        return any(e.get("event") == "clock_failed" for e in events) and faulted >= DEVICES
+
+    return seen
+
+
 def on_tick(plant: Plant, at: dict[int, Callable[[], object]]) -> None:
     """Run actions when the plant reaches given ticks: deterministic points of the run, whatever the speed
     of the machine (the daemon's stepped clock ticks the plant once per cycle)."""
@@ -298,8 +313,9 @@ async def test_a_plant_restart_on_the_same_ports_is_survived(tmp_path: Path, ipm
         async with daemon(cfg, tmp_path / "daemon.log") as d:
             await wait_for("10 cycles", lambda: plant.state.tick >= 10, d)
             t_down = plant.state.t_utc
+            since = len(d.events())
             await plant.stop()
-            await asyncio.sleep(1.0)  # down for a while: the daemon's reads and ticks fail meanwhile
+            await wait_for("the daemon's ticks and reads to fail", saw_the_outage(d, since), d)
             plant = Plant(Config(), "stepped", profiles=ramp_profiles(pv_w_per_s=2.0, load_w=1000.0, hours=2.0),
                           start=t_down, meters_port=ports.meters, inverter_port=ports.inverter,
                           control_port=ports.control)  # fmt: skip
@@ -313,6 +329,7 @@ async def test_a_plant_restart_on_the_same_ports_is_survived(tmp_path: Path, ipm
 
     telemetry = rows(data / "telemetry.sqlite")
     assert len(telemetry) == summary(data)["cycles"]
+    assert any(r["faults"] for r in telemetry), "the outage was seen"
     late = [r for r in telemetry if r["t_utc"] > t_down + 10.0]
     assert len(late) >= 15
     assert all(r["mode"] == "scm" and not r["faults"] for r in late[-5:]), "reconnected"
@@ -368,9 +385,10 @@ async def test_a_killed_plant_process_restarted_on_the_same_ports_is_survived(
                     assert d.proc.returncode is None, d.log_text()
                     await asyncio.sleep(0.05)
             t_down = (await plant_state())["t_utc"]
+            since = len(d.events())
             plant.kill()  # no clean stop: connections die with the process
             await plant.wait()
-            await asyncio.sleep(3.0)  # longer than a period: the daemon's reads fail meanwhile
+            await wait_for("the daemon's ticks and reads to fail", saw_the_outage(d, since), d)
             restart = dt.datetime.fromtimestamp(t_down, dt.UTC).isoformat()
             plant = await plant_process(restart, ports, "plant-2")  # the same ports again
             assert ports_of("plant-2") == ports
@@ -393,7 +411,7 @@ async def test_a_killed_plant_process_restarted_on_the_same_ports_is_survived(
     assert all(r["mode"] != "fallback" and not r["faults"] for r in telemetry[-5:]), "reconnected"
     assert len(d.events("clock_failed")) == len(d.events("clock_recovered")) == 1, "logged once each"
     started = {e["fault"] for e in d.events("fault_started")}
-    assert {"pv-meter", "grid-meter", "inverter"} <= started
+    assert started >= DEVICES
 
 
 # --- restart during a night charge ------------------------------------------------------------------------
