@@ -184,9 +184,11 @@ class Server:
 
     async def stop(self) -> None:
         if self._server is not None:
+            listening = self._server.transport
             await self._server.shutdown()
             self._server = None
-            await asyncio.sleep(0.01)
+            if isinstance(listening, asyncio.Server):
+                await listening.wait_closed()  # the port is free for a restart
 
     def endpoint(self, map_name: str, device_id: int = 1, **kw: Any) -> DeviceEndpoint:
         return DeviceEndpoint(map=map_name, host="127.0.0.1", port=self.port, device_id=device_id,
@@ -360,8 +362,11 @@ async def test_setpoint_written_on_change_and_keepalive(pool: ConnectionPool) ->
 async def test_timeout_is_unavailable_then_backoff_then_recovery(pool: ConnectionPool) -> None:
     rmap = load_register_map("circutor-cvm-1d")
     device = FakeDevice(rmap)
+    now = [0.0]  # the driver's clock: the backoff ends when the test says, not after a wall-clock wait
     async with serving(device) as server:
-        driver = ModbusDriver(server.endpoint("circutor-cvm-1d", timeout_s=0.1), pool=pool, **FAST)
+        driver = ModbusDriver(
+            server.endpoint("circutor-cvm-1d", timeout_s=0.1), pool=pool, clock=lambda: now[0], **FAST
+        )
         device.delay_s = 0.5
         with capture_logs() as logs:
             with pytest.raises(DeviceUnavailable, match="no response within") as info:
@@ -374,7 +379,7 @@ async def test_timeout_is_unavailable_then_backoff_then_recovery(pool: Connectio
                     await driver.read(["active_power"])
             assert driver.requests == sent
             device.delay_s = 0.0
-            await asyncio.sleep(0.06)
+            now[0] += 1.0  # past the backoff (0.05 s)
             assert (await driver.read(["active_power"]))["active_power"] == device.value("active_power")
             assert driver.available
         events = [e["event"] for e in logs]
@@ -384,8 +389,11 @@ async def test_timeout_is_unavailable_then_backoff_then_recovery(pool: Connectio
 async def test_modbus_exception_is_rejected(pool: ConnectionPool) -> None:
     rmap = load_register_map("ingeteam-sun-storage")
     device = FakeDevice(rmap)
+    now = [0.0]  # the driver's clock, moved past the backoff by hand
     async with serving(device) as server:
-        driver = ModbusDriver(server.endpoint("ingeteam-sun-storage"), pool=pool, **FAST)
+        driver = ModbusDriver(
+            server.endpoint("ingeteam-sun-storage"), pool=pool, clock=lambda: now[0], **FAST
+        )
         device.exception = ExcCodes.DEVICE_FAILURE
         with capture_logs() as logs:
             for _ in range(3):
@@ -397,7 +405,7 @@ async def test_modbus_exception_is_rejected(pool: ConnectionPool) -> None:
             with pytest.raises(DeviceUnavailable, match="gateway"):
                 await driver.read(["soc"])
             device.exception = None
-            await asyncio.sleep(0.06)
+            now[0] += 1.0  # past the backoff (0.05 s)
             assert (await driver.read(["soc"]))["soc"] == device.value("soc")
         assert [(e["event"], e.get("kind")) for e in logs] == [
             ("device fault", "DeviceRejected"),  # once, not on every poll
@@ -886,15 +894,18 @@ async def test_inverter_command_on_change_keepalive_and_read_back(pool: Connecti
 async def test_setpoint_rewritten_after_the_device_was_unavailable(pool: ConnectionPool) -> None:
     rmap = load_register_map("ingeteam-sun-storage")
     device = FakeDevice(rmap)
+    now = [0.0]  # the driver's clock, moved past the backoff by hand
     async with serving(device) as server:
-        inv = make_inverter(server.endpoint("ingeteam-sun-storage", timeout_s=0.1), pool=pool, **FAST)
+        inv = make_inverter(
+            server.endpoint("ingeteam-sun-storage", timeout_s=0.1), pool=pool, clock=lambda: now[0], **FAST
+        )
         await inv.command_power(1000)
         device.delay_s = 0.3
         with pytest.raises(DeviceUnavailable):
             await inv.read_state()
         device.delay_s = 0.0
         device.set("active_power_setpoint", 0)  # it reverted while we could not reach it
-        await asyncio.sleep(0.06)
+        now[0] += 1.0  # past the backoff (0.05 s), within the keep-alive (4 s)
         await inv.command_power(1000)  # unchanged, within the keep-alive, but rewritten
         assert device.value("active_power_setpoint") == 1000
 

@@ -387,8 +387,11 @@ async def test_tick_needs_the_stepped_clock() -> None:
         with pytest.raises(ControlError) as err:
             await asyncio.to_thread(ControlClient("127.0.0.1", p.ports.control).tick, 1)
         assert err.value.status == 409
-        await asyncio.sleep(0.2)
-        assert p.physics.t_s > 0.0  # plant time runs on its own
+        for _ in range(1000):  # plant time runs on its own (10 s at least: a guard against a hang only)
+            if p.physics.t_s > 0.0:
+                break
+            await asyncio.sleep(0.01)
+        assert p.physics.t_s > 0.0
 
 
 @pytest.mark.parametrize(("clock", "message"), [("fast", "unknown clock"), ("accelerated:-2", "positive"),

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import asyncio
 import io
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
+from typing import Any
 
 import pytest
 from pymodbus.client import AsyncModbusTcpClient
@@ -34,10 +35,19 @@ async def plant() -> AsyncIterator[Plant]:
         yield p
 
 
-async def connect(port: int) -> AsyncModbusTcpClient:
-    client = AsyncModbusTcpClient("127.0.0.1", port=port, timeout=0.3, retries=0)
+async def connect(port: int, **kw: Any) -> AsyncModbusTcpClient:
+    client = AsyncModbusTcpClient("127.0.0.1", port=port, timeout=0.3, retries=0, **kw)
     assert await client.connect()
     return client
+
+
+async def until(what: str, predicate: Callable[[], bool]) -> None:
+    """Poll a condition the event loop makes true (10 s at least: a guard against a hang only)."""
+    for _ in range(2000):
+        if predicate():
+            return
+        await asyncio.sleep(0.005)
+    raise AssertionError(f"not within 10 s: {what}")
 
 
 async def read_power(client: AsyncModbusTcpClient, device_id: int) -> list[int]:
@@ -66,17 +76,16 @@ async def test_silent_device_never_answers_then_recovers(plant: Plant) -> None:
 
 
 async def test_drop_closes_connections_and_refuses_new_ones(plant: Plant) -> None:
-    client = await connect(plant.ports.inverter)
+    client = await connect(plant.ports.inverter, reconnect_delay=0)  # no reconnect behind the test's back
     try:
         assert plant.connection_count(INVERTER) == 1
         plant.inject(INVERTER, "drop")
-        await asyncio.sleep(0.1)
-        assert plant.connection_count(INVERTER) == 0
+        await until("the plant closed the connection", lambda: plant.connection_count(INVERTER) == 0)
         with pytest.raises((ConnectionException, ModbusIOException)):
             await client.read_input_registers(SOC, count=1, device_id=1)
-        # A new connection is accepted by the socket, then closed at once.
-        await client.connect()
-        await asyncio.sleep(0.1)
+        # A new connection is accepted by the socket, then closed at once, before any request.
+        assert await client.connect()
+        await until("the plant closed the new connection", lambda: not client.connected)
         with pytest.raises((ConnectionException, ModbusIOException)):
             await client.read_input_registers(SOC, count=1, device_id=1)
         plant.clear(INVERTER)
@@ -91,9 +100,8 @@ async def test_drop_on_one_meter_closes_only_its_requests(plant: Plant) -> None:
     client = await connect(plant.ports.meters)
     try:
         plant.inject(GRID, "drop")
-        await asyncio.sleep(0.05)
-        assert client.connected  # the gateway stays up for the PV meter
-        assert await read_power(client, 1)
+        assert await read_power(client, 1)  # a round trip after the drop: the gateway stays up
+        assert client.connected  # for the PV meter
         with pytest.raises((ConnectionException, ModbusIOException)):
             await client.read_input_registers(ACTIVE_POWER, count=2, device_id=2)
         plant.clear()
