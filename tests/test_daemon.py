@@ -24,9 +24,10 @@ import yaml
 from config import Config
 from simulator.hil import ipma_daily_document
 from simulator.plant import ControlClient, Plant, PlantPorts
-from simulator.plant.testing import T0_UTC, free_port, ramp_profiles
 from simulator.profiles import demo_weather_path, read_weather_file
 from tests.ipma_server import IpmaServer
+from tests.plant_helpers import T0_UTC, ramp_profiles
+from tests.ports import refused_port
 
 WAIT_S = 60.0  # generous: a loaded 2-core machine; nothing here asserts on speed
 START_PV_S = 1000.0  # ramp profile at 2 W/s: 2000 W of PV at the start, load 1000 W, so the battery charges
@@ -156,6 +157,21 @@ def tail(path: Path) -> str:
 def summary(data_dir: Path) -> dict[str, Any]:
     data: dict[str, Any] = json.loads((data_dir / "run-summary.json").read_text(encoding="utf-8"))
     return data
+
+
+DEVICES = {"pv-meter", "grid-meter", "inverter"}
+
+
+def saw_the_outage(d: DaemonProcess, since: int) -> Callable[[], bool]:
+    """Whether the daemon logged, after its first `since` log events, what a plant outage does to it: its
+    stepped clock could not tick the plant, and a cycle found every device unreachable."""
+
+    def seen() -> bool:
+        events = d.events()[since:]
+        faulted = {e.get("fault") for e in events if e.get("event") == "fault_started"}
+        return any(e.get("event") == "clock_failed" for e in events) and faulted >= DEVICES
+
+    return seen
 
 
 def on_tick(plant: Plant, at: dict[int, Callable[[], object]]) -> None:
@@ -297,8 +313,9 @@ async def test_a_plant_restart_on_the_same_ports_is_survived(tmp_path: Path, ipm
         async with daemon(cfg, tmp_path / "daemon.log") as d:
             await wait_for("10 cycles", lambda: plant.state.tick >= 10, d)
             t_down = plant.state.t_utc
+            since = len(d.events())
             await plant.stop()
-            await asyncio.sleep(1.0)  # down for a while: the daemon's reads and ticks fail meanwhile
+            await wait_for("the daemon's ticks and reads to fail", saw_the_outage(d, since), d)
             plant = Plant(Config(), "stepped", profiles=ramp_profiles(pv_w_per_s=2.0, load_w=1000.0, hours=2.0),
                           start=t_down, meters_port=ports.meters, inverter_port=ports.inverter,
                           control_port=ports.control)  # fmt: skip
@@ -312,6 +329,7 @@ async def test_a_plant_restart_on_the_same_ports_is_survived(tmp_path: Path, ipm
 
     telemetry = rows(data / "telemetry.sqlite")
     assert len(telemetry) == summary(data)["cycles"]
+    assert any(r["faults"] for r in telemetry), "the outage was seen"
     late = [r for r in telemetry if r["t_utc"] > t_down + 10.0]
     assert len(late) >= 15
     assert all(r["mode"] == "scm" and not r["faults"] for r in late[-5:]), "reconnected"
@@ -322,44 +340,58 @@ async def test_a_killed_plant_process_restarted_on_the_same_ports_is_survived(
     tmp_path: Path, ipma: IpmaServer
 ) -> None:
     data = tmp_path / "data"
-    ports = PlantPorts(free_port(), free_port(), free_port())
-    cfg = write_yaml(tmp_path / "site.yaml", config_doc(ports, data, ipma.base_url))
-    control = ControlClient("127.0.0.1", ports.control or 0)
+    plant_cfg = write_yaml(tmp_path / "plant.yaml", Config().model_dump(mode="json"))
+    children: list[asyncio.subprocess.Process] = []
 
-    async def plant_process(start: str, log: Path) -> asyncio.subprocess.Process:
+    async def plant_process(start: str, ports: PlantPorts | None, name: str) -> asyncio.subprocess.Process:
+        """`vrfb-ems plant` as a child, on `ports` or else on ports it binds itself (port 0: none is picked
+        here and bound later by the child); returns once it serves, its ports in `{name}-ports.json`."""
+        log, ports_file = tmp_path / f"{name}.log", tmp_path / f"{name}-ports.json"
+        want = ports or PlantPorts(0, 0, 0)
         fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         try:
             proc = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "controller.cli", "plant", "--config", str(cfg), "--clock", "stepped",
-                "--start", start, stdout=fd, stderr=asyncio.subprocess.STDOUT,
+                sys.executable, "-m", "controller.cli", "plant", "--config", str(plant_cfg),
+                "--clock", "stepped", "--start", start, "--meters-port", str(want.meters),
+                "--inverter-port", str(want.inverter), "--control-port", str(want.control),
+                "--ports-file", str(ports_file), stdout=fd, stderr=asyncio.subprocess.STDOUT,
             )  # fmt: skip
         finally:
             os.close(fd)
+        children.append(proc)
         async with asyncio.timeout(WAIT_S):
-            while True:
-                with contextlib.suppress(ConnectionError, OSError):
-                    await asyncio.to_thread(control.state)
-                    return proc
+            while not ports_file.is_file():  # written once every port is bound
                 assert proc.returncode is None, tail(log)
-                await asyncio.sleep(0.1)
+                await asyncio.sleep(0.05)
+        return proc
 
-    async def plant_state() -> dict[str, Any]:
-        state: dict[str, Any] = await asyncio.to_thread(control.state)
-        return state
+    def ports_of(name: str) -> PlantPorts:
+        bound = json.loads((tmp_path / f"{name}-ports.json").read_text(encoding="utf-8"))
+        return PlantPorts(bound["meters"], bound["inverter"], bound["control"])
 
-    plant = await plant_process("2018-01-03T12:00:00Z", tmp_path / "plant-1.log")
     try:
+        plant = await plant_process("2018-01-03T12:00:00Z", None, "plant-1")
+        ports = ports_of("plant-1")
+        cfg = write_yaml(tmp_path / "site.yaml", config_doc(ports, data, ipma.base_url))
+        control = ControlClient("127.0.0.1", ports.control or 0)
+
+        async def plant_state() -> dict[str, Any]:
+            state: dict[str, Any] = await asyncio.to_thread(control.state)
+            return state
+
         async with daemon(cfg, tmp_path / "daemon.log") as d:
             async with asyncio.timeout(WAIT_S):
                 while (await plant_state())["tick"] < 10:
                     assert d.proc.returncode is None, d.log_text()
                     await asyncio.sleep(0.05)
             t_down = (await plant_state())["t_utc"]
+            since = len(d.events())
             plant.kill()  # no clean stop: connections die with the process
             await plant.wait()
-            await asyncio.sleep(3.0)  # longer than a period: the daemon's reads fail meanwhile
+            await wait_for("the daemon's ticks and reads to fail", saw_the_outage(d, since), d)
             restart = dt.datetime.fromtimestamp(t_down, dt.UTC).isoformat()
-            plant = await plant_process(restart, tmp_path / "plant-2.log")
+            plant = await plant_process(restart, ports, "plant-2")  # the same ports again
+            assert ports_of("plant-2") == ports
             async with asyncio.timeout(WAIT_S):
                 while (await plant_state())["tick"] < 20:
                     assert d.proc.returncode is None, d.log_text()
@@ -367,10 +399,11 @@ async def test_a_killed_plant_process_restarted_on_the_same_ports_is_survived(
             assert await d.stop() == 0, d.log_text()
         assert (await plant_state())["setpoint_w"] == 0.0
     finally:
-        if plant.returncode is None:
-            plant.send_signal(signal.SIGTERM)
-            async with asyncio.timeout(WAIT_S):
-                await plant.wait()
+        for child in children:
+            if child.returncode is None:
+                child.send_signal(signal.SIGTERM)
+                async with asyncio.timeout(WAIT_S):
+                    await child.wait()
 
     telemetry = rows(data / "telemetry.sqlite")
     assert len(telemetry) == summary(data)["cycles"]
@@ -378,7 +411,7 @@ async def test_a_killed_plant_process_restarted_on_the_same_ports_is_survived(
     assert all(r["mode"] != "fallback" and not r["faults"] for r in telemetry[-5:]), "reconnected"
     assert len(d.events("clock_failed")) == len(d.events("clock_recovered")) == 1, "logged once each"
     started = {e["fault"] for e in d.events("fault_started")}
-    assert {"pv-meter", "grid-meter", "inverter"} <= started
+    assert started >= DEVICES
 
 
 # --- restart during a night charge ------------------------------------------------------------------------
@@ -405,15 +438,16 @@ async def test_a_restart_during_the_night_charge_resumes_from_the_persisted_deci
     assert first_rows[-1]["mode"] == "night-charge" and first_rows[-1]["forecast_cloudy"] == 1
     assert (data / "run-summary.json").is_file()
 
-    ipma.close()  # IPMA is down from now on
     again = dt.datetime(2018, 1, 3, 3, 0, tzinfo=dt.UTC)
-    async with Plant(Config(), "stepped", start=again, initial_soc=0.25, meters_port=0, inverter_port=0,
-                     control_port=0) as plant:  # fmt: skip
-        cfg = write_yaml(tmp_path / "site.yaml", config_doc(plant, data, ipma.base_url, "scm-rr-wf"))
-        async with daemon(cfg, tmp_path / "second.log", "--max-cycles", "15") as second:
-            async with asyncio.timeout(WAIT_S):
-                assert await second.proc.wait() == 0, second.log_text()
-        assert plant.state.setpoint_w == 0.0  # the shutdown setpoint after the last cycle
+    with refused_port() as down:  # IPMA is down from now on
+        async with Plant(Config(), "stepped", start=again, initial_soc=0.25, meters_port=0, inverter_port=0,
+                         control_port=0) as plant:  # fmt: skip
+            ipma_down = f"http://127.0.0.1:{down}/open-data"
+            cfg = write_yaml(tmp_path / "site.yaml", config_doc(plant, data, ipma_down, "scm-rr-wf"))
+            async with daemon(cfg, tmp_path / "second.log", "--max-cycles", "15") as second:
+                async with asyncio.timeout(WAIT_S):
+                    assert await second.proc.wait() == 0, second.log_text()
+            assert plant.state.setpoint_w == 0.0  # the shutdown setpoint after the last cycle
 
     second_rows = [r for r in rows(data / "telemetry.sqlite") if r["t_utc"] >= again.timestamp()]
     assert len(second_rows) == 15
@@ -534,19 +568,18 @@ async def test_a_bad_clock_or_config_is_refused_with_exit_code_2(tmp_path: Path)
 
 
 async def test_no_plant_to_step_the_clock_is_a_one_line_start_error(tmp_path: Path) -> None:
-    from simulator.plant.testing import free_port
-
     cfg = tmp_path / "site.yaml"
-    cfg.write_text(
-        f"daemon:\n  data_dir: {tmp_path / 'data'}\nobservability:\n  metrics_port: 0\n"
-        f"plant:\n  control_port: {free_port()}\n",
-        encoding="utf-8",
-    )
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "controller.cli", "run", "--config", str(cfg), "--clock", "stepped",
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
-    )  # fmt: skip
-    _, err = await proc.communicate()
+    with refused_port() as control_port:  # no plant control interface there
+        cfg.write_text(
+            f"daemon:\n  data_dir: {tmp_path / 'data'}\nobservability:\n  metrics_port: 0\n"
+            f"plant:\n  control_port: {control_port}\n",
+            encoding="utf-8",
+        )
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "controller.cli", "run", "--config", str(cfg), "--clock", "stepped",
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+        )  # fmt: skip
+        _, err = await proc.communicate()
     assert proc.returncode == 1
     lines = err.decode().strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("vrfb-ems run: cannot start:")
@@ -620,9 +653,7 @@ async def test_sigterm_ends_the_daemon_in_time_while_its_forecast_worker_is_stuc
     from tests.ipma_server import Reply
 
     ipma_server.daily(Reply.trickle(ipma_document(), 2.0))  # the whole deadline long, and more
-    with socket.socket() as refused:  # bound, never listening: the devices refuse (the fallback covers it)
-        refused.bind(("127.0.0.1", 0))
-        port = refused.getsockname()[1]
+    with refused_port() as port:  # the devices refuse (the fallback covers it)
         doc = config_doc(PlantPorts(port, port, port), tmp_path / "data", ipma_server.base_url, "scm-rr-wf")
         doc["devices"]["battery_inverter"]["device_id"] = 3  # one port for all: each its own id
         doc["forecast"]["timeout_s"] = 120.0  # the request alone would outlive the test

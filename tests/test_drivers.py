@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import socket
 import time
 from collections.abc import AsyncIterator, Awaitable
 from typing import Any
@@ -28,6 +27,7 @@ from drivers.errors import DeviceMisconfigured, DeviceRejected, DeviceUnavailabl
 from drivers.modbus import Backoff, ConnectionPool, ModbusDriver
 from drivers.protocols import BatteryInverter, PowerMeter
 from drivers.registermap import Register, RegisterMap, load_register_map, map_names
+from tests.ports import refused_port
 
 FAST: dict[str, Any] = {"backoff_initial_s": 0.05, "backoff_max_s": 0.2}
 
@@ -161,18 +161,16 @@ def _sf_of(rmap: RegisterMap, reg: Register, i: int) -> int | None:
     return -1 if idx % 2 else -2
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 class Server:
-    """A pymodbus TCP server on 127.0.0.1 serving FakeDevices; can be stopped and restarted."""
+    """A pymodbus TCP server on 127.0.0.1 serving FakeDevices; can be stopped and restarted.
+
+    The first start binds port 0 (the kernel picks a free port: none is picked here and bound later);
+    a restart binds the port the first start got.
+    """
 
     def __init__(self, devices: list[FakeDevice], *, framer: FramerType = FramerType.SOCKET) -> None:
         self.devices, self.framer = devices, framer
-        self.port = free_port()
+        self.port = 0  # the bound port once started
         self._server: ModbusTcpServer | None = None
 
     async def start(self) -> None:
@@ -180,12 +178,17 @@ class Server:
             [d.simdevice() for d in self.devices], framer=self.framer, address=("127.0.0.1", self.port)
         )
         await self._server.serve_forever(background=True)
+        listening = self._server.transport  # an asyncio.Server once serving
+        assert isinstance(listening, asyncio.Server) and listening.sockets, "the test server is not serving"
+        self.port = int(listening.sockets[0].getsockname()[1])
 
     async def stop(self) -> None:
         if self._server is not None:
+            listening = self._server.transport
             await self._server.shutdown()
             self._server = None
-            await asyncio.sleep(0.01)
+            if isinstance(listening, asyncio.Server):
+                await listening.wait_closed()  # the port is free for a restart
 
     def endpoint(self, map_name: str, device_id: int = 1, **kw: Any) -> DeviceEndpoint:
         return DeviceEndpoint(map=map_name, host="127.0.0.1", port=self.port, device_id=device_id,
@@ -282,11 +285,12 @@ async def test_garbage_and_out_of_range_values_read_as_none(pool: ConnectionPool
 
 
 async def test_unknown_register_is_misconfigured(pool: ConnectionPool) -> None:
-    driver = ModbusDriver(DeviceEndpoint(map="circutor-cvm-1d", port=free_port()), pool=pool)
-    with pytest.raises(DeviceMisconfigured):
-        await driver.read(["frequency"])
-    with pytest.raises(DeviceMisconfigured):
-        await driver.write("active_power", 1)  # read-only, refused before any I/O would matter
+    with refused_port() as port:
+        driver = ModbusDriver(DeviceEndpoint(map="circutor-cvm-1d", port=port), pool=pool)
+        with pytest.raises(DeviceMisconfigured):
+            await driver.read(["frequency"])
+        with pytest.raises(DeviceMisconfigured):
+            await driver.write("active_power", 1)  # read-only, refused before any I/O would matter
 
 
 # -- writes --------------------------------------------------------------------------------------------
@@ -358,8 +362,11 @@ async def test_setpoint_written_on_change_and_keepalive(pool: ConnectionPool) ->
 async def test_timeout_is_unavailable_then_backoff_then_recovery(pool: ConnectionPool) -> None:
     rmap = load_register_map("circutor-cvm-1d")
     device = FakeDevice(rmap)
+    now = [0.0]  # the driver's clock: the backoff ends when the test says, not after a wall-clock wait
     async with serving(device) as server:
-        driver = ModbusDriver(server.endpoint("circutor-cvm-1d", timeout_s=0.1), pool=pool, **FAST)
+        driver = ModbusDriver(
+            server.endpoint("circutor-cvm-1d", timeout_s=0.1), pool=pool, clock=lambda: now[0], **FAST
+        )
         device.delay_s = 0.5
         with capture_logs() as logs:
             with pytest.raises(DeviceUnavailable, match="no response within") as info:
@@ -372,7 +379,7 @@ async def test_timeout_is_unavailable_then_backoff_then_recovery(pool: Connectio
                     await driver.read(["active_power"])
             assert driver.requests == sent
             device.delay_s = 0.0
-            await asyncio.sleep(0.06)
+            now[0] += 1.0  # past the backoff (0.05 s)
             assert (await driver.read(["active_power"]))["active_power"] == device.value("active_power")
             assert driver.available
         events = [e["event"] for e in logs]
@@ -382,8 +389,11 @@ async def test_timeout_is_unavailable_then_backoff_then_recovery(pool: Connectio
 async def test_modbus_exception_is_rejected(pool: ConnectionPool) -> None:
     rmap = load_register_map("ingeteam-sun-storage")
     device = FakeDevice(rmap)
+    now = [0.0]  # the driver's clock, moved past the backoff by hand
     async with serving(device) as server:
-        driver = ModbusDriver(server.endpoint("ingeteam-sun-storage"), pool=pool, **FAST)
+        driver = ModbusDriver(
+            server.endpoint("ingeteam-sun-storage"), pool=pool, clock=lambda: now[0], **FAST
+        )
         device.exception = ExcCodes.DEVICE_FAILURE
         with capture_logs() as logs:
             for _ in range(3):
@@ -395,7 +405,7 @@ async def test_modbus_exception_is_rejected(pool: ConnectionPool) -> None:
             with pytest.raises(DeviceUnavailable, match="gateway"):
                 await driver.read(["soc"])
             device.exception = None
-            await asyncio.sleep(0.06)
+            now[0] += 1.0  # past the backoff (0.05 s)
             assert (await driver.read(["soc"]))["soc"] == device.value("soc")
         assert [(e["event"], e.get("kind")) for e in logs] == [
             ("device fault", "DeviceRejected"),  # once, not on every poll
@@ -405,9 +415,10 @@ async def test_modbus_exception_is_rejected(pool: ConnectionPool) -> None:
 
 
 async def test_connection_refused_is_unavailable(pool: ConnectionPool) -> None:
-    driver = ModbusDriver(DeviceEndpoint(map="circutor-cvm-1d", port=free_port(), timeout_s=0.2), pool=pool)
-    with pytest.raises(DeviceUnavailable, match="cannot connect"):
-        await driver.read(["active_power"])
+    with refused_port() as port:
+        driver = ModbusDriver(DeviceEndpoint(map="circutor-cvm-1d", port=port, timeout_s=0.2), pool=pool)
+        with pytest.raises(DeviceUnavailable, match="cannot connect"):
+            await driver.read(["active_power"])
 
 
 async def test_server_restart_is_survived_by_reconnecting(pool: ConnectionPool) -> None:
@@ -883,15 +894,18 @@ async def test_inverter_command_on_change_keepalive_and_read_back(pool: Connecti
 async def test_setpoint_rewritten_after_the_device_was_unavailable(pool: ConnectionPool) -> None:
     rmap = load_register_map("ingeteam-sun-storage")
     device = FakeDevice(rmap)
+    now = [0.0]  # the driver's clock, moved past the backoff by hand
     async with serving(device) as server:
-        inv = make_inverter(server.endpoint("ingeteam-sun-storage", timeout_s=0.1), pool=pool, **FAST)
+        inv = make_inverter(
+            server.endpoint("ingeteam-sun-storage", timeout_s=0.1), pool=pool, clock=lambda: now[0], **FAST
+        )
         await inv.command_power(1000)
         device.delay_s = 0.3
         with pytest.raises(DeviceUnavailable):
             await inv.read_state()
         device.delay_s = 0.0
         device.set("active_power_setpoint", 0)  # it reverted while we could not reach it
-        await asyncio.sleep(0.06)
+        now[0] += 1.0  # past the backoff (0.05 s), within the keep-alive (4 s)
         await inv.command_power(1000)  # unchanged, within the keep-alive, but rewritten
         assert device.value("active_power_setpoint") == 1000
 
