@@ -18,7 +18,7 @@ import yaml
 from config import Config
 from controller.daemon.lock import DataDirLock
 from simulator.plant import Plant
-from simulator.plant.testing import flat_profiles
+from tests.plant_helpers import flat_profiles
 from tests.plant_site import WAIT_S, finish, killed_on_exit, run_command, site_doc, start_command, write_site
 
 MAX_LINE = 300

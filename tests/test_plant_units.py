@@ -22,8 +22,8 @@ from simulator.plant import FaultError, Plant
 from simulator.plant.cli import switch_fault
 from simulator.plant.faults import ScheduledFault
 from simulator.plant.physics import UnitSnapshot
-from simulator.plant.testing import flat_profiles
 from simulator.plant.truth import read_truth
+from tests.plant_helpers import flat_profiles
 from tests.test_loop import Recorder, run_cycles
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,7 +13,7 @@ from config import Config
 from drivers.codec import decode
 from drivers.registermap import RegisterMap, devices_dir, load_register_map
 from simulator.plant import Plant
-from simulator.plant.testing import flat_profiles
+from tests.plant_helpers import flat_profiles
 from tests.plant_site import run_command, site_doc, write_site
 
 MAX_LINE = 300

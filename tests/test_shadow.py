@@ -21,9 +21,9 @@ from controller.daemon.record import CycleRecord
 from controller.daemon.shadow import ShadowInverter
 from controller.daemon.telemetry import TelemetryWriter, read_cycles
 from simulator.plant import Plant
-from simulator.plant.testing import flat_profiles
 from simulator.plant.truth import read_truth
 from tests.fakes import FakeClock, FakeInverter, FakeMeter
+from tests.plant_helpers import flat_profiles
 from tests.plant_site import run_command, site_doc, write_site
 from tests.test_loop import Recorder, still_fakes
 
