@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import datetime as dt
 import enum
+import ipaddress
 import zoneinfo
 from typing import Annotated, Literal
 from urllib.parse import urlsplit
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
 
 
 class _Strict(BaseModel):
@@ -306,10 +307,58 @@ class Telemetry(_Strict):
     retention_days: float = Field(400.0, gt=0, description="cycles older than this are deleted [days]")
 
 
+TOKEN_MIN_CHARS = 16
+
+
+def is_loopback(host: str) -> bool:
+    """True for an address (or ``localhost``) that only this machine can reach."""
+    if host.strip().lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip().strip("[]")).is_loopback
+    except ValueError:  # a host name, or "" (every interface)
+        return False
+
+
 class Observability(_Strict):
-    metrics_host: str = Field("127.0.0.1", description="bind address of /metrics and /healthz")
+    """The daemon's HTTP endpoint (the live page at /, /metrics, /healthz, /api/*) and its logging."""
+
+    metrics_host: str = Field(
+        "127.0.0.1",
+        description="bind address of the HTTP endpoint; an address beyond loopback also needs allow_remote "
+        "and token",
+    )
     metrics_port: int = Field(9108, ge=0, le=65535, description="0 disables the HTTP endpoint")
+    allow_remote: bool = Field(
+        False, description="allow metrics_host to be an address other hosts can reach (needs token)"
+    )
+    token: SecretStr | None = Field(
+        None,
+        description="when set, every request needs 'Authorization: Bearer <token>' (the page: ?token=); "
+        "at least 16 characters",
+    )
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+
+    @field_validator("token")
+    @classmethod
+    def _long_enough(cls, token: SecretStr | None) -> SecretStr | None:
+        if token is not None and len(token.get_secret_value().strip()) < TOKEN_MIN_CHARS:
+            raise ValueError(f"a token needs at least {TOKEN_MIN_CHARS} characters (the value is not shown)")
+        return token
+
+    @model_validator(mode="after")
+    def _remote_needs_a_token(self) -> Observability:
+        if self.metrics_port == 0 or is_loopback(self.metrics_host):
+            return self
+        where = f"{self.metrics_host!r} is reachable beyond this machine"
+        broken = []
+        if not self.allow_remote:
+            broken.append(("metrics_host", f"{where}: set observability.allow_remote: true to serve there"))
+        if self.token is None:
+            broken.append(("token", f"metrics_host {where}: a token is needed (16 characters or more)"))
+        if broken:
+            raise RuleError(broken)
+        return self
 
 
 class Limits(_Strict):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -431,3 +432,50 @@ def test_a_live_edit_that_breaks_a_rule_with_the_running_sections_is_refused(tmp
     clock.t += 1.5
     assert watcher.poll() is None
     assert watcher.refused == 1 and watcher.current.battery.discharge_power_max_w == 5000.0
+
+
+# --- the HTTP endpoint beyond loopback --------------------------------------------------------------------
+
+TOKEN = "0123456789abcdef-secret"
+
+
+@pytest.mark.parametrize(
+    ("text", "fields"),
+    [
+        ("observability:\n  metrics_host: 0.0.0.0\n",
+         {"observability.metrics_host", "observability.token"}),
+        ("observability:\n  metrics_host: 192.168.1.5\n  allow_remote: true\n", {"observability.token"}),
+        (f"observability:\n  metrics_host: '::'\n  token: {TOKEN}\n", {"observability.metrics_host"}),
+        ("observability:\n  metrics_host: ems.local\n  allow_remote: true\n", {"observability.token"}),
+    ],
+    ids=["any-interface", "lan-no-token", "v6-any-not-allowed", "hostname-no-token"],
+)  # fmt: skip
+def test_serving_beyond_loopback_needs_allow_remote_and_a_token(text: str, fields: set[str]) -> None:
+    with pytest.raises(ConfigError) as err:
+        parse_model(Config, text, "site.yaml")
+    assert {issue.field for issue in err.value.issues} == fields, err.value
+
+
+def test_a_short_token_is_refused_without_showing_it() -> None:
+    with pytest.raises(ConfigError) as err:
+        parse_model(Config, "observability:\n  token: tooshort99\n", "site.yaml")
+    assert err.value.field == "observability.token"
+    assert "16 characters" in err.value.reason and "tooshort99" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "observability:\n  metrics_host: 127.0.0.1\n",
+        "observability:\n  metrics_host: localhost\n",
+        "observability:\n  metrics_host: '::1'\n",
+        "observability:\n  metrics_host: 0.0.0.0\n  metrics_port: 0\n",  # off: nothing is served
+        f"observability:\n  metrics_host: 0.0.0.0\n  allow_remote: true\n  token: {TOKEN}\n",
+    ],
+)
+def test_loopback_or_an_explicit_remote_binding_with_a_token_is_accepted(text: str) -> None:
+    cfg = parse_model(Config, text, "site.yaml")
+    dumped = json.dumps(cfg.model_dump(mode="json"))
+    assert TOKEN not in dumped and TOKEN not in repr(cfg), "the token is never shown"
+    if cfg.observability.token is not None:
+        assert cfg.observability.token.get_secret_value() == TOKEN
