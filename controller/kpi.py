@@ -73,6 +73,34 @@ def _effective(pv: FloatArray, load: FloatArray) -> tuple[FloatArray, FloatArray
     return gen, use
 
 
+def step_totals_w(pv_w: float, load_w: float, battery_w: float) -> dict[str, float]:
+    """One step's powers behind the six energy totals of `energy_flows`, for a running count (scalars).
+
+    Parameters
+    ----------
+    pv_w, load_w, battery_w : float
+        One step's AC powers [W], finite (see `step_flows`); battery + = discharge.
+
+    Returns
+    -------
+    dict of str to float
+        `TOTAL_NAMES` -> power [W], all >= 0, with the sign folding of `energy_flows` (negative PV counts as
+        load, negative load as PV) and the grid as ``load - pv - battery``: integrated over a period they
+        are its ``E_load``, ``E_pv``, ``E_from_grid``, ``E_to_grid``, ``E_to_battery``, ``E_from_battery``.
+    """
+    gen = max(pv_w, 0.0) + max(-load_w, 0.0)
+    use = max(load_w, 0.0) + max(-pv_w, 0.0)
+    grid = use - gen - battery_w
+    return {
+        "E_load": use,
+        "E_pv": gen,
+        "E_from_grid": max(grid, 0.0),
+        "E_to_grid": max(-grid, 0.0),
+        "E_to_battery": max(-battery_w, 0.0),
+        "E_from_battery": max(battery_w, 0.0),
+    }
+
+
 def step_flows(pv_w: npt.ArrayLike, load_w: npt.ArrayLike, battery_w: npt.ArrayLike) -> dict[str, FloatArray]:
     """Split each step's power into the seven energy flows.
 

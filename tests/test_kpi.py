@@ -213,3 +213,21 @@ def test_shape_and_step_errors() -> None:
     with pytest.raises(ValueError):
         kpi.energy_flows([1.0], [1.0], [0.0], [2.0, 2.0])
     assert math.isnan(kpi.step_flows([np.nan], [1.0], [0.0])["pv_to_load"][0])
+
+
+def test_the_running_step_totals_integrate_to_the_energy_totals() -> None:
+    """`step_totals_w` (the daemon's energy counters, one cycle at a time) and `energy_flows` (telemetry,
+    `vrfb-ems kpi`) give the same six totals, negative PV and load folded the same way."""
+    rng = np.random.default_rng(7)
+    n = 2000
+    pv = np.clip(rng.normal(1500.0, 2000.0, n), -40.0, None)
+    load = rng.normal(900.0, 700.0, n)
+    bat = rng.normal(0.0, 2500.0, n)
+    dt_s = rng.uniform(1.5, 2.5, n)
+    totals = kpi.energy_flows(pv, load, bat, dt_s).as_dict()
+    running = dict.fromkeys(kpi.TOTAL_NAMES, 0.0)
+    for p, lw, b, d in zip(pv, load, bat, dt_s, strict=True):
+        for name, watts in kpi.step_totals_w(float(p), float(lw), float(b)).items():
+            running[name] += watts * d / 3600.0
+    for name in kpi.TOTAL_NAMES:
+        assert running[name] == pytest.approx(totals[name], rel=1e-9), name

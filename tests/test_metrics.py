@@ -3,17 +3,22 @@
 from __future__ import annotations
 
 import asyncio
+import datetime as dt
 import json
+import re
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 from prometheus_client.parser import text_string_to_metric_families
 
 from config import Config
 from config.schema import Observability, Strategy
+from controller.daemon.forecast import ForecastDecision
 from controller.daemon.loop import ControlLoop
 from controller.daemon.metrics import (
     Health,
@@ -131,11 +136,15 @@ def test_a_scrape_shows_cycle_times_overruns_powers_soc_mode_and_errors(
     assert value(s, "vrfb_ems_mode", mode="fallback") == 1
     assert value(s, "vrfb_ems_mode", mode="scm") == 0
     assert value(s, "vrfb_ems_mode_cycles_total", mode="ramp") == 1
-    assert value(s, "vrfb_ems_ramp_violations_total") == 1
-    assert value(s, "vrfb_ems_ramps_controlled_total") == 1
+    assert value(s, "vrfb_ems_ramp_violations_total", series="pv") == 1
+    assert value(s, "vrfb_ems_ramp_violations_commanded_total") == 1
     assert value(s, "vrfb_ems_ramp_violations_unseen_at_grid_total") == 1  # the grid stayed within
-    assert value(s, "vrfb_ems_grid_ramp_violations_total") == 0
+    assert value(s, "vrfb_ems_ramp_violations_total", series="grid") == 0
     assert value(s, "vrfb_ems_forecast_cloudy") == 1
+    assert value(s, "vrfb_ems_device_up", device="pv-meter") == 0  # it did not answer the last cycle
+    assert value(s, "vrfb_ems_device_up", device="inverter") == 0  # its write failed
+    assert value(s, "vrfb_ems_device_up", device="grid-meter") == 1
+    assert not [name for name in s if name.endswith("_created")], "no _created series"
 
 
 def test_the_loop_counts_the_ramps_of_the_metered_grid_exchange(
@@ -160,7 +169,7 @@ def test_the_loop_counts_the_ramps_of_the_metered_grid_exchange(
     asyncio.run(loop.run(asyncio.Event(), max_cycles=loop.stats.cycles + 1))
     grid.fail, grid.power_w = False, 5000.0
     asyncio.run(loop.run(asyncio.Event(), max_cycles=loop.stats.cycles + 1))
-    assert value(scrape(server), "vrfb_ems_grid_ramp_violations_total") == 2
+    assert value(scrape(server), "vrfb_ems_ramp_violations_total", series="grid") == 2
 
 
 def test_forecast_decision_and_telemetry_state_are_exported(
@@ -173,19 +182,32 @@ def test_forecast_decision_and_telemetry_state_are_exported(
 
     metrics.bind_telemetry(Stats())
     metrics.bind_health(health)
-    metrics.set_forecast(
-        date="2026-01-05",
+    decision = ForecastDecision(
+        date=dt.date(2026, 1, 5),
+        forecast_date=dt.date(2026, 1, 5),
+        id_weather_type=None,
         cloudy=False,
         fallback_used=True,
-        id_weather_type=None,
-        reason="HTTP 500",
-        decided_at_utc=1_767_576_600.0,
+        reason="HTTP 500; fallback no-charge",
+        decided_at=dt.datetime.fromtimestamp(1_767_576_600.0, dt.UTC),
     )
+    metrics.set_forecast(decision, night_utc=1_767_576_600.0 - 60.0)
     s = scrape(server)
     assert value(s, "vrfb_ems_forecast_cloudy") == 0
     assert value(s, "vrfb_ems_forecast_fallback_used") == 1
     assert value(s, "vrfb_ems_forecast_decision_timestamp_seconds") == 1_767_576_600.0
-    assert value(s, "vrfb_ems_forecast_info", date="2026-01-05", reason="HTTP 500") == 1
+    assert value(s, "vrfb_ems_forecast_night_timestamp_seconds") == 1_767_576_540.0
+    assert value(s, "vrfb_ems_forecast_basis", basis="fallback-no-charge") == 1
+    assert sum(v for _, v in s["vrfb_ems_forecast_basis"]) == 1
+    weather = value(s, "vrfb_ems_forecast_weather_type")
+    assert weather != weather  # none
+    labels = {k for name, family in s.items() if "forecast" in name for lab, _ in family for k in lab}
+    assert labels == {"basis"}, "a bounded label only: no free-text reason, no per-day date"
+
+    metrics.set_forecast(None)  # a new night not decided yet
+    s = scrape(server)
+    assert value(s, "vrfb_ems_forecast_cloudy") == -1 and value(s, "vrfb_ems_forecast_fallback_used") == -1
+    assert sum(v for _, v in s["vrfb_ems_forecast_basis"]) == 0
     assert value(s, "vrfb_ems_telemetry_queue_rows") == 7
     assert value(s, "vrfb_ems_telemetry_dropped_rows_total") == 2
     assert value(s, "vrfb_ems_telemetry_write_failing") == 1
@@ -305,3 +327,85 @@ def test_configuration_port_zero_is_off_and_a_taken_port_fails_loudly() -> None:
         Health(max_age_s=0)
     assert max_age_for_period(2.0) == 10.0 and max_age_for_period(4.0) == 20.0
     assert Health.for_period(0.1).max_age_s == 10.0
+
+
+def test_energy_counters_integrate_each_record_until_the_next_and_skip_missing_and_gaps(
+    served: tuple[Metrics, Health, Clock, MetricsServer],
+) -> None:
+    metrics, health, clock, server = served
+    sink = MetricsSink(metrics, health)
+    t0 = 1_514_808_000.0
+    # 2 s steps; then a missing PV reading; then a 600 s gap (counted as one 2 s period); then the end
+    rows = [
+        record(t_utc=t0, pv_w=3000.0, load_w=1000.0, grid_w=-500.0, battery_w=-1500.0),
+        record(t_utc=t0 + 2.0, pv_w=0.0, load_w=1000.0, grid_w=200.0, battery_w=800.0),
+        record(t_utc=t0 + 4.0, pv_w=None, load_w=None, grid_w=200.0, battery_w=800.0),
+        record(t_utc=t0 + 6.0, pv_w=-20.0, load_w=500.0, grid_w=520.0, battery_w=0.0),
+        record(t_utc=t0 + 606.0, pv_w=100.0, load_w=100.0, grid_w=0.0, battery_w=0.0),
+    ]
+    for row in rows:
+        sink.cycle(row, None)
+    s = scrape(server)
+
+    def joules(flow: str) -> float:
+        return value(s, "vrfb_ems_energy_joules_total", flow=flow)
+
+    assert joules("pv") == 3000.0 * 2  # the missing row adds nothing; negative PV is load
+    assert joules("load") == 1000.0 * 2 + 1000.0 * 2 + (500.0 + 20.0) * 2
+    assert joules("battery_charge") == 1500.0 * 2
+    assert joules("battery_discharge") == 800.0 * 2
+    assert joules("grid_import") == 200.0 * 2 + 520.0 * 2  # load - pv - battery
+    assert joules("grid_export") == 500.0 * 2
+    assert metrics.energy_totals_j()["grid_export"] == 1000.0
+
+
+ROOT = Path(__file__).resolve().parents[1]
+GRAFANA = ROOT / "deploy" / "grafana"
+
+
+def exported_names() -> set[str]:
+    """Every sample name the daemon's registry exports once the loop and its parts are bound."""
+
+    class Stats:
+        queue_length, dropped_rows, written_rows, failing = 0, 0, 0, False
+
+    metrics, health = Metrics(), Health()
+    metrics.bind_telemetry(Stats())
+    metrics.bind_health(health)
+    sink = MetricsSink(metrics, health)
+    sink.cycle(record(), None)
+    sink.cycle(record(t_utc=1_514_808_002.0, faults=("grid-meter",)), None)  # device errors appear with one
+    text = metrics.exposition()[0].decode()
+    return {s.name for family in text_string_to_metric_families(text) for s in family.samples}
+
+
+def dashboard_queries(node: Any) -> list[str]:
+    if isinstance(node, dict):
+        found = [v for k, v in node.items() if k in ("expr", "definition") and isinstance(v, str)]
+        query = node.get("query")
+        if isinstance(query, dict) and isinstance(query.get("query"), str):
+            found.append(query["query"])
+        return found + [q for k, v in node.items() for q in dashboard_queries(v)]
+    if isinstance(node, list):
+        return [q for v in node for q in dashboard_queries(v)]
+    return []
+
+
+def test_every_query_of_the_grafana_dashboard_names_a_metric_the_daemon_exports() -> None:
+    dashboard = json.loads((GRAFANA / "vrfb-ems-dashboard.json").read_text(encoding="utf-8"))
+    queries = dashboard_queries(dashboard)
+    assert len(queries) >= 20
+    exported = exported_names()
+    named = {q: set(re.findall(r"\b(vrfb_ems_[a-z0-9_]+)\b", q)) for q in queries}
+    assert all(named.values()), [q for q, names in named.items() if not names]
+    unknown = sorted({n for names in named.values() for n in names} - exported)
+    assert unknown == []
+    assert any("vrfb_ems_energy_joules_total" in q and "increase" in q for q in queries), "kWh per day"
+
+
+def test_the_prometheus_scrape_example_targets_the_default_endpoint() -> None:
+    doc = yaml.safe_load((GRAFANA / "prometheus-scrape.yml").read_text(encoding="utf-8"))
+    [job] = doc["scrape_configs"]
+    default = Observability()
+    assert job["metrics_path"] == "/metrics"
+    assert job["static_configs"][0]["targets"] == [f"{default.metrics_host}:{default.metrics_port}"]

@@ -210,7 +210,7 @@ class Daemon:
         writer = TelemetryWriter.from_config(cfg)
         writer.set_strategy(cfg.setpoints.strategy.value)
         self._closers.append(writer.close)
-        metrics = Metrics()
+        metrics = Metrics(period_s=cfg.setpoints.control_period_s)
         metrics.set_strategy(cfg.setpoints.strategy.value)
         metrics.bind_telemetry(writer)
         health = Health(max_age_for_period(cfg.setpoints.control_period_s))
@@ -236,22 +236,14 @@ class Daemon:
         live.subscribe("daemon", lambda old, new: setattr(self, "config", new))
         live.subscribe("forecast", lambda old, new: forecast.update_setpoints(new.setpoints))
         live.subscribe("telemetry", lambda old, new: writer.apply_config(new))
-        live.subscribe("metrics", lambda old, new: metrics.set_strategy(new.setpoints.strategy.value))
+        live.subscribe("metrics", lambda old, new: metrics.apply_config(new))
         published: list[ForecastDecision | None] = [None]
 
         def before_cycle() -> None:
             latest = forecast.latest
             if latest is not published[0]:  # a new decision (the job ran): show it on /metrics
                 published[0] = latest
-                if latest is not None:
-                    metrics.set_forecast(
-                        date=latest.date,
-                        cloudy=latest.cloudy,
-                        fallback_used=latest.fallback_used,
-                        id_weather_type=latest.id_weather_type,
-                        reason=latest.reason,
-                        decided_at_utc=None if latest.decided_at is None else latest.decided_at.timestamp(),
-                    )
+                metrics.set_forecast(latest)
             if watcher is None:
                 return
             new = watcher.poll()

@@ -43,6 +43,17 @@ class ForecastDecision:
     fetched_at: dt.datetime | None = None  # when that forecast was fetched
     decided_at: dt.datetime | None = None
 
+    @property
+    def basis(self) -> Literal["forecast", "last-good", "fallback-charge", "fallback-no-charge"]:
+        """What the decision rests on, in a word: the forecast of the night, an earlier forecast
+        (``last-good``), or the configured policy (``fallback-charge``, ``fallback-no-charge``; the latter
+        also when ``last-good`` found no earlier forecast)."""
+        if not self.fallback_used:
+            return "forecast"
+        if self.data_update is not None:
+            return "last-good"
+        return "fallback-charge" if self.cloudy else "fallback-no-charge"
+
     def summary(self) -> dict[str, Any]:
         """The one-line answer of `vrfb-ems forecast`."""
         return {

@@ -2,27 +2,32 @@
 
 Every metric lives in a dedicated `CollectorRegistry` (no process-global state, so tests and the HIL run
 can hold several daemons in one process). Names follow the Prometheus conventions: base units (seconds,
-watts, ratio), ``_total`` on counters.
+watts, joules, ratio), counters named ``<what counted>_total`` (``cycles``, ``cycle_overruns``,
+``device_errors``, ``ramp_violations``, ``energy_joules``, ...), labels with a bounded set of values only
+(no free text, no dates: a decision's reason is on the page and in the log, its date a timestamp gauge).
+The ``_created`` series are off (`prometheus_client.disable_created_metrics`): a restart shows as a
+counter reset, which `rate()` and `increase()` handle.
 """
 
 from __future__ import annotations
 
-import datetime as dt
 import math
-import time
 from collections.abc import Iterable, Iterator
 from importlib import metadata
 from typing import TYPE_CHECKING, Final, Protocol
 
 import structlog
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, disable_created_metrics
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.exposition import choose_encoder
 from prometheus_client.registry import Collector
 
+from controller.daemon.energy import FLOWS, EnergyIntegrator
 from controller.decision import Mode, Reason
 
 if TYPE_CHECKING:
+    from config.schema import Config
+    from controller.daemon.forecast import ForecastDecision
     from controller.daemon.metrics.health import Health
     from controller.daemon.record import CycleRecord
 
@@ -49,6 +54,12 @@ CYCLE_BUCKETS_S: Final = (
 )
 MODES: Final = tuple(m.label for m in Mode)
 REASONS: Final = tuple(r.label for r in Reason)
+DEVICES: Final = ("pv-meter", "grid-meter", "inverter")  # the loop's device names (its fault names)
+# What a night-charge decision rests on (`ForecastDecision.basis`): the label of vrfb_ems_forecast_basis.
+FORECAST_BASES: Final = ("forecast", "last-good", "fallback-charge", "fallback-no-charge")
+
+# Process-wide in prometheus_client; no registry of this process wants them.
+disable_created_metrics()  # type: ignore[no-untyped-call]
 
 
 class TelemetryStats(Protocol):
@@ -92,6 +103,12 @@ class _OneHot:
         self._current: str | None = None
         for v in self._values:
             gauge.labels(v).set(0)
+
+    def clear(self) -> None:
+        """None of the values is current."""
+        if self._current is not None:
+            self._gauge.labels(self._current).set(0)
+        self._current = None
 
     def set(self, value: str) -> None:
         if value == self._current:
@@ -144,9 +161,16 @@ class HealthCollector(Collector):
 class Metrics:
     """The daemon's metrics, in their own registry (`registry`)."""
 
-    def __init__(self, registry: CollectorRegistry | None = None) -> None:
+    def __init__(
+        self,
+        registry: CollectorRegistry | None = None,
+        *,
+        period_s: float = 2.0,
+        devices: Iterable[str] = DEVICES,
+    ) -> None:
         r = self.registry = registry if registry is not None else CollectorRegistry(auto_describe=True)
         ns = NAMESPACE
+        self._energy = EnergyIntegrator(period_s)
         self.cycle_seconds = Histogram(
             "cycle_duration_seconds",
             "duration of one control cycle: read, decide, write",
@@ -161,6 +185,27 @@ class Metrics:
         self.device_errors = Counter(
             "device_errors", "device errors by device and kind", ["device", "kind"], namespace=ns, registry=r
         )
+        self.device_up = Gauge(
+            "device_up",
+            "1 while the device answered the last cycle's read (and took its write), 0 when it did not; "
+            "answers not trusted (frozen, implausible) count in device_errors_total",
+            ["device"],
+            namespace=ns,
+            registry=r,
+        )
+        self._devices = list(devices)
+        for d in self._devices:
+            self.device_up.labels(d).set(1)
+        self.energy = Counter(
+            "energy_joules",
+            "energy per flow, integrated over the cycles as vrfb-ems kpi integrates telemetry: pv "
+            "(generation), load, grid_import, grid_export, battery_charge, battery_discharge (AC side)",
+            ["flow"],
+            namespace=ns,
+            registry=r,
+        )
+        for flow in FLOWS.values():
+            self.energy.labels(flow)
         self.soc = Gauge(
             "soc_ratio", "battery state of charge [0..1]; NaN when missing", namespace=ns, registry=r
         )
@@ -186,21 +231,22 @@ class Metrics:
             REASONS,
         )
         self.ramp_violations = Counter(
-            "ramp_violations", "cycles whose raw PV ramp violated the limit", namespace=ns, registry=r
-        )
-        self.ramps_controlled = Counter(
-            "ramps_controlled",
-            "raw-PV violations the core commanded away (the paper's count: commands, not outcomes)",
+            "ramp_violations",
+            "cycles whose ramp violated the limit (paper Eq. 1 to the last cycle): series pv = the raw PV, "
+            "grid = the metered grid exchange, whatever the cause",
+            ["series"],
             namespace=ns,
             registry=r,
         )
-        self.grid_ramp_violations = Counter(
-            "grid_ramp_violations",
-            "cycles whose metered grid exchange ramp violated the limit, whatever the cause",
+        for series in ("pv", "grid"):
+            self.ramp_violations.labels(series)
+        self.ramp_violations_commanded = Counter(
+            "ramp_violations_commanded",
+            "raw-PV violations the core commanded away (the paper's CRR count: commands, not outcomes)",
             namespace=ns,
             registry=r,
         )
-        self.ramps_unseen_at_grid = Counter(
+        self.ramp_violations_unseen_at_grid = Counter(
             "ramp_violations_unseen_at_grid",
             "raw-PV violations at which the metered grid exchange stayed within the limit (outcome CRR)",
             namespace=ns,
@@ -212,24 +258,51 @@ class Metrics:
         )
         self.forecast_cloudy = Gauge(
             "forecast_cloudy",
-            "night-charge forecast decision in force: 1 cloudy (charge), 0 clear, -1 none",
+            "night-charge decision in force (the night the core is given): 1 cloudy (charge), 0 clear, "
+            "-1 none",
             namespace=ns,
             registry=r,
         )
         self.forecast_cloudy.set(-1)
         self.forecast_fallback_used = Gauge(
             "forecast_fallback_used",
-            "1 when the decision is the configured fallback",
+            "1 when the decision in force is the configured fallback, 0 when it rests on a forecast, -1 none",
             namespace=ns,
             registry=r,
         )
+        self.forecast_fallback_used.set(-1)
+        self._forecast_basis = _OneHot(
+            Gauge(
+                "forecast_basis",
+                "1 for what the decision in force rests on: forecast, last-good (an earlier forecast), "
+                "fallback-charge or fallback-no-charge (the configured policy, or no earlier forecast)",
+                ["basis"],
+                namespace=ns,
+                registry=r,
+            ),
+            FORECAST_BASES,
+        )
+        self.forecast_weather_type = Gauge(
+            "forecast_weather_type",
+            "IPMA idWeatherType the decision in force rests on; NaN when none",
+            namespace=ns,
+            registry=r,
+        )
+        self.forecast_weather_type.set(math.nan)
+        self.forecast_night_time = Gauge(
+            "forecast_night_timestamp_seconds",
+            "the decision time (UTC) that opens the night the decision in force is for; NaN when none",
+            namespace=ns,
+            registry=r,
+        )
+        self.forecast_night_time.set(math.nan)
         self.forecast_decision_time = Gauge(
             "forecast_decision_timestamp_seconds",
-            "when the forecast decision was made (UTC)",
+            "when the decision in force was made (UTC); NaN when none",
             namespace=ns,
             registry=r,
         )
-        self.forecast = Info("forecast", "the latest forecast decision", namespace=ns, registry=r)
+        self.forecast_decision_time.set(math.nan)
         self.config_reloads = Counter(
             "config_reloads",
             "live configuration edits, applied or refused",
@@ -247,7 +320,8 @@ class Metrics:
     # -- per cycle
 
     def record_cycle(self, row: CycleRecord) -> None:
-        """Everything one cycle row says: duration, overrun, powers, SOC, mode, reason, ramp flags."""
+        """Everything one cycle row says: duration, overrun, powers, SOC, mode, reason, ramp flags, the
+        devices that answered, the energy of the step this row ended."""
         if row.cycle_ms is not None and math.isfinite(row.cycle_ms):
             self.cycle_seconds.observe(row.cycle_ms / 1000.0)
         self.cycles.inc()
@@ -264,10 +338,40 @@ class Metrics:
         if row.reason is not None:
             self._reason.set(row.reason if isinstance(row.reason, str) else row.reason.label)
         if row.ramp_violation:
-            self.ramp_violations.inc()
+            self.ramp_violations.labels("pv").inc()
+            if not row.grid_ramp_violation and row.grid_w is not None:
+                self.ramp_violations_unseen_at_grid.inc()
+        if row.grid_ramp_violation:
+            self.ramp_violations.labels("grid").inc()
         if row.ramp_controlled:
-            self.ramps_controlled.inc()
+            self.ramp_violations_commanded.inc()
         self.forecast_cloudy.set(-1 if row.forecast_cloudy is None else int(row.forecast_cloudy))
+        self.set_devices_up(row.faults)
+        for flow, joules in self._energy.add(row.t_utc, row.pv_w, row.load_w, row.battery_w).items():
+            if joules > 0:
+                self.energy.labels(flow).inc(joules)
+
+    def set_devices_up(self, faults: Iterable[str]) -> None:
+        """Each device down whose read or write failed this cycle (its bare name, or ``<name>-write``)."""
+        down = {f.removesuffix("-write") for f in faults if f and ":" not in f}
+        for device in down - set(self._devices):
+            self._devices.append(device)
+        for device in self._devices:
+            self.device_up.labels(device).set(0 if device in down else 1)
+
+    def apply_config(self, config: Config) -> None:
+        """A live edit: the strategy in force, and the control period (the step counted across a gap)."""
+        self.set_strategy(config.setpoints.strategy.value)
+        self._energy.period_s = config.setpoints.control_period_s
+
+    def energy_totals_j(self) -> dict[str, float]:
+        """The energy counters as a scrape shows them: flow -> joules."""
+        return {
+            flow: float(
+                self.registry.get_sample_value(f"{NAMESPACE}_energy_joules_total", {"flow": flow}) or 0.0
+            )
+            for flow in FLOWS.values()
+        }
 
     def observe_cycle(self, duration_s: float, *, overrun: bool = False) -> None:
         """Only the timing of a cycle (when no row is recorded)."""
@@ -307,27 +411,24 @@ class Metrics:
     def set_strategy(self, strategy: str) -> None:
         self._strategy.set(str(strategy))
 
-    def set_forecast(
-        self,
-        *,
-        date: dt.date | str | None,
-        cloudy: bool | None,
-        fallback_used: bool,
-        id_weather_type: int | None = None,
-        reason: str = "",
-        decided_at_utc: float | None = None,
-    ) -> None:
-        """The latest night-charge decision: the local date it is for and what was decided."""
-        self.forecast_cloudy.set(-1 if cloudy is None else int(cloudy))
-        self.forecast_fallback_used.set(int(fallback_used))
-        self.forecast_decision_time.set(time.time() if decided_at_utc is None else decided_at_utc)
-        self.forecast.info(
-            {
-                "date": "" if date is None else str(date),
-                "id_weather_type": "" if id_weather_type is None else str(id_weather_type),
-                "reason": reason,
-            }
-        )
+    def set_forecast(self, decision: ForecastDecision | None, night_utc: float | None = None) -> None:
+        """The night-charge decision in force (None: not decided yet), and the instant [s UTC] of the
+        decision time that opens its night."""
+        if decision is None:
+            self.forecast_cloudy.set(-1)
+            self.forecast_fallback_used.set(-1)
+            self._forecast_basis.clear()
+            for gauge in (self.forecast_weather_type, self.forecast_night_time, self.forecast_decision_time):
+                gauge.set(math.nan)
+            return
+        self.forecast_cloudy.set(int(decision.cloudy))
+        self.forecast_fallback_used.set(int(decision.fallback_used))
+        self._forecast_basis.set(decision.basis)
+        wt = decision.id_weather_type
+        self.forecast_weather_type.set(math.nan if wt is None else float(wt))
+        self.forecast_night_time.set(math.nan if night_utc is None else night_utc)
+        decided = decision.decided_at
+        self.forecast_decision_time.set(math.nan if decided is None else decided.timestamp())
 
     def bind_telemetry(self, stats: TelemetryStats) -> None:
         """Export the writer's queue length, dropped and written rows, read at scrape time."""

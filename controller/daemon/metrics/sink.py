@@ -19,8 +19,8 @@ log = structlog.get_logger("vrfb_ems.metrics")
 class MetricsSink:
     """The control loop's `Sink` (``cycle(record, decision)``) over `Metrics` and `Health`.
 
-    Per cycle: `Metrics.record_cycle`, the device errors (`device_error_kinds`), the forecast decision in
-    force, and `Health.cycle_done` on the health's own clock. Only in-memory updates: no I/O.
+    Per cycle: `Metrics.record_cycle` (powers, modes, ramps, devices up, energy), the device errors
+    (`device_error_kinds`), and `Health.cycle_done` on the health's own clock. Only in-memory updates.
     """
 
     def __init__(self, metrics: Metrics, health: Health) -> None:
@@ -28,10 +28,6 @@ class MetricsSink:
 
     def cycle(self, record: CycleRecord, decision: Decision) -> None:
         self.metrics.record_cycle(record)
-        if record.grid_ramp_violation:
-            self.metrics.grid_ramp_violations.inc()
-        elif record.ramp_violation and record.grid_w is not None:
-            self.metrics.ramps_unseen_at_grid.inc()
         for device, kind in device_error_kinds(record.faults):
             self.metrics.device_error(device, kind)
         self.health.cycle_done(faults=record.faults)
