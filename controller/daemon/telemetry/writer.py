@@ -301,7 +301,7 @@ class TelemetryWriter:
                 due = self._due(now, pending)
                 if due <= now:
                     return True
-                self._cond.wait(due - now)
+                self._cond.wait(None if math.isinf(due) else due - now)  # inf: until notified
 
     def _due(self, now: float, pending: bool) -> float:
         urgent = self._stop or self._flush_waiters > 0
