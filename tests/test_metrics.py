@@ -140,7 +140,6 @@ def test_a_scrape_shows_cycle_times_overruns_powers_soc_mode_and_errors(
     assert value(s, "vrfb_ems_ramp_violations_commanded_total") == 1
     assert value(s, "vrfb_ems_ramp_violations_unseen_at_grid_total") == 1  # the grid stayed within
     assert value(s, "vrfb_ems_ramp_violations_total", series="grid") == 0
-    assert value(s, "vrfb_ems_forecast_cloudy") == 1
     assert value(s, "vrfb_ems_device_up", device="pv-meter") == 0  # it did not answer the last cycle
     assert value(s, "vrfb_ems_device_up", device="inverter") == 0  # its write failed
     assert value(s, "vrfb_ems_device_up", device="grid-meter") == 1

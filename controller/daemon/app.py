@@ -34,7 +34,7 @@ import structlog
 from config import Config, ConfigError, load_config
 from controller.daemon.clock import AcceleratedClock, Clock, PlantSteppedClock, SystemClock
 from controller.daemon.config_watch import ConfigWatcher
-from controller.daemon.forecast import ForecastDecision, ForecastService
+from controller.daemon.forecast import ForecastService
 from controller.daemon.live_config import LiveConfig
 from controller.daemon.loop import ControlLoop, Sink
 from controller.daemon.record import CycleRecord
@@ -194,6 +194,7 @@ class Daemon:
             max_age_for_period,
             start_metrics_server,
         )
+        from controller.daemon.page import make_page
         from controller.daemon.systemd import Notifier, SystemdSink, WatchdogPacer, watchdog_interval_s
         from controller.daemon.telemetry import TelemetrySink, TelemetryWriter
 
@@ -215,18 +216,21 @@ class Daemon:
         metrics.bind_telemetry(writer)
         health = Health(max_age_for_period(cfg.setpoints.control_period_s))
         metrics.bind_health(health)
-        server = start_metrics_server(cfg.observability, metrics, health)
+        forecast = ForecastService(cfg, data_dir=self.data_dir, clock=self.utc_now)
+        page = make_page(cfg, writer.path, forecast, metrics, health)  # the live page at / of the endpoint
+        self._closers.append(page.close)
+        server = start_metrics_server(cfg.observability, metrics, health, page.routes)
         if server is not None:
             self._closers.append(server.close)
             log.info("metrics_serving", url=server.url)
 
         pv_meter, grid_meter, inverter = self._devices()
-        forecast = ForecastService(cfg, data_dir=self.data_dir, clock=self.utc_now)
         watcher = ConfigWatcher(self.config_path, cfg) if self.config_path else None
         sinks: list[Sink] = [
             TelemetrySink(writer),
             MetricsSink(metrics, health),
             SystemdSink(notifier, WatchdogPacer(notifier, watchdog_interval_s())),
+            page.view,  # the state in force, and the decision in force on /metrics
         ]
         if self.options.until_utc is not None:
             sinks.append(_StopAt(self.options.until_utc, self.stop))
@@ -237,13 +241,9 @@ class Daemon:
         live.subscribe("forecast", lambda old, new: forecast.update_setpoints(new.setpoints))
         live.subscribe("telemetry", lambda old, new: writer.apply_config(new))
         live.subscribe("metrics", lambda old, new: metrics.apply_config(new))
-        published: list[ForecastDecision | None] = [None]
+        live.subscribe("page", lambda old, new: page.apply_config(new))
 
         def before_cycle() -> None:
-            latest = forecast.latest
-            if latest is not published[0]:  # a new decision (the job ran): show it on /metrics
-                published[0] = latest
-                metrics.set_forecast(latest)
             if watcher is None:
                 return
             new = watcher.poll()

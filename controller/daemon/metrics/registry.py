@@ -321,7 +321,8 @@ class Metrics:
 
     def record_cycle(self, row: CycleRecord) -> None:
         """Everything one cycle row says: duration, overrun, powers, SOC, mode, reason, ramp flags, the
-        devices that answered, the energy of the step this row ended."""
+        devices that answered, the energy of the step this row ended. (The forecast gauges follow the
+        decision in force, `set_forecast`, which `controller.daemon.page.LiveView` tracks.)"""
         if row.cycle_ms is not None and math.isfinite(row.cycle_ms):
             self.cycle_seconds.observe(row.cycle_ms / 1000.0)
         self.cycles.inc()
@@ -345,7 +346,6 @@ class Metrics:
             self.ramp_violations.labels("grid").inc()
         if row.ramp_controlled:
             self.ramp_violations_commanded.inc()
-        self.forecast_cloudy.set(-1 if row.forecast_cloudy is None else int(row.forecast_cloudy))
         self.set_devices_up(row.faults)
         for flow, joules in self._energy.add(row.t_utc, row.pv_w, row.load_w, row.battery_w).items():
             if joules > 0:

@@ -1,14 +1,25 @@
-"""The /metrics and /healthz HTTP endpoint: a threading HTTP server that only reads (I/O, threads)."""
+"""The daemon's HTTP endpoint: /metrics, /healthz and the live page's paths, served by a threading HTTP
+server that only reads (I/O, threads).
+
+Read-only: GET and HEAD, anything else is 405. Bounded: at most `MAX_CLIENTS` requests at once (more are
+closed at once), a client that stalls is dropped after `_Handler.timeout`. Guarded: with a token
+configured every request needs it (``Authorization: Bearer <token>``, or ``?token=`` for a browser); without
+one (loopback only, `config.schema.Observability`) the ``Host`` header must name this machine, so a web
+page elsewhere cannot read the endpoint through a DNS name rebound to 127.0.0.1.
+"""
 
 from __future__ import annotations
 
 import gzip
+import hmac
 import json
 import socket
 import threading
+from collections.abc import Iterable
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
+from urllib.parse import parse_qs, urlsplit
 
 import structlog
 from prometheus_client.exposition import gzip_accepted
@@ -21,17 +32,75 @@ if TYPE_CHECKING:
 
 log = structlog.get_logger("vrfb_ems.metrics")
 
+MAX_CLIENTS = 16  # requests served at once; a browser tab polls one at a time
+GZIP_MIN_BYTES = 1024
+LOCAL_HOSTS = frozenset({"127.0.0.1", "localhost", "::1"})
+
+
+class Answer(Protocol):
+    """One answer of the page's routes (`controller.daemon.page.routes.Response`)."""
+
+    @property
+    def status(self) -> int: ...
+    @property
+    def body(self) -> bytes: ...
+    @property
+    def content_type(self) -> str: ...
+
+
+class Routes(Protocol):
+    """More paths on the endpoint (the live page): an answer, or None for a path that is not theirs."""
+
+    def handle(self, path: str) -> Answer | None: ...
+
 
 class _Server(ThreadingHTTPServer):
     daemon_threads = True
     allow_reuse_address = True
 
-    def __init__(self, address: tuple[str, int], metrics: Metrics, health: Health) -> None:
+    def __init__(
+        self,
+        address: tuple[str, int],
+        metrics: Metrics,
+        health: Health,
+        routes: Routes | None,
+        token: str | None,
+        hosts: Iterable[str],
+    ) -> None:
         self.metrics = metrics
         self.health = health
+        self.routes = routes
+        self.token = None if token is None else token.encode()
+        self.hosts = frozenset(h.lower() for h in hosts)
+        self._active = 0
+        self._active_lock = threading.Lock()
         if ":" in address[0]:
             self.address_family = socket.AF_INET6
         super().__init__(address, _Handler)
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        with self._active_lock:
+            busy = self._active >= MAX_CLIENTS
+            if not busy:
+                self._active += 1
+        if busy:  # bounded: no thread for a client beyond the limit
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self._done()
+            raise
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._done()
+
+    def _done(self) -> None:
+        with self._active_lock:
+            self._active -= 1
 
 
 class _Handler(BaseHTTPRequestHandler):
@@ -45,33 +114,94 @@ class _Handler(BaseHTTPRequestHandler):
     def do_HEAD(self) -> None:
         self._respond(head=True)
 
+    def _refuse_method(self) -> None:
+        self._send(
+            HTTPStatus.METHOD_NOT_ALLOWED, b"read-only: GET or HEAD\n", _TEXT, False, allow="GET, HEAD"
+        )
+
+    do_POST = do_PUT = do_DELETE = do_PATCH = do_OPTIONS = _refuse_method
+
     def _respond(self, *, head: bool) -> None:
-        path = self.path.split("?", 1)[0]
+        url = urlsplit(self.path)
+        path = url.path
+        refusal = self._refusal(url.query)
+        if refusal is not None:
+            code, text = refusal
+            challenge = "Bearer" if code == HTTPStatus.UNAUTHORIZED else None
+            self._send(code, text.encode(), _TEXT, head, www_authenticate=challenge)
+            return
         if path == "/metrics":
             body, content_type = self.server.metrics.exposition(self.headers.get("Accept", ""))
-            encoding = None
-            if gzip_accepted(self.headers.get("Accept-Encoding", "")):
-                body, encoding = gzip.compress(body), "gzip"
-            self._send(HTTPStatus.OK, body, content_type, head, encoding)
+            self._send(HTTPStatus.OK, body, content_type, head, compress=True)
         elif path == "/healthz":
             code, report = self.server.health.report()
             body = (json.dumps(report) + "\n").encode()
             self._send(code, body, "application/json", head)
+        elif (answer := self._route(path)) is not None:
+            self._send(answer.status, answer.body, answer.content_type, head, compress=True)
         elif path == "/":
-            body = b"vrfb-ems: /metrics /healthz\n"
-            self._send(HTTPStatus.OK, body, "text/plain; charset=utf-8", head)
+            self._send(HTTPStatus.OK, b"vrfb-ems: /metrics /healthz\n", _TEXT, head)
         else:
-            self._send(HTTPStatus.NOT_FOUND, b"not found\n", "text/plain; charset=utf-8", head)
+            self._send(HTTPStatus.NOT_FOUND, b"not found\n", _TEXT, head)
+
+    def _route(self, path: str) -> Answer | None:
+        routes = self.server.routes
+        if routes is None:
+            return None
+        try:
+            return routes.handle(path)
+        except Exception as exc:  # a bug in a page route is a 500, never a dead endpoint
+            log.error("http_route_failed", path=path, error=f"{type(exc).__name__}: {exc}")
+            body = b'{"error":"internal error"}\n'
+            return _Answer(int(HTTPStatus.INTERNAL_SERVER_ERROR), body, "application/json")
+
+    def _refusal(self, query: str) -> tuple[int, str] | None:
+        """Why this request is refused (status, text), or None."""
+        token = self.server.token
+        if token is not None:
+            given = self.headers.get("Authorization", "")
+            offered = given[7:].strip() if given[:7].lower() == "bearer " else ""
+            if not offered:
+                offered = (parse_qs(query).get("token") or [""])[0]
+            if not hmac.compare_digest(offered.encode(), token):
+                return HTTPStatus.UNAUTHORIZED, "a token is needed: Authorization: Bearer <token>\n"
+            return None
+        host = _host_name(self.headers.get("Host", ""))
+        if host not in self.server.hosts:
+            return HTTPStatus.MISDIRECTED_REQUEST, "unknown Host: use the address the daemon is bound to\n"
+        return None
 
     def _send(
-        self, code: int, body: bytes, content_type: str, head: bool, encoding: str | None = None
+        self,
+        code: int,
+        body: bytes,
+        content_type: str,
+        head: bool,
+        encoding: str | None = None,
+        *,
+        compress: bool = False,
+        allow: str | None = None,
+        www_authenticate: str | None = None,
     ) -> None:
+        if (
+            compress
+            and len(body) >= GZIP_MIN_BYTES
+            and gzip_accepted(self.headers.get("Accept-Encoding", ""))
+        ):
+            body, encoding = gzip.compress(body, compresslevel=5), "gzip"
         self.send_response(code)
         self.send_header("Content-Type", content_type)
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Content-Type-Options", "nosniff")
+        if content_type.startswith("text/html"):
+            self.send_header("Content-Security-Policy", "default-src 'self'; frame-ancestors 'none'")
         if encoding:
             self.send_header("Content-Encoding", encoding)
+        if allow:
+            self.send_header("Allow", allow)
+        if www_authenticate:
+            self.send_header("WWW-Authenticate", www_authenticate)
         self.end_headers()
         if not head:
             self.wfile.write(body)
@@ -81,6 +211,22 @@ class _Handler(BaseHTTPRequestHandler):
 
     def log_error(self, format: str, *args: Any) -> None:
         log.debug("metrics http error", client=self.client_address[0], message=format % args)
+
+
+_TEXT = "text/plain; charset=utf-8"
+
+
+class _Answer:
+    def __init__(self, status: int, body: bytes, content_type: str) -> None:
+        self.status, self.body, self.content_type = status, body, content_type
+
+
+def _host_name(header: str) -> str:
+    """The host of a Host header, without its port: ``[::1]:9108`` -> ``::1``."""
+    host = header.strip().lower()
+    if host.startswith("["):
+        return host[1 : host.find("]")] if "]" in host else host
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
 
 
 class MetricsServer:
@@ -95,11 +241,25 @@ class MetricsServer:
     port : int
         TCP port; 0 here takes a free port (tests). The configuration's 0 = off is handled by
         `start_metrics_server`.
+    routes : Routes, optional
+        More paths: the live page (`controller.daemon.page.PageRoutes`).
+    token : str, optional
+        Needed by every request when given.
     """
 
-    def __init__(self, metrics: Metrics, health: Health, host: str = "127.0.0.1", port: int = 9108) -> None:
+    def __init__(
+        self,
+        metrics: Metrics,
+        health: Health,
+        host: str = "127.0.0.1",
+        port: int = 9108,
+        *,
+        routes: Routes | None = None,
+        token: str | None = None,
+    ) -> None:
         self._metrics, self._health = metrics, health
         self._host, self._port = host, port
+        self._routes, self._token = routes, token
         self._server: _Server | None = None
         self._thread: threading.Thread | None = None
 
@@ -108,7 +268,10 @@ class MetricsServer:
         if self._server is not None:
             return self
         try:
-            self._server = _Server((self._host, self._port), self._metrics, self._health)
+            hosts = {*LOCAL_HOSTS, self._host.strip("[]")}
+            self._server = _Server(
+                (self._host, self._port), self._metrics, self._health, self._routes, self._token, hosts
+            )
         except OSError as exc:
             raise OSError(
                 exc.errno, f"cannot serve /metrics on {self._host} port {self._port}: {exc.strerror or exc}"
@@ -156,8 +319,14 @@ class MetricsServer:
         self.close()
 
 
-def start_metrics_server(config: Observability, metrics: Metrics, health: Health) -> MetricsServer | None:
+def start_metrics_server(
+    config: Observability, metrics: Metrics, health: Health, routes: Routes | None = None
+) -> MetricsServer | None:
     """The endpoint of the configuration, started; None when ``metrics_port`` is 0 (off)."""
     if config.metrics_port == 0:
         return None
-    return MetricsServer(metrics, health, config.metrics_host, config.metrics_port).start()
+    token = None if config.token is None else config.token.get_secret_value()
+    server = MetricsServer(
+        metrics, health, config.metrics_host, config.metrics_port, routes=routes, token=token
+    )
+    return server.start()
