@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from config import Strategy
 from controller.daemon.telemetry import read_cycles
 from simulator.hil import HilSpec, run_hil
@@ -40,6 +42,7 @@ def test_stepped_half_hour_matches_the_simulation(tmp_path: Path) -> None:
     assert result["crr_hil"] is not None and result["crr_sim"] is not None
     assert abs(result["crr_hil"] - result["crr_sim"]) <= 0.03
     assert result["faults"] == {}, "a steady, healthy plant shows no fault"
+    assert result["energy_counters_max_rel_diff"] < 0.005, "the counters' kWh are the telemetry's"
 
     rows = read_cycles(out / "telemetry.sqlite")
     assert len(rows["t_utc"]) == 900
@@ -91,3 +94,37 @@ def test_hil_command_refuses_a_window_shorter_than_two_periods(tmp_path: Path) -
 
     assert proc.returncode == 2
     assert "shorter than two control periods" in proc.stderr
+
+
+def log_events(path: Path, name: str) -> list[dict[str, object]]:
+    out = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.startswith("{") and f'"event": "{name}"' in line:
+            out.append(json.loads(line))
+    return out
+
+
+def test_a_night_charge_to_its_target_is_logged_and_the_energy_counters_match_the_telemetry(
+    tmp_path: Path,
+) -> None:
+    """The operator's lines of a night (start, end, the summary of the day so far at the stop) and the
+    energy counters against the telemetry's totals."""
+    config = tmp_path / "site.yaml"
+    config.write_text("battery:\n  initial_soc: 0.485\n", encoding="utf-8")  # near the 50 % target
+    start = dt.datetime(2018, 1, 3, 1, 50, tzinfo=dt.UTC)  # the cloudy 3 January
+    out = tmp_path / "night"
+    result = run_hil(HilSpec(str(config), "stepped", Strategy.SCM_RR_WF, start, 1.2, out))
+
+    log = out / "daemon.log"
+    [started] = log_events(log, "night_charge_started")
+    [ended] = log_events(log, "night_charge_ended")
+    [summary] = log_events(log, "daily_summary")
+    assert started["at_utc"] == "2018-01-03T02:00:00Z" and started["armed_by"] == "forecast"
+    assert ended["why"] == "target-reached" and ended["soc_after"] == 0.5
+    assert 0.5 < float(ended["charged_kwh"]) < 3.0  # type: ignore[arg-type]
+    assert summary["complete"] is False and summary["cycles"] == result["cycles"] == 2160
+    kpis = json.loads((out / "kpis.json").read_text(encoding="utf-8"))["scm-rr-wf"]
+    assert summary["energy_kwh"]["grid_import"] == round(kpis["energy_wh"]["E_from_grid"] / 1000, 3)  # type: ignore[index]
+    assert result["energy_counters_max_rel_diff"] < 0.005
+    counters, telemetry = result["energy_counters_kwh"], result["energy_telemetry_kwh"]
+    assert counters["battery_charge"] == pytest.approx(telemetry["battery_charge"], rel=0.005)

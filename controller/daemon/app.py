@@ -186,6 +186,7 @@ class Daemon:
                     await result
 
     async def _run(self) -> int:
+        from controller.daemon.events import EventLog
         from controller.daemon.lock import DataDirLock
         from controller.daemon.metrics import (
             Health,
@@ -225,12 +226,14 @@ class Daemon:
             log.info("metrics_serving", url=server.url)
 
         pv_meter, grid_meter, inverter = self._devices()
+        events = EventLog(cfg)
         watcher = ConfigWatcher(self.config_path, cfg) if self.config_path else None
         sinks: list[Sink] = [
             TelemetrySink(writer),
             MetricsSink(metrics, health),
             SystemdSink(notifier, WatchdogPacer(notifier, watchdog_interval_s())),
             page.view,  # the state in force, and the decision in force on /metrics
+            events,  # night charge, mode changes, the daily summary in the log
         ]
         if self.options.until_utc is not None:
             sinks.append(_StopAt(self.options.until_utc, self.stop))
@@ -242,6 +245,7 @@ class Daemon:
         live.subscribe("telemetry", lambda old, new: writer.apply_config(new))
         live.subscribe("metrics", lambda old, new: metrics.apply_config(new))
         live.subscribe("page", lambda old, new: page.apply_config(new))
+        live.subscribe("events", lambda old, new: events.apply_config(new))
 
         def before_cycle() -> None:
             if watcher is None:
@@ -306,7 +310,10 @@ class Daemon:
                 scheduler.shutdown(wait=False)
             await self._cancel_background()
             await self._shutdown(loop)
-            self._write_summary(loop)
+            with contextlib.suppress(Exception):  # the day so far, a night charge cut short, the last step
+                events.close()
+                metrics.finish_energy()
+            self._write_summary(loop, metrics.energy_totals_j())
             for device in (pv_meter, grid_meter, inverter):
                 with contextlib.suppress(Exception):
                     await device.close()
@@ -410,12 +417,13 @@ class Daemon:
         except Exception as exc:  # the inverter reverts to 0 W on its own after its timeout
             log.error("shutdown_setpoint_failed", power_w=watts, error=f"{type(exc).__name__}: {exc}")
 
-    def _write_summary(self, loop: ControlLoop) -> None:
+    def _write_summary(self, loop: ControlLoop, energy_j: dict[str, float]) -> None:
         summary = {
             "cycles": loop.stats.cycles,
             "overruns": loop.stats.overruns,
             "faults": loop.stats.faults,
             "last_cycle_ms": round(loop.stats.last_cycle_ms, 3),
+            "energy_j": energy_j,  # the vrfb_ems_energy_joules_total counters at the stop
         }
         with contextlib.suppress(OSError):
             (self.data_dir / SUMMARY_FILE).write_text(json.dumps(summary) + "\n", encoding="utf-8")

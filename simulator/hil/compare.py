@@ -124,6 +124,34 @@ def hil_vs_sim(run: RunRecord, sim: Simulated, rests: list[float], expected_cycl
         "ramps_hil": {d: hil_kpis[d].get("ramps") for d in HIL_RAMP_DEFINITIONS},
         "ramps_sim": {d: sim_kpis[d].get("ramps") for d in HIL_RAMP_DEFINITIONS},
         "faults": summary.get("faults", {}),
+        **energy_counters_vs_telemetry(summary.get("energy_j"), hil_kpis["paper"].get("energy_wh") or {}),
+    }
+
+
+# The daemon's energy counters (vrfb_ems_energy_joules_total{flow}) and the telemetry's energy totals.
+_COUNTER_FLOWS = {"pv": "E_pv", "load": "E_load", "grid_import": "E_from_grid", "grid_export": "E_to_grid",
+                  "battery_charge": "E_to_battery", "battery_discharge": "E_from_battery"}  # fmt: skip
+
+
+def energy_counters_vs_telemetry(
+    energy_j: dict[str, float] | None, energy_wh: dict[str, Any]
+) -> dict[str, Any]:
+    """The daemon's energy counters at its stop (run-summary.json) against the telemetry's energy totals
+    (`vrfb-ems kpi`) per flow [kWh], and the largest relative difference of a flow [-]. The counters count
+    a cycle once the next one has started, so they lack the last cycle's step: one step of a run."""
+    if not energy_j:
+        return {
+            "energy_counters_kwh": None,
+            "energy_telemetry_kwh": None,
+            "energy_counters_max_rel_diff": None,
+        }
+    counters = {flow: float(energy_j.get(flow, 0.0)) / 3.6e6 for flow in _COUNTER_FLOWS}
+    telemetry = {flow: float(energy_wh.get(name) or 0.0) / 1000.0 for flow, name in _COUNTER_FLOWS.items()}
+    diffs = [abs(counters[f] - telemetry[f]) / telemetry[f] for f in _COUNTER_FLOWS if telemetry[f] > 0.01]
+    return {
+        "energy_counters_kwh": {f: round(v, 4) for f, v in counters.items()},
+        "energy_telemetry_kwh": {f: round(v, 4) for f, v in telemetry.items()},
+        "energy_counters_max_rel_diff": round(max(diffs), 6) if diffs else None,
     }
 
 
@@ -151,5 +179,15 @@ def format_result(r: dict[str, Any]) -> str:
             f"60 s interval averages {hil['interval-average']} vs {sim['interval-average']}",
             f"CRR (raw-PV violations the grid did not see): HIL {pct(r['crr_hil'])}, "
             f"simulation {pct(r['crr_sim'])}",
+            _energy_line(r),
         ]
     )
+
+
+def _energy_line(r: dict[str, Any]) -> str:
+    counters, diff = r.get("energy_counters_kwh"), r.get("energy_counters_max_rel_diff")
+    if not counters:
+        return "energy counters: not in the daemon's run summary"
+    flows = ", ".join(f"{flow} {kwh:.3f}" for flow, kwh in counters.items())
+    shown = "n/a" if diff is None else f"{100.0 * diff:.3f} %"
+    return f"energy counters [kWh]: {flows}; largest difference from the telemetry {shown}"

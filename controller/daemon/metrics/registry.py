@@ -364,6 +364,12 @@ class Metrics:
         self.set_strategy(config.setpoints.strategy.value)
         self._energy.period_s = config.setpoints.control_period_s
 
+    def finish_energy(self) -> None:
+        """The run ends: count the last cycle's step, one nominal period (as the telemetry counts it)."""
+        for flow, joules in self._energy.finish().items():
+            if joules > 0:
+                self.energy.labels(flow).inc(joules)
+
     def energy_totals_j(self) -> dict[str, float]:
         """The energy counters as a scrape shows them: flow -> joules."""
         return {
