@@ -1,4 +1,5 @@
-"""The daemon's commands: `run`, `check-config`, `forecast`, `kpi` (argument parsing and printing).
+"""The daemon's commands: `run`, `check-config`, `forecast`, `kpi`, `status` (argument parsing and
+printing).
 
 They import no part of the simulator: a daemon-only install runs them. Each handler takes the parsed
 arguments and returns the exit code; a problem with what the user gave is a `UserError` (one line).
@@ -71,6 +72,38 @@ def register(sub: Any) -> None:
         "--to", dest="to_iso", type=cliargs.instant("--to"), metavar="ISO", help="window end (excluded)"
     )
     p.set_defaults(handler=kpi)
+
+    p = sub.add_parser(
+        "status",
+        help="the state in force from the running daemon (its HTTP endpoint)",
+        description="Ask the running daemon for the state in force: health, mode, SOC, the last cycle, the "
+        "night-charge decision in force, the devices, uptime.",
+        epilog="Exit codes: 0 healthy; 1 the daemon answers but is not healthy (starting, stale, degraded); "
+        "3 no usable answer within --timeout (not running, endpoint off, refused); 2 bad input.",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="site configuration YAML: where the endpoint is (observability.metrics_host/metrics_port) and "
+        "its token (default: embedded defaults, http://127.0.0.1:9108)",
+    )
+    p.add_argument(
+        "--url", metavar="URL", help="the endpoint, e.g. http://127.0.0.1:9108 (overrides --config)"
+    )
+    p.add_argument(
+        "--timeout",
+        type=cliargs.positive("seconds", 600.0),
+        default=5.0,
+        metavar="S",
+        help="deadline for the whole request [s] (default: 5)",
+    )
+    p.add_argument("--json", action="store_true", help="print the daemon's JSON instead of the summary")
+    p.add_argument(
+        "--show-config",
+        action="store_true",
+        help="also print the configuration in force (JSON, secrets masked)",
+    )
+    p.set_defaults(handler=status)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -156,6 +189,42 @@ def kpi(args: argparse.Namespace) -> int:
     print(format_kpis(result, str(args.db)), file=sys.stderr)
     print(json.dumps(result, allow_nan=False, ensure_ascii=False, separators=(",", ":")))
     return 0
+
+
+STATUS_UNREACHABLE = 3
+
+
+def status(args: argparse.Namespace) -> int:
+    """The state in force from the running daemon; exit 0 healthy, 1 unhealthy, 3 unreachable."""
+    from config import ConfigError, load_config
+    from controller.daemon.page.client import Unreachable, fetch, format_status
+
+    with as_user_error(ConfigError):
+        config = load_config(args.config)
+    obs = config.observability
+    token = None if obs.token is None else obs.token.get_secret_value()
+    url = args.url
+    if url is None:
+        if obs.metrics_port == 0:
+            raise UserError("the daemon's HTTP endpoint is off (observability.metrics_port: 0)", exit_code=2)
+        host = obs.metrics_host.strip("[]")
+        if host in ("", "0.0.0.0", "::"):  # bound to every interface: ask through loopback
+            host = "::1" if host == "::" else "127.0.0.1"
+        url = f"http://[{host}]:{obs.metrics_port}" if ":" in host else f"http://{host}:{obs.metrics_port}"
+    url = url.rstrip("/")
+    try:
+        state = fetch(url, "/api/status", token=token, timeout_s=args.timeout)
+        shown = fetch(url, "/api/config", token=token, timeout_s=args.timeout) if args.show_config else None
+    except Unreachable as exc:
+        print(f"vrfb-ems status: unreachable: {exc}", file=sys.stderr)
+        return STATUS_UNREACHABLE
+    if args.json:
+        print(json.dumps(state.doc, ensure_ascii=False))
+    else:
+        print(format_status(url, state))
+    if shown is not None:
+        print(json.dumps(shown.doc, indent=2, ensure_ascii=False))
+    return 0 if state.healthy else 1
 
 
 def _first_error(exc: ValueError) -> str:
