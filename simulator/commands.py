@@ -1,4 +1,8 @@
-"""The simulator's commands: `simulate`, `ramps`, `plant`, `plant-fault`, `hil`, `demo`.
+"""The simulator's commands: `simulate`, `ramps`, `report`, `plant`, `plant-fault`, `hil`, `demo`.
+
+`report` reads the daemon's telemetry (`controller.daemon.telemetry`) but draws with the simulation stack's
+matplotlib: it lives here, so that the daemon's install stays without it (a daemon-only install answers
+``vrfb-ems report`` with the extra to install); the live page draws today's curves without it.
 
 Registered with `vrfb-ems` through the entry-point group ``vrfb_ems.commands`` (pyproject.toml), so the
 daemon's command line never imports the simulator. This module imports nothing heavy: the handlers
@@ -26,25 +30,38 @@ def register(sub: Any) -> None:
     """Add the simulator's commands to the `vrfb-ems` sub-parsers."""
     p = sub.add_parser("simulate", help="offline simulation of the strategies; KPI table, kpis.json, plots")
     _profile_args(p)
-    p.add_argument("--load", metavar="FILE", help="load CSV (default: the standard profile)")
-    p.add_argument("--load-column", metavar="COL", help="value column of the load CSV")
+    p.add_argument("--load", metavar="FILE", help="load CSV (default: the standard BTN B profile)")
+    p.add_argument(
+        "--load-column",
+        metavar="COL",
+        help="value column of the load CSV (default: its only value column, or one named like a load)",
+    )
     p.add_argument(
         "--annual-load-kwh",
         type=cliargs.positive("kWh", 1e8),
         metavar="N",
-        help="scale the standard load profile",
+        help="scale the standard load profile to this yearly consumption [kWh] (default: the profile's own)",
     )
-    p.add_argument("--weather", metavar="FILE|oracle", help="per-day idWeatherType CSV, or 'oracle'")
     p.add_argument(
-        "--strategy", default="scm,scm-rr,scm-rr-wf", help="comma-separated strategies (default: all three)"
+        "--weather",
+        metavar="FILE|oracle",
+        help="per-day IPMA idWeatherType CSV, or oracle: the clear-sky index of each day's own PV (default: "
+        "the demo week's file with the demo PV, else oracle)",
+    )
+    p.add_argument(
+        "--strategy",
+        default="scm,scm-rr,scm-rr-wf",
+        metavar="S[,S...]",
+        help="comma-separated strategies among scm, scm-rr, scm-rr-wf (default: all three, "
+        "scm,scm-rr,scm-rr-wf)",
     )
     p.add_argument(
         "--timeseries",
         choices=["parquet", "csv", "none"],
         default="parquet",
-        help="per-step output (default: parquet)",
+        help="per-step output: parquet, csv or none (default: parquet)",
     )
-    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots (default: write them)")
     p.add_argument(
         "--response",
         choices=["lagged", "ideal"],
@@ -55,14 +72,61 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--ramp-method",
         metavar="limiter,paper",
-        help="ramp control of the ramp strategies (default: setpoints.ramp_control.method); two methods "
-        "run side by side",
+        help="ramp control of the ramp strategies: limiter, paper, or both comma-separated to run side by "
+        "side (default: setpoints.ramp_control.method of the configuration, limiter)",
     )
     p.set_defaults(handler=simulate)
 
     p = sub.add_parser("ramps", help="ramp-rate study of a PV profile (Table 1, Fig. 4b)")
     _profile_args(p)
     p.set_defaults(handler=ramps)
+
+    p = sub.add_parser(
+        "report",
+        help="the simulator's plots and KPI table for the daemon's telemetry, and the rows",
+        description="Plots (SOC, PV vs delivered vs grid with the ramp events, KPI bars), the KPI table of "
+        "vrfb-ems kpi and the paper-style table, kpis.json and the rows, for a window of the daemon's "
+        "telemetry. Periods longer than --daily-after days are read a day at a time and drawn as daily "
+        "aggregates (daily.csv, daily.png).",
+    )
+    p.add_argument("--db", required=True, metavar="FILE", help="the daemon's telemetry.sqlite (required)")
+    window = p.add_mutually_exclusive_group()
+    window.add_argument(
+        "--day",
+        type=cliargs.local_date,
+        metavar="YYYY-MM-DD",
+        help="one local day of the site (default: the whole telemetry, or --from/--to)",
+    )
+    window.add_argument(
+        "--from",
+        dest="from_iso",
+        type=cliargs.instant("--from"),
+        metavar="ISO",
+        help="window start, ISO 8601 (default: the first row)",
+    )
+    p.add_argument(
+        "--to",
+        dest="to_iso",
+        type=cliargs.instant("--to"),
+        metavar="ISO",
+        help="window end, excluded, ISO 8601 (default: after the last row)",
+    )
+    p.add_argument("--out", metavar="DIR", required=True, help="output folder (required)")
+    p.add_argument(
+        "--export",
+        choices=["parquet", "csv", "none"],
+        default="parquet",
+        help="the rows of the window: parquet, csv or none (default: parquet)",
+    )
+    p.add_argument(
+        "--daily-after",
+        type=cliargs.positive("days", 3660.0),
+        default=7.0,
+        metavar="DAYS",
+        help="longer periods are read a day at a time and drawn as daily aggregates (default: 7)",
+    )
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots (default: write them)")
+    p.set_defaults(handler=report)
 
     p = sub.add_parser("plant", help="the software plant: Modbus servers standing in for the devices")
     p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
@@ -71,32 +135,70 @@ def register(sub: Any) -> None:
         type=cliargs.clock(ClockKind.REALTIME, ClockKind.ACCELERATED, ClockKind.STEPPED),
         default="realtime",
         metavar="realtime|accelerated:N|stepped",
-        help="how plant time advances (default: realtime)",
+        help="how plant time advances: realtime; accelerated:N, N times faster; stepped, one control period "
+        "per POST /tick (default: realtime)",
     )
     p.add_argument(
-        "--start", type=cliargs.instant("--start"), metavar="ISO", help="profile instant the plant starts at"
+        "--start",
+        type=cliargs.instant("--start"),
+        metavar="ISO",
+        help="the profile instant the plant starts at, ISO 8601 (default: the first sample of the demo week)",
     )
-    p.add_argument("--truth", metavar="FILE", help="log the true state each step (CSV or .sqlite)")
     p.add_argument(
-        "--meters-port", type=cliargs.PORT, metavar="PORT", help="meters' gateway port (0 = any free)"
+        "--truth",
+        metavar="FILE",
+        help="log the true state each step: CSV, or SQLite by .sqlite (default: none)",
     )
-    p.add_argument("--inverter-port", type=cliargs.PORT, metavar="PORT", help="inverter port (0 = any free)")
     p.add_argument(
-        "--control-port", type=cliargs.PORT, metavar="PORT", help="control HTTP port (0 = any free)"
+        "--meters-port",
+        type=cliargs.PORT,
+        metavar="PORT",
+        help="meters' gateway port, 0 = any free one (default: plant.meters_port, 5020)",
     )
-    p.add_argument("--ports-file", metavar="FILE", help="write the bound ports there as JSON once serving")
+    p.add_argument(
+        "--inverter-port",
+        type=cliargs.PORT,
+        metavar="PORT",
+        help="inverter port, 0 = any free one (default: plant.inverter_port, 5021)",
+    )
+    p.add_argument(
+        "--control-port",
+        type=cliargs.PORT,
+        metavar="PORT",
+        help="control HTTP port, 0 = any free one (default: plant.control_port, 5029)",
+    )
+    p.add_argument(
+        "--ports-file",
+        metavar="FILE",
+        help="write the bound ports there as JSON once serving (default: none)",
+    )
     p.set_defaults(handler=plant)
 
     p = sub.add_parser("plant-fault", help="inject a fault into a running plant")
-    p.add_argument("device", choices=["pv-meter", "grid-meter", "inverter", "all"])
-    p.add_argument("kind", choices=["silent", "drop", "exception", "freeze", "garbage", "clear"])
+    p.add_argument(
+        "device", choices=["pv-meter", "grid-meter", "inverter", "all"], help="which device: %(choices)s"
+    )
+    p.add_argument(
+        "kind",
+        choices=["silent", "drop", "exception", "freeze", "garbage", "clear"],
+        help="silent: no answer; drop: close the connection; exception: a Modbus exception (--code); freeze: "
+        "the values stop; garbage: wrong values (--pattern); clear: back to normal",
+    )
     p.add_argument(
         "--port", type=cliargs.REMOTE_PORT, default=5029, help="the plant's control port (default: 5029)"
     )
     p.add_argument("--host", default="127.0.0.1", help="the plant's control host (default: 127.0.0.1)")
-    p.add_argument("--code", type=cliargs.CODE, metavar="N", help="exception code (kind exception)")
     p.add_argument(
-        "--pattern", choices=["sentinel", "out-of-range", "mixed"], help="what garbage sends (kind garbage)"
+        "--code",
+        type=cliargs.CODE,
+        metavar="N",
+        help="kind exception: the Modbus exception code, e.g. 4 or 0x0B (default: 0x0B for a meter behind "
+        "the gateway, 0x04 for the inverter)",
+    )
+    p.add_argument(
+        "--pattern",
+        choices=["sentinel", "out-of-range", "mixed"],
+        help="kind garbage: sentinel (0x8000 / 0xFFFF), out-of-range or mixed (default: mixed)",
     )
     p.set_defaults(handler=plant_fault)
 
@@ -107,17 +209,24 @@ def register(sub: Any) -> None:
         type=cliargs.clock(*HIL_CLOCKS),
         default="stepped",
         metavar="stepped|realtime|accelerated:N",
-        help="stepped (default): the plant advances one period per daemon cycle",
+        help="stepped: the plant advances one period per daemon cycle; realtime; accelerated:N (default: "
+        "stepped)",
     )
-    p.add_argument("--strategy", default="scm-rr-wf", help="scm | scm-rr | scm-rr-wf (default)")
+    p.add_argument(
+        "--strategy", default="scm-rr-wf", metavar="S", help="scm, scm-rr or scm-rr-wf (default: scm-rr-wf)"
+    )
     p.add_argument(
         "--start", type=cliargs.instant("--start"), metavar="ISO", default="2018-01-03T10:00:00+00:00",
         help="first instant of the demo week replayed (default: 2018-01-03T10:00:00+00:00)",
     )  # fmt: skip
     p.add_argument(
-        "--hours", type=cliargs.positive("hours", cliargs.HOURS_MAX), default=3.0, help="(default: 3)"
+        "--hours",
+        type=cliargs.positive("hours", cliargs.HOURS_MAX),
+        default=3.0,
+        metavar="H",
+        help="plant hours to run (default: 3)",
     )
-    p.add_argument("--out", metavar="DIR", required=True, help="the run folder")
+    p.add_argument("--out", metavar="DIR", required=True, help="the run folder (required)")
     p.set_defaults(handler=hil)
 
     p = sub.add_parser("demo", help="plant + daemon on the demo week, as fast as they go, live status, KPIs")
@@ -127,15 +236,22 @@ def register(sub: Any) -> None:
         type=cliargs.clock(*HIL_CLOCKS),
         default="stepped",
         metavar="stepped|realtime|accelerated:N",
-        help="stepped (default): the plant advances one period per daemon cycle, as fast as both go",
+        help="stepped: the plant advances one period per daemon cycle, as fast as both go; realtime; "
+        "accelerated:N (default: stepped)",
     )
-    p.add_argument("--strategy", default="scm-rr-wf", help="scm | scm-rr | scm-rr-wf (default)")
     p.add_argument(
-        "--hours", type=cliargs.positive("hours", cliargs.HOURS_MAX), default=24.0, help="(default: 24)"
+        "--strategy", default="scm-rr-wf", metavar="S", help="scm, scm-rr or scm-rr-wf (default: scm-rr-wf)"
+    )
+    p.add_argument(
+        "--hours",
+        type=cliargs.positive("hours", cliargs.HOURS_MAX),
+        default=24.0,
+        metavar="H",
+        help="plant hours to run (default: 24)",
     )
     p.add_argument(
         "--start", type=cliargs.instant("--start"), metavar="ISO", default="2018-01-02T00:00:00+00:00",
-        help="(default: 2018-01-02, a cloudy day)",
+        help="first instant of the demo week replayed (default: 2018-01-02T00:00:00+00:00, a cloudy day)",
     )  # fmt: skip
     p.add_argument(
         "--out", metavar="DIR", default="vrfb-ems-demo", help="the run folder (default: vrfb-ems-demo)"
@@ -146,27 +262,43 @@ def register(sub: Any) -> None:
 def _profile_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
     p.add_argument("--pv", metavar="FILE", help="PV CSV (default: the embedded demo week)")
-    p.add_argument("--pv-column", metavar="COL", help="value column of the PV CSV")
+    p.add_argument(
+        "--pv-column",
+        metavar="COL",
+        help="value column of the PV CSV (default: its only value column, or one named like PV power)",
+    )
     p.add_argument(
         "--pv-kind",
         choices=["power", "irradiance"],
         default="power",
         help="what the PV column holds (default: power)",
     )
-    p.add_argument("--pv-nameplate-w", type=cliargs.positive("W", 1e9), metavar="W", help="PV array size [W]")
     p.add_argument(
-        "--start", type=cliargs.instant("--start"), metavar="ISO", help="first instant simulated (ISO 8601)"
+        "--pv-nameplate-w",
+        type=cliargs.positive("W", 1e9),
+        metavar="W",
+        help="PV array size [W] (default: site.pv.nameplate_w of the configuration, 6740)",
     )
     p.add_argument(
-        "--end", type=cliargs.instant("--end"), metavar="ISO", help="end of the period (ISO 8601, exclusive)"
+        "--start",
+        type=cliargs.instant("--start"),
+        metavar="ISO",
+        help="first instant simulated, ISO 8601 (default: the profile's first)",
+    )
+    p.add_argument(
+        "--end",
+        type=cliargs.instant("--end"),
+        metavar="ISO",
+        help="end of the period, exclusive, ISO 8601 (default: the profile's end)",
     )
     p.add_argument(
         "--ramp-definition",
         choices=["paper", "sliding-window", "interval-average"],
         default="paper",
-        help="how violating ramps are counted (default: paper, the paper's Eq. 1 per sample)",
+        help="how violating ramps are counted: paper (Eq. 1 per sample), sliding-window (60 s), "
+        "interval-average (60 s averages) (default: paper)",
     )
-    p.add_argument("--out", metavar="DIR", required=True, help="output folder")
+    p.add_argument("--out", metavar="DIR", required=True, help="output folder (required)")
 
 
 def _inputs(args: argparse.Namespace, *, with_load: bool) -> Any:
@@ -255,6 +387,31 @@ def ramps(args: argparse.Namespace) -> int:
     )
     print(format_study(study))
     print(f"\noutputs in {out}/")
+    return 0
+
+
+def report(args: argparse.Namespace) -> int:
+    from controller.daemon.telemetry import TelemetryError
+    from simulator.report.telemetry import ReportError, resolve_window, write_telemetry_report
+
+    if args.day is not None and args.to_iso is not None:
+        raise UserError("--day and --to do not go together: give --day, or --from and --to")
+    start = None if not args.from_iso else parse_instant(args.from_iso, "--from").timestamp()
+    end = None if not args.to_iso else parse_instant(args.to_iso, "--to").timestamp()
+    with as_user_error(TelemetryError, ReportError):
+        window = resolve_window(args.db, args.day, start, end)
+        files = write_telemetry_report(
+            args.db,
+            window,
+            args.out,
+            export=args.export,
+            plots=not args.no_plots,
+            full_resolution_days=args.daily_after,
+        )
+    shown = ", ".join(sorted(path.name for path in files.values()))
+    how = "daily aggregates" if window.days > args.daily_after else "every row"
+    print(f"report of {args.db} ({how}, {window.days:.2f} days) in {args.out}/: {shown}")
+    print(Path(files["kpi_table"]).read_text(encoding="utf-8").rstrip())
     return 0
 
 
