@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     commands.register(sub)
     for entry in sorted(metadata.entry_points(group=ENTRY_POINTS), key=lambda e: e.name):
         entry.load()(sub)
+    for command in sub.choices.values():  # `vrfb-ems COMMAND --version` too
+        command.add_argument("--version", action="version", version=f"vrfb-ems {version()}")
     return parser
 
 

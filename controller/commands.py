@@ -28,33 +28,45 @@ def register(sub: Any) -> None:
         type=cliargs.clock(ClockKind.SYSTEM, ClockKind.ACCELERATED, ClockKind.STEPPED),
         default="system",
         metavar="system|stepped|accelerated:N",
-        help="system (production, the default); stepped: the software plant sets the pace; accelerated:N: "
-        "N times real time from --start",
+        help="system: the system clock (production); stepped: the software plant sets the pace (POST /tick); "
+        "accelerated:N: N times real time from --start (default: system)",
     )
     p.add_argument(
-        "--start", type=cliargs.instant("--start"), metavar="ISO", help="accelerated clock: the start"
+        "--start",
+        type=cliargs.instant("--start"),
+        metavar="ISO",
+        help="accelerated clock: the instant it starts at, ISO 8601 (default: now)",
     )
-    p.add_argument("--max-cycles", type=cliargs.COUNT, metavar="N", help="stop after N cycles")
+    p.add_argument(
+        "--max-cycles",
+        type=cliargs.COUNT,
+        metavar="N",
+        help="stop after N cycles (default: run until stopped)",
+    )
     p.add_argument(
         "--until",
         type=cliargs.instant("--until"),
         metavar="ISO",
-        help="stop at the first cycle at or after this",
+        help="stop at the first cycle at or after this instant, ISO 8601 (default: run until stopped)",
     )
     p.add_argument(
         "--log-level",
         choices=["debug", "info", "warning", "error"],
-        help="default: observability.log_level of the configuration",
+        help="log level (default: observability.log_level of the configuration, info)",
     )
     p.set_defaults(handler=run)
 
     p = sub.add_parser("check-config", help="validate a configuration file without running")
-    p.add_argument("file", metavar="FILE")
+    p.add_argument("file", metavar="FILE", help="the site configuration YAML to check")
     p.set_defaults(handler=check_config)
 
     p = sub.add_parser("forecast", help="query the forecast and decide the night charge now (writes nothing)")
     p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
-    p.add_argument("--ipma-base-url", metavar="URL", help="overrides forecast.base_url")
+    p.add_argument(
+        "--ipma-base-url",
+        metavar="URL",
+        help="IPMA open-data base URL (default: forecast.base_url of the configuration)",
+    )
     p.add_argument(
         "--date",
         type=cliargs.local_date,
@@ -66,10 +78,18 @@ def register(sub: Any) -> None:
     p = sub.add_parser("kpi", help="the paper's KPIs from the daemon's telemetry")
     p.add_argument("--db", required=True, metavar="FILE", help="the daemon's telemetry.sqlite")
     p.add_argument(
-        "--from", dest="from_iso", type=cliargs.instant("--from"), metavar="ISO", help="window start"
+        "--from",
+        dest="from_iso",
+        type=cliargs.instant("--from"),
+        metavar="ISO",
+        help="window start, ISO 8601 (default: the first row)",
     )
     p.add_argument(
-        "--to", dest="to_iso", type=cliargs.instant("--to"), metavar="ISO", help="window end (excluded)"
+        "--to",
+        dest="to_iso",
+        type=cliargs.instant("--to"),
+        metavar="ISO",
+        help="window end, excluded, ISO 8601 (default: after the last row)",
     )
     p.set_defaults(handler=kpi)
 
@@ -88,7 +108,7 @@ def register(sub: Any) -> None:
         "its token (default: embedded defaults, http://127.0.0.1:9108)",
     )
     p.add_argument(
-        "--url", metavar="URL", help="the endpoint, e.g. http://127.0.0.1:9108 (overrides --config)"
+        "--url", metavar="URL", help="the endpoint, e.g. http://127.0.0.1:9108 (default: found from --config)"
     )
     p.add_argument(
         "--timeout",

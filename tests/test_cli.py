@@ -251,3 +251,52 @@ def test_every_command_refuses_a_hostile_data_file_in_one_line(
     assert code == 2, err
     line = one_line(err)
     assert str(data) in line and "internal error" not in line
+
+
+def _commands() -> dict[str, Any]:
+    import argparse
+
+    from controller.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(sub.choices)
+
+
+def test_every_option_of_every_command_says_what_it_does_its_default_and_its_values() -> None:
+    import argparse
+
+    missing = []
+    commands = _commands()
+    assert {"run", "check-config", "forecast", "kpi", "status", "simulate", "report", "plant", "hil",
+            "demo"} <= set(commands)  # fmt: skip
+    for name, parser in commands.items():
+        for action in parser._actions:
+            if isinstance(action, argparse._HelpAction | argparse._VersionAction):
+                continue
+            text = action.help or ""
+            where = f"{name} {'/'.join(action.option_strings) or action.dest}"
+            if not text.strip():
+                missing.append(f"{where}: no help")
+                continue
+            takes_value = action.option_strings and not isinstance(action, argparse._StoreTrueAction)
+            if takes_value and not action.required and "default" not in text:
+                missing.append(f"{where}: no default said")
+            default = action.default
+            said = str(default) in text or (isinstance(default, float) and f"{default:g}" in text)
+            if default not in (None, False, argparse.SUPPRESS) and not said:
+                missing.append(f"{where}: default {default!r} not in {text!r}")
+            if action.choices and action.metavar is not None:
+                hidden = [c for c in action.choices if str(c) not in text]
+                if hidden:
+                    missing.append(f"{where}: values {hidden} not shown")
+    assert missing == []
+
+
+@pytest.mark.parametrize("command", ["run", "status", "kpi", "report", "simulate", "plant-fault"])
+def test_version_answers_everywhere(command: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from controller.cli import main, version
+
+    assert main([command, "--version"]) == 0
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.splitlines() == [f"vrfb-ems {version()}"] * 2
