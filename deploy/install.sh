@@ -175,4 +175,5 @@ vrfb-ems is installed.
   start:                                 systemctl start $NAME
   status and logs:                       systemctl status $NAME; journalctl -u $NAME -f
   metrics and health:                    curl http://127.0.0.1:9108/metrics; curl http://127.0.0.1:9108/healthz
+  the live page, the state in force:     http://127.0.0.1:9108/ ; $VENV/bin/vrfb-ems status --config $CONF
 EOF

@@ -256,6 +256,14 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--out", metavar="DIR", default="vrfb-ems-demo", help="the run folder (default: vrfb-ems-demo)"
     )
+    p.add_argument(
+        "--page-port",
+        type=cliargs.PORT,
+        default=0,
+        metavar="PORT",
+        help="serve the daemon's live page (and /metrics) on 127.0.0.1:PORT while it runs; 0: a free port "
+        "(default: 0)",
+    )
     p.set_defaults(handler=demo)
 
 
@@ -447,6 +455,11 @@ def _hil_spec(args: argparse.Namespace, *, live: bool) -> Any:
     except ValueError:
         known = ", ".join(s.value for s in Strategy)
         raise UserError(f"--strategy: unknown strategy {args.strategy!r} (known: {known})") from None
+    page_port = None
+    if live:
+        from simulator.hil import free_port
+
+        page_port = args.page_port or free_port()
     return HilSpec(
         config_path=args.config,
         clock=args.clock,
@@ -455,6 +468,7 @@ def _hil_spec(args: argparse.Namespace, *, live: bool) -> Any:
         hours=args.hours,
         out=Path(args.out),
         live_status=live,
+        page_port=page_port,
     )
 
 

@@ -7,6 +7,7 @@ import contextlib
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -30,6 +31,15 @@ class HilError(RuntimeError):
 def cli_command(*args: str) -> list[str]:
     """`vrfb-ems ARGS` as a subprocess command line, with this interpreter."""
     return [sys.executable, "-m", "controller.cli", *args]
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free on `host` now, for a child process to bind (the demo's live page): the port is let
+    go before the child binds it, so another process could take it in between; the child then fails to
+    start with a clear error. Runs that must not race give the child port 0 and read its ports file."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
 
 
 def get_json(url: str, timeout_s: float = 2.0) -> dict[str, Any]:

@@ -41,6 +41,7 @@ class HilSpec:
     hours: float
     out: Path
     live_status: bool = False
+    page_port: int | None = None  # the daemon's endpoint (the live page, /metrics); None: off
 
 
 def run_config(base: Config, spec: HilSpec, ipma_url: str, ports: PlantPorts | None = None) -> dict[str, Any]:
@@ -56,7 +57,7 @@ def run_config(base: Config, spec: HilSpec, ipma_url: str, ports: PlantPorts | N
             doc["devices"][name].update(host="127.0.0.1", port=port, transport="tcp")
     if base.plant.inverter_map == "sunspec":
         doc["devices"]["battery_inverter"]["map"] = "sunspec"
-    doc["observability"]["metrics_port"] = 0
+    doc["observability"]["metrics_port"] = spec.page_port or 0
     doc["daemon"]["data_dir"] = str((spec.out / "daemon-data").resolve())
     doc["telemetry"]["database"] = str((spec.out / "telemetry.sqlite").resolve())
     doc["forecast"]["base_url"] = ipma_url
@@ -131,6 +132,8 @@ def run_hil(spec: HilSpec) -> dict[str, Any]:
                 ["--max-cycles", str(steps)] if spec.clock == "stepped" else ["--until", end.isoformat()]
             )
             with run_process(daemon_cmd, spec.out / "daemon.log") as daemon:
+                if spec.live_status and spec.page_port:
+                    print(f"live page: http://127.0.0.1:{spec.page_port}/ (while the run lasts)", flush=True)
                 last = 0.0
                 while daemon.poll() is None:
                     time.sleep(0.2)

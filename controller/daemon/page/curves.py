@@ -156,8 +156,9 @@ class DayCurves:
         first = math.floor(round((lo - day.day0) / day.bucket_s, 9))
         for b in [b for b in day.buckets if b >= first]:
             del day.buckets[b]
-        for row in rows:
-            day.buckets[int(row[0])] = tuple(row[1:])
+        for row in rows:  # rounded once, here: an answer is then a transposition of the cached buckets
+            values = zip(_COLUMNS, row[1:], strict=True)
+            day.buckets[int(row[0])] = tuple(_rounded(v, _ROUND.get(c, 0)) for c, v in values)
         self._day = day
         return day
 
@@ -207,9 +208,9 @@ class DayCurves:
             t=[round(day.day0 + b * day.bucket_s, 3) for b in order],
             night_windows=_night_windows(cfg, date, day.day0, day.day1),
         )
-        for i, name in enumerate(_COLUMNS):
-            digits = _ROUND.get(name, 0)
-            doc[name] = [_rounded(day.buckets[b][i], digits) for b in order]
+        columns = list(zip(*(day.buckets[b] for b in order), strict=True)) or [()] * len(_COLUMNS)
+        for name, values in zip(_COLUMNS, columns, strict=True):
+            doc[name] = list(values)
         return doc
 
 
