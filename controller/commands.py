@@ -1,4 +1,5 @@
-"""The daemon's commands: `run`, `check-config`, `forecast`, `kpi` (argument parsing and printing).
+"""The daemon's commands: `run`, `check-config`, `forecast`, `kpi`, `status` (argument parsing and
+printing).
 
 They import no part of the simulator: a daemon-only install runs them. Each handler takes the parsed
 arguments and returns the exit code; a problem with what the user gave is a `UserError` (one line).
@@ -27,23 +28,31 @@ def register(sub: Any) -> None:
         type=cliargs.clock(ClockKind.SYSTEM, ClockKind.ACCELERATED, ClockKind.STEPPED),
         default="system",
         metavar="system|stepped|accelerated:N",
-        help="system (production, the default); stepped: the software plant sets the pace; accelerated:N: "
-        "N times real time from --start",
+        help="system: the system clock (production); stepped: the software plant sets the pace (POST /tick); "
+        "accelerated:N: N times real time from --start (default: system)",
     )
     p.add_argument(
-        "--start", type=cliargs.instant("--start"), metavar="ISO", help="accelerated clock: the start"
+        "--start",
+        type=cliargs.instant("--start"),
+        metavar="ISO",
+        help="accelerated clock: the instant it starts at, ISO 8601 (default: now)",
     )
-    p.add_argument("--max-cycles", type=cliargs.COUNT, metavar="N", help="stop after N cycles")
+    p.add_argument(
+        "--max-cycles",
+        type=cliargs.COUNT,
+        metavar="N",
+        help="stop after N cycles (default: run until stopped)",
+    )
     p.add_argument(
         "--until",
         type=cliargs.instant("--until"),
         metavar="ISO",
-        help="stop at the first cycle at or after this",
+        help="stop at the first cycle at or after this instant, ISO 8601 (default: run until stopped)",
     )
     p.add_argument(
         "--log-level",
         choices=["debug", "info", "warning", "error"],
-        help="default: observability.log_level of the configuration",
+        help="log level (default: observability.log_level of the configuration, info)",
     )
     p.add_argument(
         "--shadow",
@@ -53,7 +62,7 @@ def register(sub: Any) -> None:
     p.set_defaults(handler=run)
 
     p = sub.add_parser("check-config", help="validate a configuration file without running")
-    p.add_argument("file", metavar="FILE")
+    p.add_argument("file", metavar="FILE", help="the site configuration YAML to check")
     p.set_defaults(handler=check_config)
 
     p = sub.add_parser("probe", help="read every register of a device's map once, raw and decoded")
@@ -95,7 +104,11 @@ def register(sub: Any) -> None:
 
     p = sub.add_parser("forecast", help="query the forecast and decide the night charge now (writes nothing)")
     p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
-    p.add_argument("--ipma-base-url", metavar="URL", help="overrides forecast.base_url")
+    p.add_argument(
+        "--ipma-base-url",
+        metavar="URL",
+        help="IPMA open-data base URL (default: forecast.base_url of the configuration)",
+    )
     p.add_argument(
         "--date",
         type=cliargs.local_date,
@@ -107,12 +120,52 @@ def register(sub: Any) -> None:
     p = sub.add_parser("kpi", help="the paper's KPIs from the daemon's telemetry")
     p.add_argument("--db", required=True, metavar="FILE", help="the daemon's telemetry.sqlite")
     p.add_argument(
-        "--from", dest="from_iso", type=cliargs.instant("--from"), metavar="ISO", help="window start"
+        "--from",
+        dest="from_iso",
+        type=cliargs.instant("--from"),
+        metavar="ISO",
+        help="window start, ISO 8601 (default: the first row)",
     )
     p.add_argument(
-        "--to", dest="to_iso", type=cliargs.instant("--to"), metavar="ISO", help="window end (excluded)"
+        "--to",
+        dest="to_iso",
+        type=cliargs.instant("--to"),
+        metavar="ISO",
+        help="window end, excluded, ISO 8601 (default: after the last row)",
     )
     p.set_defaults(handler=kpi)
+
+    p = sub.add_parser(
+        "status",
+        help="the state in force from the running daemon (its HTTP endpoint)",
+        description="Ask the running daemon for the state in force: health, mode, SOC, the last cycle, the "
+        "night-charge decision in force, the devices, uptime.",
+        epilog="Exit codes: 0 healthy; 1 the daemon answers but is not healthy (starting, stale, degraded); "
+        "3 no usable answer within --timeout (not running, endpoint off, refused); 2 bad input.",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="site configuration YAML: where the endpoint is (observability.metrics_host/metrics_port) and "
+        "its token (default: embedded defaults, http://127.0.0.1:9108)",
+    )
+    p.add_argument(
+        "--url", metavar="URL", help="the endpoint, e.g. http://127.0.0.1:9108 (default: found from --config)"
+    )
+    p.add_argument(
+        "--timeout",
+        type=cliargs.positive("seconds", 600.0),
+        default=5.0,
+        metavar="S",
+        help="deadline for the whole request [s] (default: 5)",
+    )
+    p.add_argument("--json", action="store_true", help="print the daemon's JSON instead of the summary")
+    p.add_argument(
+        "--show-config",
+        action="store_true",
+        help="also print the configuration in force (JSON, secrets masked)",
+    )
+    p.set_defaults(handler=status)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -217,6 +270,42 @@ def kpi(args: argparse.Namespace) -> int:
     print(format_kpis(result, str(args.db)), file=sys.stderr)
     print(json.dumps(result, allow_nan=False, ensure_ascii=False, separators=(",", ":")))
     return 0
+
+
+STATUS_UNREACHABLE = 3
+
+
+def status(args: argparse.Namespace) -> int:
+    """The state in force from the running daemon; exit 0 healthy, 1 unhealthy, 3 unreachable."""
+    from config import ConfigError, load_config
+    from controller.daemon.page.client import Unreachable, fetch, format_status
+
+    with as_user_error(ConfigError):
+        config = load_config(args.config)
+    obs = config.observability
+    token = None if obs.token is None else obs.token.get_secret_value()
+    url = args.url
+    if url is None:
+        if obs.metrics_port == 0:
+            raise UserError("the daemon's HTTP endpoint is off (observability.metrics_port: 0)", exit_code=2)
+        host = obs.metrics_host.strip("[]")
+        if host in ("", "0.0.0.0", "::"):  # bound to every interface: ask through loopback
+            host = "::1" if host == "::" else "127.0.0.1"
+        url = f"http://[{host}]:{obs.metrics_port}" if ":" in host else f"http://{host}:{obs.metrics_port}"
+    url = url.rstrip("/")
+    try:
+        state = fetch(url, "/api/status", token=token, timeout_s=args.timeout)
+        shown = fetch(url, "/api/config", token=token, timeout_s=args.timeout) if args.show_config else None
+    except Unreachable as exc:
+        print(f"vrfb-ems status: unreachable: {exc}", file=sys.stderr)
+        return STATUS_UNREACHABLE
+    if args.json:
+        print(json.dumps(state.doc, ensure_ascii=False))
+    else:
+        print(format_status(url, state))
+    if shown is not None:
+        print(json.dumps(shown.doc, indent=2, ensure_ascii=False))
+    return 0 if state.healthy else 1
 
 
 def _first_error(exc: ValueError) -> str:

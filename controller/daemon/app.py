@@ -37,7 +37,7 @@ import structlog
 from config import Config, ConfigError, load_config
 from controller.daemon.clock import AcceleratedClock, Clock, PlantSteppedClock, SystemClock
 from controller.daemon.config_watch import ConfigWatcher
-from controller.daemon.forecast import ForecastDecision, ForecastService
+from controller.daemon.forecast import ForecastService
 from controller.daemon.live_config import LiveConfig
 from controller.daemon.loop import ControlLoop, Sink
 from controller.daemon.record import CycleRecord
@@ -223,6 +223,7 @@ class Daemon:
                     await result
 
     async def _run(self) -> int:
+        from controller.daemon.events import EventLog
         from controller.daemon.lock import DataDirLock
         from controller.daemon.metrics import (
             Health,
@@ -231,6 +232,7 @@ class Daemon:
             max_age_for_period,
             start_metrics_server,
         )
+        from controller.daemon.page import make_page
         from controller.daemon.systemd import Notifier, SystemdSink, WatchdogPacer, watchdog_interval_s
         from controller.daemon.telemetry import TelemetrySink, TelemetryWriter
 
@@ -247,23 +249,28 @@ class Daemon:
         writer = TelemetryWriter.from_config(cfg)
         writer.set_strategy(cfg.setpoints.strategy.value)
         self._closers.append(writer.close)
-        metrics = Metrics()
+        metrics = Metrics(period_s=cfg.setpoints.control_period_s)
         metrics.set_strategy(cfg.setpoints.strategy.value)
         metrics.bind_telemetry(writer)
         health = Health(max_age_for_period(cfg.setpoints.control_period_s))
         metrics.bind_health(health)
-        server = start_metrics_server(cfg.observability, metrics, health)
+        forecast = ForecastService(cfg, data_dir=self.data_dir, clock=self.utc_now)
+        page = make_page(cfg, writer.path, forecast, metrics, health)  # the live page at / of the endpoint
+        self._closers.append(page.close)
+        server = start_metrics_server(cfg.observability, metrics, health, page.routes)
         if server is not None:
             self._closers.append(server.close)
             log.info("metrics_serving", url=server.url)
 
         pv_meter, grid_meter, inverter = self._devices()
-        forecast = ForecastService(cfg, data_dir=self.data_dir, clock=self.utc_now)
+        events = EventLog(cfg)
         watcher = ConfigWatcher(self.config_path, cfg) if self.config_path else None
         sinks: list[Sink] = [
             TelemetrySink(writer, shadow=self.options.shadow),
             MetricsSink(metrics, health),
             SystemdSink(notifier, WatchdogPacer(notifier, watchdog_interval_s())),
+            page.view,  # the state in force, and the decision in force on /metrics
+            events,  # night charge, mode changes, the daily summary in the log
         ]
         if self.options.until_utc is not None:
             sinks.append(_StopAt(self.options.until_utc, self.stop))
@@ -273,22 +280,11 @@ class Daemon:
         live.subscribe("daemon", lambda old, new: setattr(self, "config", new))
         live.subscribe("forecast", lambda old, new: forecast.update_setpoints(new.setpoints))
         live.subscribe("telemetry", lambda old, new: writer.apply_config(new))
-        live.subscribe("metrics", lambda old, new: metrics.set_strategy(new.setpoints.strategy.value))
-        published: list[ForecastDecision | None] = [None]
+        live.subscribe("metrics", lambda old, new: metrics.apply_config(new))
+        live.subscribe("page", lambda old, new: page.apply_config(new))
+        live.subscribe("events", lambda old, new: events.apply_config(new))
 
         def before_cycle() -> None:
-            latest = forecast.latest
-            if latest is not published[0]:  # a new decision (the job ran): show it on /metrics
-                published[0] = latest
-                if latest is not None:
-                    metrics.set_forecast(
-                        date=latest.date,
-                        cloudy=latest.cloudy,
-                        fallback_used=latest.fallback_used,
-                        id_weather_type=latest.id_weather_type,
-                        reason=latest.reason,
-                        decided_at_utc=None if latest.decided_at is None else latest.decided_at.timestamp(),
-                    )
             if watcher is None:
                 return
             new = watcher.poll()
@@ -357,7 +353,11 @@ class Daemon:
             await self._shutdown(loop)
             if isinstance(inverter, ShadowInverter):
                 log.info("shadow_summary", writes_withheld=inverter.withheld, keepalives=inverter.keepalives)
-            self._write_summary(loop)
+            with contextlib.suppress(Exception):  # the day so far, a night charge cut short
+                events.close()
+            with contextlib.suppress(Exception):  # the last step's energy
+                metrics.finish_energy()
+            self._write_summary(loop, metrics.energy_totals_j())
             for device in (pv_meter, grid_meter, inverter):
                 with contextlib.suppress(Exception):
                     await device.close()
@@ -465,12 +465,13 @@ class Daemon:
         except Exception as exc:  # the inverter reverts to 0 W on its own after its timeout
             log.error("shutdown_setpoint_failed", power_w=watts, error=f"{type(exc).__name__}: {exc}")
 
-    def _write_summary(self, loop: ControlLoop) -> None:
+    def _write_summary(self, loop: ControlLoop, energy_j: dict[str, float]) -> None:
         summary = {
             "cycles": loop.stats.cycles,
             "overruns": loop.stats.overruns,
             "faults": loop.stats.faults,
             "last_cycle_ms": round(loop.stats.last_cycle_ms, 3),
+            "energy_j": energy_j,  # the vrfb_ems_energy_joules_total counters at the stop
         }
         with contextlib.suppress(OSError):
             (self.data_dir / SUMMARY_FILE).write_text(json.dumps(summary) + "\n", encoding="utf-8")
