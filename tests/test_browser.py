@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import datetime as dt
 import shutil
 import sys
@@ -24,10 +25,10 @@ from typing import Any
 import pytest
 
 from config import Config
-from simulator.hil import free_port
 from simulator.plant import Plant
 from tests.browser import Browser, BrowserError, find_chromium
 from tests.ipma_server import IpmaServer
+from tests.ports import listening_socket
 from tests.test_daemon import config_doc, daemon, ipma_document, wait_for, write_yaml
 
 WAIT_S = 120.0
@@ -80,11 +81,12 @@ def healthy(port: int) -> bool:
 
 
 async def check_page(out: Path, start: dt.datetime, hours: float, screenshot: Path) -> tuple[Seen, Seen]:
-    """Plant (stepped, in this process) + daemon (a process) with the page on a free port; the page in
+    """Plant (stepped, in this process) + daemon (a process) serving the page on a socket this test
+    holds (passed as systemd socket activation passes it); the page in
     Chromium once `hours` of plant time have run. Returns two views of the page, a poll apart."""
     assert CHROMIUM is not None
     truth: dict[float, tuple[float, float]] = {}  # t_utc -> (true SOC, PV [W]) at each tick
-    with IpmaServer() as ipma:
+    with IpmaServer() as ipma, contextlib.ExitStack() as stack:
         ipma.daily(ipma_document())
         async with Plant(
             Config(), "stepped", start=start, meters_port=0, inverter_port=0, control_port=0
@@ -99,12 +101,13 @@ async def check_page(out: Path, start: dt.datetime, hours: float, screenshot: Pa
             plant.tick = ticking  # type: ignore[method-assign]
             first = plant.state
             truth[first.t_utc] = (first.soc, first.pv_w)
-            port = free_port()
+            listen = stack.enter_context(listening_socket())  # held: no other process can take the port
+            port = listen.getsockname()[1]
             doc = config_doc(plant, out / "data", ipma.base_url, "scm-rr-wf")
             doc["observability"]["metrics_port"] = port
             cfg = write_yaml(out / "site.yaml", doc)
             ticks = round(hours * 3600.0 / 2.0)
-            async with daemon(cfg, out / "daemon.log") as d:
+            async with daemon(cfg, out / "daemon.log", listen=listen) as d:
                 async with asyncio.timeout(WAIT_S + ticks / 20.0):  # 20 cycles a second at least
                     while plant.state.tick < ticks:
                         assert d.proc.returncode is None, d.log_text()

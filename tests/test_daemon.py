@@ -27,7 +27,7 @@ from simulator.plant import ControlClient, Plant, PlantPorts
 from simulator.profiles import demo_weather_path, read_weather_file
 from tests.ipma_server import IpmaServer
 from tests.plant_helpers import T0_UTC, ramp_profiles
-from tests.ports import refused_port
+from tests.ports import activated, refused_port
 
 WAIT_S = 60.0  # generous: a loaded 2-core machine; nothing here asserts on speed
 START_PV_S = 1000.0  # ramp profile at 2 W/s: 2000 W of PV at the start, load 1000 W, so the battery charges
@@ -111,15 +111,29 @@ async def daemon(
     *args: str,
     env: dict[str, str] | None = None,
     clock: str = "stepped",
+    listen: socket.socket | None = None,
 ) -> AsyncIterator[DaemonProcess]:
+    """`vrfb-ems run` as a child; `listen`: its HTTP endpoint's socket, passed as systemd does."""
     environ = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
+    cmd = [
+        sys.executable,
+        "-m",
+        "controller.cli",
+        "run",
+        "--config",
+        str(config_path),
+        "--clock",
+        clock,
+        *args,
+    ]
+    pass_fds: tuple[int, ...] = ()
+    if listen is not None:
+        cmd, pass_fds = activated(listen, cmd[1:])
     log_fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     try:
         proc = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "controller.cli", "run", "--config", str(config_path),
-            "--clock", clock, *args,
-            stdout=log_fd, stderr=asyncio.subprocess.STDOUT, env=environ,
-        )  # fmt: skip
+            *cmd, stdout=log_fd, stderr=asyncio.subprocess.STDOUT, env=environ, pass_fds=pass_fds
+        )
     finally:
         os.close(log_fd)
     d = DaemonProcess(proc, log_path)

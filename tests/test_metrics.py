@@ -6,6 +6,7 @@ import asyncio
 import datetime as dt
 import json
 import re
+import socket
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
@@ -326,6 +327,38 @@ def test_configuration_port_zero_is_off_and_a_taken_port_fails_loudly() -> None:
         Health(max_age_s=0)
     assert max_age_for_period(2.0) == 10.0 and max_age_for_period(4.0) == 20.0
     assert Health.for_period(0.1).max_age_s == 10.0
+
+
+def test_a_socket_passed_by_the_service_manager_is_served_under_the_same_loopback_rule() -> None:
+    metrics, health = Metrics(), Health()
+    with socket.socket() as s:  # bound and listening before the server exists, as systemd passes it
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        off = Observability(metrics_port=0)  # the configured port does not matter then
+        server = start_metrics_server(off, metrics, health, sock=s)
+        assert server is not None and server.port == port
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as reply:
+                assert reply.status == 200 and b"vrfb_ems_" in reply.read()
+        finally:
+            server.close()
+    with socket.socket() as wide:  # beyond loopback without allow_remote and a token: refused
+        wide.bind(("0.0.0.0", 0))
+        wide.listen()
+        with pytest.raises(OSError, match=re.escape("bound to 0.0.0.0, beyond loopback")):
+            start_metrics_server(Observability(), metrics, health, sock=wide)
+
+
+def test_listen_fds_are_taken_only_when_they_are_this_process_s() -> None:
+    from controller.daemon.systemd import listen_fds
+
+    assert listen_fds({"LISTEN_PID": "42", "LISTEN_FDS": "1"}, pid=42) == [3]
+    assert listen_fds({"LISTEN_PID": "42", "LISTEN_FDS": "2"}, pid=42) == [3, 4]
+    assert listen_fds({"LISTEN_PID": "41", "LISTEN_FDS": "1"}, pid=42) == []  # inherited from a parent
+    assert listen_fds({"LISTEN_FDS": "1"}, pid=42) == []
+    assert listen_fds({"LISTEN_PID": "42", "LISTEN_FDS": "x"}, pid=42) == []
+    assert listen_fds({}, pid=42) == []
 
 
 def test_energy_counters_integrate_each_record_until_the_next_and_skip_missing_and_gaps(

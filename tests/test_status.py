@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import socket
 import subprocess
@@ -20,9 +21,8 @@ from controller.cli import main
 from controller.daemon.metrics import Health, Metrics, MetricsServer
 from controller.daemon.page import make_page
 from controller.daemon.record import CycleRecord
-from simulator.hil import free_port
 from tests.ipma_server import IpmaServer
-from tests.ports import refused_port
+from tests.ports import listening_socket, refused_port
 from tests.test_daemon import config_doc, daemon, sunny_plant, wait_for, write_yaml
 from tests.test_page import DAY0, TOKEN, Decisions
 
@@ -43,12 +43,13 @@ def healthz(port: int) -> int:
 async def test_status_prints_the_state_in_force_of_the_running_daemon(
     tmp_path: Path, ipma_server: IpmaServer
 ) -> None:
-    port = free_port()
-    async with sunny_plant() as plant:
+    async with sunny_plant() as plant, contextlib.AsyncExitStack() as stack:
+        listen = stack.enter_context(listening_socket())
+        port = listen.getsockname()[1]
         doc = config_doc(plant, tmp_path / "data", ipma_server.base_url)
-        doc["observability"]["metrics_port"] = port
+        doc["observability"]["metrics_port"] = port  # as the socket unit and the service agree on
         cfg = write_yaml(tmp_path / "site.yaml", doc)
-        async with daemon(cfg, tmp_path / "daemon.log") as d:
+        async with daemon(cfg, tmp_path / "daemon.log", listen=listen) as d:
             await wait_for("a healthy endpoint", lambda: healthz(port) == 200 and plant.state.tick >= 10, d)
             res = await asyncio.to_thread(run_status, "--config", str(cfg))
             raw = await asyncio.to_thread(run_status, "--config", str(cfg), "--json", "--show-config")

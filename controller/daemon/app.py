@@ -25,6 +25,7 @@ import inspect
 import json
 import os
 import signal
+import socket
 import sys
 import threading
 from collections.abc import Awaitable, Callable, Coroutine
@@ -104,6 +105,19 @@ def _make_unit(config: Config, role: str, endpoint: Any, kw: dict[str, Any], *, 
         setpoint_keepalive_s=config.daemon.setpoint_keepalive_s,
         **kw,
     )
+
+
+def _activated_socket() -> socket.socket | None:
+    """The HTTP endpoint's socket when the service manager passed one (systemd socket activation: the
+    first of $LISTEN_FDS); the variables are then removed, so that no child inherits them."""
+    from controller.daemon.systemd import listen_fds
+
+    fds = listen_fds()
+    for name in ("LISTEN_PID", "LISTEN_FDS", "LISTEN_FDNAMES"):
+        os.environ.pop(name, None)
+    if not fds:
+        return None
+    return socket.socket(fileno=fds[0])
 
 
 def make_unit(config: Config, role: str, endpoint: Any) -> Any:
@@ -257,7 +271,7 @@ class Daemon:
         forecast = ForecastService(cfg, data_dir=self.data_dir, clock=self.utc_now)
         page = make_page(cfg, writer.path, forecast, metrics, health)  # the live page at / of the endpoint
         self._closers.append(page.close)
-        server = start_metrics_server(cfg.observability, metrics, health, page.routes)
+        server = start_metrics_server(cfg.observability, metrics, health, page.routes, _activated_socket())
         if server is not None:
             self._closers.append(server.close)
             log.info("metrics_serving", url=server.url)

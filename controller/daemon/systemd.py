@@ -117,6 +117,25 @@ def _status(text: str) -> str:
     return "STATUS=" + " ".join(text.split())  # one line: a newline would start another assignment
 
 
+LISTEN_FDS_START = 3  # sd_listen_fds(3): the first passed descriptor
+
+
+def listen_fds(env: Mapping[str, str] | None = None, pid: int | None = None) -> list[int]:
+    """The descriptors systemd passed by socket activation (``sd_listen_fds(3)``), or [].
+
+    From ``$LISTEN_FDS`` (how many, from fd 3 on) when ``$LISTEN_PID`` is this process; [] when the
+    variables are absent, were inherited by another process, or do not parse.
+    """
+    e = os.environ if env is None else env
+    try:
+        if int(e.get("LISTEN_PID", "")) != (os.getpid() if pid is None else pid):
+            return []
+        n = int(e.get("LISTEN_FDS", ""))
+    except ValueError:
+        return []
+    return list(range(LISTEN_FDS_START, LISTEN_FDS_START + n)) if 0 < n <= 64 else []
+
+
 def watchdog_interval_s(env: Mapping[str, str] | None = None, pid: int | None = None) -> float | None:
     """The watchdog interval systemd expects pings within [s], or None when the watchdog is off.
 

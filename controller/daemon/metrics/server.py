@@ -10,6 +10,7 @@ page elsewhere cannot read the endpoint through a DNS name rebound to 127.0.0.1.
 
 from __future__ import annotations
 
+import errno
 import gzip
 import hmac
 import json
@@ -24,6 +25,7 @@ from urllib.parse import parse_qs, urlsplit
 import structlog
 from prometheus_client.exposition import gzip_accepted
 
+from config.schema import is_loopback
 from controller.daemon.metrics.health import Health
 from controller.daemon.metrics.registry import Metrics
 
@@ -66,6 +68,7 @@ class _Server(ThreadingHTTPServer):
         routes: Routes | None,
         token: str | None,
         hosts: Iterable[str],
+        sock: socket.socket | None = None,
     ) -> None:
         self.metrics = metrics
         self.health = health
@@ -74,6 +77,13 @@ class _Server(ThreadingHTTPServer):
         self.hosts = frozenset(h.lower() for h in hosts)
         self._active = 0
         self._active_lock = threading.Lock()
+        if sock is not None:  # already bound and listening (socket activation)
+            self.address_family = sock.family
+            super().__init__(address, _Handler, bind_and_activate=False)
+            self.socket.close()
+            self.socket = sock
+            self.server_address = sock.getsockname()
+            return
         if ":" in address[0]:
             self.address_family = socket.AF_INET6
         super().__init__(address, _Handler)
@@ -245,6 +255,9 @@ class MetricsServer:
         More paths: the live page (`controller.daemon.page.PageRoutes`).
     token : str, optional
         Needed by every request when given.
+    sock : socket.socket, optional
+        A socket already bound and listening to serve instead of binding `host` and `port` (systemd
+        socket activation; tests hold the port this way, so that no other process can take it).
     """
 
     def __init__(
@@ -256,8 +269,13 @@ class MetricsServer:
         *,
         routes: Routes | None = None,
         token: str | None = None,
+        sock: socket.socket | None = None,
     ) -> None:
         self._metrics, self._health = metrics, health
+        self._sock = sock
+        if sock is not None:
+            bound = sock.getsockname()
+            host, port = str(bound[0]), int(bound[1])
         self._host, self._port = host, port
         self._routes, self._token = routes, token
         self._server: _Server | None = None
@@ -270,8 +288,9 @@ class MetricsServer:
         try:
             hosts = {*LOCAL_HOSTS, self._host.strip("[]")}
             self._server = _Server(
-                (self._host, self._port), self._metrics, self._health, self._routes, self._token, hosts
-            )
+                (self._host, self._port), self._metrics, self._health, self._routes, self._token, hosts,
+                self._sock,
+            )  # fmt: skip
         except OSError as exc:
             raise OSError(
                 exc.errno, f"cannot serve /metrics on {self._host} port {self._port}: {exc.strerror or exc}"
@@ -320,13 +339,28 @@ class MetricsServer:
 
 
 def start_metrics_server(
-    config: Observability, metrics: Metrics, health: Health, routes: Routes | None = None
+    config: Observability,
+    metrics: Metrics,
+    health: Health,
+    routes: Routes | None = None,
+    sock: socket.socket | None = None,
 ) -> MetricsServer | None:
-    """The endpoint of the configuration, started; None when ``metrics_port`` is 0 (off)."""
-    if config.metrics_port == 0:
+    """The endpoint of the configuration, started; None when ``metrics_port`` is 0 (off) and no socket
+    was passed. `sock` (socket activation) is served instead of binding the configured address, under the
+    same rule: beyond loopback only with ``allow_remote`` and a token (OSError otherwise)."""
+    if config.metrics_port == 0 and sock is None:
         return None
     token = None if config.token is None else config.token.get_secret_value()
+    if sock is not None:
+        host = str(sock.getsockname()[0])
+        if not is_loopback(host) and not (config.allow_remote and token):
+            sock.close()
+            raise OSError(
+                errno.EACCES,
+                f"the socket passed by the service manager is bound to {host}, beyond loopback: that needs "
+                "observability.allow_remote and observability.token",
+            )
     server = MetricsServer(
-        metrics, health, config.metrics_host, config.metrics_port, routes=routes, token=token
+        metrics, health, config.metrics_host, config.metrics_port, routes=routes, token=token, sock=sock
     )
     return server.start()
