@@ -119,7 +119,8 @@ class ProcSampler:
         except (OSError, ValueError, IndexError):  # the process just exited: keep the previous sample
             return
         self.samples.append((t, cpu))
-        self.mem_last = mem
+        if "VmRSS" in mem:  # a process that has exited but is not yet reaped (a zombie) has no memory lines
+            self.mem_last = mem
 
     def cpu_pct(self, since_utc: float | None = None) -> float | None:
         """CPU seconds over wall seconds [% of one core], from the first sample at or after `since_utc`
