@@ -6,14 +6,15 @@ install of the former layout, and the rollback.
 3. `deploy/install.sh --program-only --prefix PREFIX --wheels DIR` in a network namespace of its own
    (`unshare --user --map-root-user --net`: only a loopback interface, so nothing can be fetched);
 4. the new environment holds exactly the locked set (`pip freeze` against deploy/requirements.lock) and
-   runs: `vrfb-ems hil` (the plant and the daemon as processes, the control loop over Modbus on loopback,
-   a loopback IPMA) for `--hours` of plant time, in the namespace too;
+   runs: its `vrfb-ems run` (the daemon only: the locked set has no simulation stack) for `--cycles`
+   cycles against `vrfb-ems plant` of this repository's environment, over Modbus on loopback, with a
+   loopback IPMA (benchmarks/control_loop.py's harness), in the namespace too;
 5. `deploy/install.sh --rollback`: the former environment is current again and runs.
 
 Prints one JSON line:
 
 {"bench": "offline_install", "network": "off (unshare)", "packages": 39, "wheels_mb": ..., "build_wheels_s":
- ..., "install_s": ..., "env_mb": ..., "freeze_matches_lock": true, "hil_cycles": ..., "hil_ok": true,
+ ..., "install_s": ..., "env_mb": ..., "freeze_matches_lock": true, "loop_cycles": ..., "loop_ok": true,
  "rollback_ok": true}
 
 Linux with unshare(1) and ip(8), user namespaces allowed. Several minutes (the wheels of the locked set).
@@ -33,6 +34,17 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 LOCK = ROOT / "deploy" / "requirements.lock"
+
+
+# The daemon of the new environment against the plant of this one (control_loop's harness), in 0.5 s cycles.
+LOOP = """
+import json, sys
+from pathlib import Path
+root, daemon_python, cycles, out = sys.argv[1:5]
+sys.path.insert(0, root)
+from benchmarks.control_loop import run_period
+print(json.dumps(run_period(None, 0.5, int(cycles), Path(out), daemon_python=daemon_python)))
+"""
 
 
 def offline(*cmd: str | Path) -> list[str]:
@@ -62,7 +74,7 @@ def pins() -> set[str]:
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--wheels", type=Path, help="a folder made by deploy/build-wheels.sh (else built)")
-    parser.add_argument("--hours", type=float, default=0.1, help="plant time of the hil run [h]")
+    parser.add_argument("--cycles", type=int, default=50, help="cycles of the daemon's run (default 50)")
     parser.add_argument("--keep", type=Path, help="work in this folder and keep it")
     args = parser.parse_args(argv)
     for tool in ("unshare", "ip"):
@@ -105,12 +117,13 @@ def main(argv: list[str]) -> int:
         out["freeze_matches_lock"] = frozen == pins()
 
         vrfb_ems = prefix / "venv" / "bin" / "vrfb-ems"
-        hil_cmd = offline(vrfb_ems, "hil", "--hours", str(args.hours), "--out", work / "hil")
-        hil = run(hil_cmd, "vrfb-ems hil from the new environment", cwd=work)
-        result = json.loads((work / "hil" / "hil_vs_sim.json").read_text(encoding="utf-8"))
-        out["hil_cycles"] = result["cycles"]
-        out["hil_soc_mae_pp"] = result["soc_mae_pp"]
-        out["hil_ok"] = result["cycles"] == result["expected_cycles"] and "Traceback" not in hil.stderr
+        loop_cmd = offline(sys.executable, "-c", LOOP, str(ROOT), str(prefix / "venv" / "bin" / "python"),
+                           str(args.cycles), str(work / "loop"))  # fmt: skip
+        loop = run(loop_cmd, "vrfb-ems run from the new environment", cwd=work)
+        result = json.loads(loop.stdout.strip().splitlines()[-1])
+        out["loop_cycles"] = result["cycles"]
+        out["loop_overruns"] = result["overruns"]
+        out["loop_ok"] = result["telemetry_rows"] == args.cycles and "Traceback" not in loop.stderr
 
         run([*map(str, install[:1]), "--rollback", "--program-only", "--prefix", str(prefix)], "--rollback")
         back = (prefix / "venv").resolve()
@@ -118,7 +131,7 @@ def main(argv: list[str]) -> int:
         check = run([str(vrfb_ems), "check-config", str(site)], "the former environment after --rollback")
         out["rollback_ok"] = back == prefix / "envs" / "legacy" and check.stdout.startswith("ok:")
         print(json.dumps(out), flush=True)
-        ok = out["freeze_matches_lock"] and out["hil_ok"] and out["rollback_ok"]
+        ok = out["freeze_matches_lock"] and out["loop_ok"] and out["rollback_ok"]
         return 0 if ok else 1
     finally:
         if args.keep is None:
