@@ -13,6 +13,7 @@ import functools
 import hashlib
 import math
 import sys
+import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,6 +58,7 @@ def _simulate(
     tables: F64,
     soc: float,
     p_inverter: float,
+    metered: float,
     lagged: bool,
     lag_mean: float,
     lag_end: float,
@@ -69,12 +71,13 @@ def _simulate(
     out_soc: F64,
     out_mode: npt.NDArray[np.int8],
     out_flags: npt.NDArray[np.int8],
-) -> tuple[float, float]:
+) -> tuple[float, float, float]:
+    """Steps `start` .. `stop` of the arrays; (soc, p_inverter, metered) in and out carry the battery
+    across calls, so any split of a run into calls gives the same steps."""
     offset_first, offset_table = offsets
     night_first, night_table = nights
     decision_s = sp[0].night_decision_s
     standby = tables[0, vrfb.H_STANDBY_W]
-    metered = vrfb.idle_or(p_inverter) - standby  # what the inverter's meter reads at the first step
     for k in range(start, stop):
         quarter = int(math.floor(t_utc[k] / OFFSET_STEP_S))  # noqa: RUF046 - an int index in numba too
         t_local = t_utc[k] + offset_table[quarter - offset_first]
@@ -102,7 +105,7 @@ def _simulate(
         out_cmd[k] = cmd
         out_mode[k] = mode
         out_flags[k] = flags
-    return soc, p_inverter
+    return soc, p_inverter, metered
 
 
 def drop_stale_cache(folder: Path, stem: str, sources: Iterable[Path]) -> bool:
@@ -238,6 +241,135 @@ def battery_model(params: vrfb.VrfbParams) -> vrfb.VrfbModel:
     return vrfb.VrfbModel(params)
 
 
+@dataclass
+class StepOutputs:
+    """What the loop records for a run of steps (one row per control step)."""
+
+    battery_cmd_w: F64
+    battery_w: F64  # metered at the start of each step (lagged) or delivered over it (ideal)
+    soc: F64  # at the start of each step
+    mode: npt.NDArray[np.int8]
+    flags: npt.NDArray[np.int8]
+
+    @classmethod
+    def empty(cls, n: int) -> StepOutputs:
+        return cls(
+            np.empty(n), np.empty(n), np.empty(n), np.empty(n, dtype=np.int8), np.empty(n, dtype=np.int8)
+        )
+
+    def __len__(self) -> int:
+        return len(self.soc)
+
+    def head(self, n: int) -> StepOutputs:
+        """The first `n` steps (views)."""
+        return StepOutputs(
+            self.battery_cmd_w[:n], self.battery_w[:n], self.soc[:n], self.mode[:n], self.flags[:n]
+        )
+
+
+class StrategyRun:
+    """One strategy's simulation over a span of steps, advanced a chunk of steps at a time.
+
+    Everything the loop carries from one step to the next lives here between chunks: the decision core's
+    state (its record and the paper method's ring), the SOC, the inverter's power and what its meter
+    reads. Any split of the span into chunks therefore gives the same steps as one call (what
+    `simulate` does with whole arrays). The calendars (UTC offsets, nights' forecasts) are built for the
+    whole span at the start, so a chunk costs nothing but its steps.
+
+    Parameters
+    ----------
+    config : Config
+        The site, battery and setpoints (the strategy and period are set from the arguments).
+    strategy : Strategy
+        The strategy run.
+    forecast : CloudyDays
+        The nights' forecasts.
+    first_utc, last_utc : float
+        Start of the first and of the last step of the whole span [s UTC].
+    period_s : float
+        Control period [s].
+    response : Response, optional
+        Default: the site's lagged response (`Response.for_site`).
+    """
+
+    def __init__(
+        self,
+        config: Config,
+        strategy: Strategy,
+        forecast: CloudyDays,
+        first_utc: float,
+        last_utc: float,
+        period_s: float,
+        *,
+        response: Response | None = None,
+    ) -> None:
+        self.response = Response.for_site(config) if response is None else response
+        self.strategy = strategy
+        setpoints = config.setpoints.model_copy(update={"strategy": strategy, "control_period_s": period_s})
+        self._sp = setpoint_record(setpoints, config.battery, config.site)
+        self.model = battery_model(vrfb.VrfbParams.from_battery(config.battery))
+        span = np.array([first_utc, last_utc], dtype=np.float64)
+        self._offsets = offset_calendar(span, config.site.tz)
+        self._nights = night_calendar(
+            span, self._offsets, float(self._sp[0].night_decision_s), dict(forecast.cloudy)
+        )
+        self._state = CoreState.fresh(setpoints.moving_average_samples)
+        self.soc0 = self.soc = float(config.battery.initial_soc)
+        self._p_inverter = 0.0
+        self._metered = vrfb.idle_or(0.0) - float(self.model.tables[0, vrfb.H_STANDBY_W])
+        self.dt_s = float(period_s)
+        tau = self.response.time_constant_s
+        self._lag_end = math.exp(-self.dt_s / tau) if tau > 0 else 0.0
+        self._lag_mean = tau / self.dt_s * (1.0 - self._lag_end) if tau > 0 else 0.0
+        self._per_unit = 1.0 / self.response.soc_resolution if self.response.soc_resolution > 0 else 0.0
+        self.steps = 0
+        self.engine_s = 0.0  # time spent in the compiled loop [s]
+
+    def advance(
+        self,
+        t_utc: F64,
+        pv_w: F64,
+        load_w: F64,
+        out: StepOutputs | None = None,
+        start: int = 0,
+        stop: int | None = None,
+    ) -> StepOutputs:
+        """Simulate steps `start` .. `stop` of the arrays (default all), writing into `out` at the same
+        indices (default: new arrays of the arrays' length); the steps must follow the previous ones."""
+        n = len(t_utc)
+        stop = n if stop is None else stop
+        if out is None:
+            out = StepOutputs.empty(n)
+        t0 = time.perf_counter()
+        self.soc, self._p_inverter, self._metered = _simulate(
+            pv_w, load_w, t_utc, self._offsets, self._nights, self._sp, self._state.record, self._state.ring,
+            self.model.tables, self.soc, self._p_inverter, self._metered, self.response.kind == "lagged",
+            self._lag_mean, self._lag_end, self._per_unit, self.dt_s, start, stop,
+            out.battery_cmd_w, out.battery_w, out.soc, out.mode, out.flags,
+        )  # fmt: skip
+        self.engine_s += time.perf_counter() - t0
+        self.steps += stop - start
+        return out
+
+    @property
+    def stored_energy_delta_wh(self) -> float:
+        """Stored energy now minus at the start [Wh]."""
+        return self.model.stored_energy_wh(self.soc) - self.model.stored_energy_wh(self.soc0)
+
+    def meta(self, config: Config, pv_source: str, load_source: str, weather_source: str) -> dict[str, Any]:
+        """The run's description for kpis.json."""
+        return {
+            "period_s": self.dt_s,
+            "steps": self.steps,
+            "pv_source": pv_source,
+            "load_source": load_source,
+            "weather_source": weather_source,
+            "initial_soc": self.soc0,
+            "response": self.response.describe(),
+            "ramp_method": config.setpoints.ramp_control.method if self.strategy != Strategy.SCM else None,
+        }
+
+
 def simulate(
     config: Config,
     profiles: Profiles,
@@ -251,36 +383,16 @@ def simulate(
 
     `response` defaults to the site's lagged response (`Response.for_site`).
     """
-    if response is None:
-        response = Response.for_site(config)
-    setpoints = config.setpoints.model_copy(
-        update={"strategy": strategy, "control_period_s": profiles.period_s}
-    )
-    sp = setpoint_record(setpoints, config.battery, config.site)
-    model = battery_model(vrfb.VrfbParams.from_battery(config.battery))
     n = len(profiles.t_utc)
     t_utc = np.ascontiguousarray(profiles.t_utc, dtype=np.float64)
-    offsets = offset_calendar(t_utc, config.site.tz)
-    nights = night_calendar(t_utc, offsets, float(sp[0].night_decision_s), dict(forecast.cloudy))
-    state = CoreState.fresh(setpoints.moving_average_samples)
-    out_cmd, out_battery, out_soc = np.empty(n), np.empty(n), np.empty(n)
-    out_mode, out_flags = np.empty(n, dtype=np.int8), np.empty(n, dtype=np.int8)
-    soc0 = soc = config.battery.initial_soc
+    run = StrategyRun(config, strategy, forecast, float(t_utc[0]), float(t_utc[-1]), profiles.period_s,
+                      response=response)  # fmt: skip
     pv = np.ascontiguousarray(profiles.pv_w, dtype=np.float64)
     load = np.ascontiguousarray(profiles.load_w, dtype=np.float64)
-    dt_s = float(profiles.period_s)
-    tau = response.time_constant_s
-    lag_end = math.exp(-dt_s / tau) if tau > 0 else 0.0
-    lag_mean = tau / dt_s * (1.0 - lag_end) if tau > 0 else 0.0
-    per_unit = 1.0 / response.soc_resolution if response.soc_resolution > 0 else 0.0
-    p_inverter = 0.0
+    out = StepOutputs.empty(n)
     for start in range(0, n, CHUNK_STEPS):
         stop = min(n, start + CHUNK_STEPS)
-        soc, p_inverter = _simulate(
-            pv, load, t_utc, offsets, nights, sp, state.record, state.ring, model.tables, soc, p_inverter,
-            response.kind == "lagged", lag_mean, lag_end, per_unit, dt_s, start, stop,
-            out_cmd, out_battery, out_soc, out_mode, out_flags,
-        )  # fmt: skip
+        run.advance(t_utc, pv, load, out, start, stop)
         if progress is not None:
             progress(stop - start)
     return RunResult(
@@ -288,23 +400,14 @@ def simulate(
         t_utc=profiles.t_utc,
         pv_w=pv,
         load_w=load,
-        battery_cmd_w=out_cmd,
-        battery_w=out_battery,
-        soc=out_soc,
-        mode=out_mode,
-        flags=out_flags,
-        soc_end=float(soc),
-        stored_energy_delta_wh=model.stored_energy_wh(soc) - model.stored_energy_wh(soc0),
-        meta={
-            "period_s": profiles.period_s,
-            "steps": n,
-            "pv_source": profiles.pv_source,
-            "load_source": profiles.load_source,
-            "weather_source": forecast.source,
-            "initial_soc": soc0,
-            "response": response.describe(),
-            "ramp_method": config.setpoints.ramp_control.method if strategy != Strategy.SCM else None,
-        },
+        battery_cmd_w=out.battery_cmd_w,
+        battery_w=out.battery_w,
+        soc=out.soc,
+        mode=out.mode,
+        flags=out.flags,
+        soc_end=float(run.soc),
+        stored_energy_delta_wh=run.stored_energy_delta_wh,
+        meta=run.meta(config, profiles.pv_source, profiles.load_source, forecast.source),
     )
 
 
