@@ -22,12 +22,14 @@ whose denominator is zero is None, never NaN.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from controller.jit import njit
 from controller.ramps import RampCounts
 
 FloatArray = npt.NDArray[np.float64]
@@ -412,3 +414,172 @@ def compute_kpis(
         pv_w, load_w, battery_w, dt_s, grid_w=grid_w, stored_energy_change_wh=stored_energy_change_wh
     )
     return kpis(flows, ramps)
+
+
+# --- integrating over consecutive chunks -------------------------------------------------------------------
+
+ACCUMULATED: tuple[str, ...] = FLOW_NAMES + TOTAL_NAMES
+"""The columns of `EnergyAccumulator.bucket_energies_wh`: the seven flows, then the six totals."""
+
+
+@njit(cache=True)
+def _accumulate(
+    pv: FloatArray,
+    load: FloatArray,
+    battery: FloatArray,
+    grid: FloatArray,
+    bucket: npt.NDArray[np.int64],
+    use_grid: bool,
+    use_bucket: bool,
+    hours: float,
+    sums: FloatArray,
+    compensation: FloatArray,
+    steps: npt.NDArray[np.int64],
+) -> None:
+    """`step_flows` and the totals of `energy_flows`, step by step, into per-bucket sums [Wh] kept with
+    Neumaier's compensation (so a year of steps adds up to the exact sum, not to its rounding)."""
+    values = np.empty(13)
+    for k in range(len(pv)):
+        p, lw, b = pv[k], load[k], battery[k]
+        g = grid[k] if use_grid else 0.0
+        row = bucket[k] if use_bucket else 0
+        if p != p or lw != lw or b != b or g != g:
+            steps[row, 1] += 1
+            continue
+        steps[row, 0] += 1
+        gen = max(p, 0.0) + max(-lw, 0.0)
+        use = max(lw, 0.0) + max(-p, 0.0)
+        discharge = max(b, 0.0)
+        charge = max(-b, 0.0)
+        pv_to_load = min(gen, use)
+        surplus = gen - pv_to_load
+        pv_to_battery = min(surplus, charge)
+        deficit = use - pv_to_load
+        battery_to_load = min(discharge, deficit)
+        if not use_grid:
+            g = use - gen - b
+        values[0] = pv_to_load
+        values[1] = pv_to_battery
+        values[2] = surplus - pv_to_battery
+        values[3] = deficit - battery_to_load
+        values[4] = charge - pv_to_battery
+        values[5] = battery_to_load
+        values[6] = discharge - battery_to_load
+        values[7] = use
+        values[8] = gen
+        values[9] = max(g, 0.0)
+        values[10] = max(-g, 0.0)
+        values[11] = charge
+        values[12] = discharge
+        for i in range(13):
+            x = values[i] * hours
+            s = sums[row, i]
+            t = s + x
+            if abs(s) >= abs(x):
+                compensation[row, i] += (s - t) + x
+            else:
+                compensation[row, i] += (x - t) + s
+            sums[row, i] = t
+
+
+class EnergyAccumulator:
+    """`energy_flows` over series that arrive in consecutive chunks (one control step `dt_s`).
+
+    One compiled pass per chunk splits each step into the seven flows and the six totals, exactly as
+    `step_flows` and `energy_flows` do, and adds them up with compensated summation: the result is the
+    exact sum of the steps' energies to within a few units of the last place, whatever the chunking (the
+    whole-array `energy_flows` agrees with it to about 1e-15 relative). Sums can also be kept per bucket
+    (an integer per step, e.g. the hour of the period): `bucket_energies_wh`.
+
+    Parameters
+    ----------
+    dt_s : float
+        Control step [s].
+    """
+
+    def __init__(self, dt_s: float) -> None:
+        if not dt_s > 0:
+            raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        self.dt_s = float(dt_s)
+        self._sums = np.zeros((1, len(ACCUMULATED)))
+        self._compensation = np.zeros((1, len(ACCUMULATED)))
+        self._steps = np.zeros((1, 2), dtype=np.int64)  # used, missing
+        self._grid: bool | None = None
+
+    def add(
+        self,
+        pv_w: npt.ArrayLike,
+        load_w: npt.ArrayLike,
+        battery_w: npt.ArrayLike,
+        *,
+        grid_w: npt.ArrayLike | None = None,
+        bucket: npt.ArrayLike | None = None,
+    ) -> None:
+        """Add the next chunk: per-step powers [W] as for `energy_flows`; `bucket`: an integer >= 0 a step."""
+        pv = np.ascontiguousarray(_floats(pv_w, "pv_w"))
+        load = np.ascontiguousarray(_floats(load_w, "load_w"))
+        bat = np.ascontiguousarray(_floats(battery_w, "battery_w"))
+        grid = None if grid_w is None else np.ascontiguousarray(_floats(grid_w, "grid_w"))
+        if not (pv.shape == load.shape == bat.shape) or (grid is not None and grid.shape != pv.shape):
+            raise ValueError("pv_w, load_w, battery_w (and grid_w) must have the same length")
+        if self._grid is None:
+            self._grid = grid is not None
+        elif self._grid != (grid is not None):
+            raise ValueError("give grid_w with every chunk or with none")
+        rows = None if bucket is None else np.ascontiguousarray(bucket, dtype=np.int64)
+        if rows is not None:
+            if rows.shape != pv.shape:
+                raise ValueError(f"shape mismatch: pv {pv.shape}, bucket {rows.shape}")
+            if rows.size and int(rows.min()) < 0:
+                raise ValueError("buckets must be >= 0")
+            self._grow(int(rows.max()) + 1 if rows.size else 1)
+        _accumulate(
+            pv, load, bat, np.zeros(0) if grid is None else grid,
+            np.zeros(0, dtype=np.int64) if rows is None else rows,
+            grid is not None, rows is not None, self.dt_s / 3600.0,
+            self._sums, self._compensation, self._steps,
+        )  # fmt: skip
+
+    def _grow(self, size: int) -> None:
+        if size > len(self._sums):
+            size = max(size, 2 * len(self._sums))
+            for name in ("_sums", "_compensation", "_steps"):
+                old = getattr(self, name)
+                new = np.zeros((size, old.shape[1]), dtype=old.dtype)
+                new[: len(old)] = old
+                setattr(self, name, new)
+
+    def bucket_energies_wh(self) -> FloatArray:
+        """Energies per bucket [Wh], one row per bucket, columns `ACCUMULATED`."""
+        return np.asarray(self._sums + self._compensation, dtype=np.float64)
+
+    def bucket_steps(self) -> npt.NDArray[np.int64]:
+        """(steps summed, steps left out for a NaN input) per bucket."""
+        return self._steps.copy()
+
+    def flows(self, stored_energy_change_wh: float | None = None) -> EnergyFlows:
+        """The `EnergyFlows` of everything added so far (as `energy_flows` of the whole series)."""
+        per_bucket = self.bucket_energies_wh()
+        total = {name: math.fsum(per_bucket[:, i]) for i, name in enumerate(ACCUMULATED)}
+        e_load = total["E_load"]
+        residual = (
+            total["E_pv"] + total["E_from_grid"] + total["E_from_battery"]
+            - e_load - total["E_to_grid"] - total["E_to_battery"]
+        )  # fmt: skip
+        losses = None
+        if stored_energy_change_wh is not None:
+            losses = total["E_to_battery"] - total["E_from_battery"] - float(stored_energy_change_wh)
+        used, missing = (int(x) for x in self._steps.sum(axis=0))
+        return EnergyFlows(
+            e_load_wh=e_load,
+            e_pv_wh=total["E_pv"],
+            e_from_grid_wh=total["E_from_grid"],
+            e_to_grid_wh=total["E_to_grid"],
+            e_to_battery_wh=total["E_to_battery"],
+            e_from_battery_wh=total["E_from_battery"],
+            flows_wh={name: total[name] for name in FLOW_NAMES},
+            losses_wh=losses,
+            balance_error=_ratio(residual, e_load),
+            steps=used,
+            steps_missing=missing,
+        )

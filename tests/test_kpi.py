@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 
@@ -213,3 +214,35 @@ def test_shape_and_step_errors() -> None:
     with pytest.raises(ValueError):
         kpi.energy_flows([1.0], [1.0], [0.0], [2.0, 2.0])
     assert math.isnan(kpi.step_flows([np.nan], [1.0], [0.0])["pv_to_load"][0])
+
+
+def test_energy_in_chunks_matches_the_whole_series() -> None:
+    rng = np.random.default_rng(8)
+    n = 50_000
+    pv = np.clip(rng.normal(2000, 1500, n), -20, None)
+    load = rng.normal(1500, 400, n)
+    battery = rng.normal(0, 2000, n)
+    pv[rng.random(n) < 0.001] = np.nan
+    whole = kpi.energy_flows(pv, load, battery, 2.0, stored_energy_change_wh=-50.0)
+    for cuts in ([], [1, 2, 3], sorted(rng.choice(n, 40, replace=False).tolist())):
+        acc = kpi.EnergyAccumulator(2.0)
+        edges = [0, *cuts, n]
+        for a, b in itertools.pairwise(edges):
+            acc.add(pv[a:b], load[a:b], battery[a:b], bucket=np.arange(a, b) // 3600)
+        got = acc.flows(stored_energy_change_wh=-50.0)
+        assert (got.steps, got.steps_missing) == (whole.steps, whole.steps_missing)
+        for name, value in got.as_dict().items():
+            expected = whole.as_dict()[name]
+            if isinstance(value, dict):
+                for flow, wh in value.items():
+                    assert wh == pytest.approx(expected[flow], rel=1e-12), flow
+            elif isinstance(value, float):
+                assert value == pytest.approx(expected, rel=1e-9, abs=1e-12), name
+        per_hour = acc.bucket_energies_wh()
+        assert per_hour.shape[1] == len(kpi.ACCUMULATED) and len(per_hour) >= n // 3600
+        assert per_hour[:, kpi.ACCUMULATED.index("E_load")].sum() == pytest.approx(whole.e_load_wh, rel=1e-12)
+    measured = kpi.EnergyAccumulator(2.0)
+    measured.add(pv, load, battery, grid_w=load - pv - battery + 5.0)
+    assert measured.flows().e_from_grid_wh == pytest.approx(
+        kpi.energy_flows(pv, load, battery, 2.0, grid_w=load - pv - battery + 5.0).e_from_grid_wh, rel=1e-12
+    )

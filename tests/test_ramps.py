@@ -3,6 +3,8 @@ average."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -266,3 +268,62 @@ def test_window_samples_and_definition_errors() -> None:
         ramps.violations(np.zeros(3), DT, PN, LIMIT, "daily")
     with pytest.raises(ValueError):
         ramps.count_ramps(np.zeros(3), DT, PN, LIMIT, ramp_controlled=np.zeros(4, dtype=bool))
+
+
+# --- counting in chunks ----------------------------------------------------------------------------------
+
+
+def _random_series(n: int, seed: int) -> dict[str, np.ndarray]:
+    """PV with steps and noise, a load, a battery that partly answers, NaN holes: every branch of the counts."""
+    rng = np.random.default_rng(seed)
+    pv = (
+        np.cumsum(rng.normal(0.0, 15.0, n))
+        + np.where(rng.random(n) < 0.02, rng.normal(0, 400, n), 0).cumsum()
+    )
+    pv[rng.random(n) < 0.01] = np.nan
+    load = 1500.0 + 300.0 * rng.standard_normal(n)
+    battery = np.clip(-np.diff(np.concatenate(([0.0], np.nan_to_num(pv)))) * rng.random(n) * 3, -5000, 5000)
+    grid = load - pv - battery
+    weak = np.repeat(rng.random(n // 100 + 1) < 0.5, 100)[:n]  # stretches where the battery has little
+    ch, dis = (rng.uniform(0, 5000, n) * np.where(weak, 0.01, 1.0) for _ in range(2))
+    return {"pv": pv, "load": load, "battery": battery, "grid": grid, "ch": ch, "dis": dis,
+            "flags": rng.random(n) < 0.5}  # fmt: skip
+
+
+def _chunked(s: dict[str, np.ndarray], cuts: list[int], counter: ramps.RampCounter) -> ramps.RampCounts:
+    edges = [0, *cuts, len(s["pv"])]
+    for a, b in itertools.pairwise(edges):
+        ch, dis = s["ch"][a:b], s["dis"][a:b]
+        counter.add(s["pv"][a:b], grid_w=s["grid"][a:b], battery_w=s["battery"][a:b], load_w=s["load"][a:b],
+                    available=lambda at, ch=ch, dis=dis: (ch[at], dis[at]), ramp_controlled=s["flags"][a:b],
+                    bucket=np.arange(a, b) // 997)  # fmt: skip
+    return counter.counts()
+
+
+@pytest.mark.parametrize("definition", ramps.DEFINITIONS)
+@pytest.mark.parametrize("window_s", [60.0, 14.0])
+def test_counting_in_chunks_gives_the_whole_series_counts_exactly(definition: str, window_s: float) -> None:
+    s = _random_series(20_000, seed=3)
+    whole = ramps.count_ramps(
+        s["pv"], DT, PN, LIMIT, definition=definition, window_s=window_s, grid_w=s["grid"],
+        battery_w=s["battery"], load_w=s["load"], charge_avail_w=s["ch"], discharge_avail_w=s["dis"],
+        standby_w=30.0, ramp_controlled=s["flags"],
+    )  # fmt: skip
+    assert whole.original > 20 and whole.infeasible and whole.controlled and whole.output_violations
+    rng = np.random.default_rng(1)
+    for cuts in ([], [1], [5, 6, 7, 19_999], sorted(rng.choice(20_000, 80, replace=False).tolist())):
+        counter = ramps.RampCounter(DT, PN, LIMIT, definition=definition, window_s=window_s, standby_w=30.0)
+        assert _chunked(s, cuts, counter) == whole, cuts
+        per_bucket = counter.bucket_counts()
+        assert per_bucket[:, ramps.ORIGINAL].sum() == whole.original and len(per_bucket) >= 20_000 // 997
+
+
+def test_counting_in_chunks_without_grid_or_battery_leaves_those_counts_out() -> None:
+    s = _random_series(3000, seed=4)
+    counter = ramps.RampCounter(DT, PN, LIMIT)
+    for a in range(0, 3000, 700):
+        counter.add(s["pv"][a : a + 700])
+    assert counter.counts() == ramps.count_ramps(s["pv"], DT, PN, LIMIT)
+    assert counter.counts().controlled is None and counter.counts().infeasible is None
+    with pytest.raises(ValueError, match="same series"):
+        counter.add(s["pv"][:10], grid_w=s["grid"][:10])
