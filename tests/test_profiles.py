@@ -138,6 +138,43 @@ def test_resample_refuses_a_span_the_series_does_not_cover() -> None:
     assert "not the requested" in reason(exc)
 
 
+@pytest.mark.parametrize(
+    ("path", "columns"),
+    [(BSRN, ["ghi", "dni", "dhi", "temp_air"]), (HOPE, ["sensor_2", "sensor_7"])],
+    ids=["payerne-1min", "melpitz-1s"],
+)
+def test_the_reader_gives_the_same_values_whatever_its_block_size(
+    monkeypatch: pytest.MonkeyPatch, path: Path, columns: list[str]
+) -> None:
+    """The file is read in blocks; holes of missing values (the nights of the BSRN file) and the steps'
+    median cross the blocks' edges and come out the same."""
+    from simulator.profiles import csv_reader
+
+    def read() -> list[np.ndarray]:
+        table = csv_reader.open_csv(path, tz=None, max_gap_s=900.0)
+        values = [table.values(c, max_nan_run_s=900.0, required=c in ("ghi", "sensor_2")) for c in columns]
+        return [table.t_utc, np.array([table.step_s]), *values]
+
+    whole = read()
+    if path == BSRN:
+        assert np.isnan(whole[3]).any() and not np.isnan(whole[2]).any()  # dni keeps its long night holes
+    for block in (1024, 7777):
+        monkeypatch.setattr(csv_reader, "BLOCK_BYTES", block)
+        for got, expected in zip(read(), whole, strict=True):
+            np.testing.assert_array_equal(got, expected)
+
+
+def test_short_rows_read_as_missing_values_and_trailing_blank_lines_are_ignored(tmp_path: Path) -> None:
+    path = write(tmp_path / "s.csv", "timestamp,pv_w,x\n2018-01-01T00:00:00Z,1,a\n2018-01-01T00:01:00Z\n"
+                 "2018-01-01T00:02:00Z,,\n2018-01-01T00:03:00Z,4,b\n\n   \n")  # fmt: skip
+    t, v = P.read_series_csv(path, "pv_w")
+    assert len(t) == 4 and list(v) == [1.0, 2.0, 3.0, 4.0]
+    with pytest.raises(ProfileError) as exc:
+        P.read_series_csv(write(tmp_path / "b.csv", "timestamp,pv_w\n2018-01-01T00:00:00Z,1\n  \n"
+                                "2018-01-01T00:02:00Z,2\n"), "pv_w")  # fmt: skip
+    assert "empty timestamp in column 'timestamp' at line 3" in reason(exc)
+
+
 # --- pvlib on real irradiance ----------------------------------------------------------------------------
 
 
