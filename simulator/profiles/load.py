@@ -5,6 +5,7 @@ days and public holidays, scaled to an annual consumption.
 from __future__ import annotations
 
 import datetime as dt
+import functools
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -91,7 +92,7 @@ def portuguese_holidays(year: int) -> set[dt.date]:
 
 
 def standard_load_15min(year: int, annual_kwh: float, tz: str) -> tuple[FloatArray, FloatArray]:
-    """The standard load of one local calendar year as 15-min means.
+    """The standard load of one local calendar year as 15-min means (read-only arrays, built once).
 
     Parameters
     ----------
@@ -112,6 +113,11 @@ def standard_load_15min(year: int, annual_kwh: float, tz: str) -> tuple[FloatArr
     """
     if not annual_kwh > 0:
         raise ProfileError(f"annual load must be positive, got {annual_kwh} kWh")
+    return _standard_year(year, float(annual_kwh), tz)
+
+
+@functools.lru_cache(maxsize=32)
+def _standard_year(year: int, annual_kwh: float, tz: str) -> tuple[FloatArray, FloatArray]:
     zone = timeutil.zone(tz)
     t0 = dt.datetime(year, 1, 1, tzinfo=zone).timestamp()
     t1 = dt.datetime(year + 1, 1, 1, tzinfo=zone).timestamp()
@@ -139,6 +145,8 @@ def standard_load_15min(year: int, annual_kwh: float, tz: str) -> tuple[FloatArr
     )
     rel = shape * season
     load = rel * (annual_kwh * 1000.0 / (rel.sum() * LOAD_STEP_S / 3600.0))
+    t.setflags(write=False)
+    load.setflags(write=False)
     return t, load
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 from numpy.typing import NDArray
 
 from controller import timeutil
@@ -68,13 +69,20 @@ MIN_CLEAR_SKY_KWH_PER_KWP = 0.2
 """Days whose covered clear-sky energy is below this are left out by the oracle [kWh/kWp]."""
 
 
+CLEAR_SKY_STEP_S = 300.0
+"""The clear-sky PV of the oracle's daily energies is computed every this many seconds [s] (a smooth
+curve: its daily energy on 5-min points is within 0.01 % of the 1-min one, at a fifth of the cost)."""
+CONTEXT_S = 3600.0
+"""Clear-sky PV computed before (and after) a chunk, for the module temperature's memory [s]."""
+
+
 def oracle_weather(
     profiles: Profiles, site: Site, threshold: float = DEFAULT_CLOUDY_THRESHOLD
 ) -> dict[dt.date, OracleDay]:
     """Per local day, whether the day's own PV says it was cloudy (a perfect day-ahead forecast).
 
     The clear-sky index of a day is its PV energy (positive part) over the clear-sky PV energy of the
-    same steps (`clear_sky_pv`, computed on a grid of at most 60 s). Days partly covered by the
+    same steps (`clear_sky_pv`, computed on a grid of `CLEAR_SKY_STEP_S`). Days partly covered by the
     profiles use the covered steps only; days with almost no daylight covered are left out.
 
     Parameters
@@ -91,23 +99,98 @@ def oracle_weather(
     dict of datetime.date to OracleDay
         One entry per local day with enough daylight.
     """
-    t, period = profiles.t_utc, profiles.period_s
+    t = profiles.t_utc
     if len(t) == 0:
         return {}
-    stride = max(1, math.floor(60.0 / period + 1e-9))
-    coarse = t[::stride]
-    clear = clear_sky_pv(coarse, site)
-    days = timeutil.local_days(t, site.tz)
-    coarse_days = days[::stride]
-    first = int(days.min())
-    pv_wh = np.bincount(days - first, weights=np.clip(profiles.pv_w, 0.0, None)) * period / 3600.0
-    cs_wh = np.bincount(coarse_days - first, weights=clear, minlength=len(pv_wh)) * period * stride / 3600.0
-    out: dict[dt.date, OracleDay] = {}
-    floor_wh = MIN_CLEAR_SKY_KWH_PER_KWP * site.pv.nameplate_w
-    for j, (e_pv, e_cs) in enumerate(zip(pv_wh, cs_wh, strict=True)):
-        if e_cs < floor_wh:
-            continue
-        day = dt.date(1970, 1, 1) + dt.timedelta(days=first + j)
-        index = float(e_pv / e_cs)
-        out[day] = OracleDay(day, index, index < threshold, e_pv / 1000.0, e_cs / 1000.0, threshold)
-    return out
+    oracle = OracleAccumulator(site, profiles.period_s, float(t[0]), len(t), threshold)
+    oracle.add(0, profiles.pv_w)
+    return oracle.days()
+
+
+class OracleAccumulator:
+    """`oracle_weather` over PV that arrives in consecutive chunks of the grid, with the same result.
+
+    The daily sums continue from chunk to chunk in the order the whole-array sums add the steps, and the
+    clear-sky PV of a chunk is computed with `CONTEXT_S` of the grid on either side (the module
+    temperature remembers the last 20 minutes), then cut to the chunk.
+
+    Parameters
+    ----------
+    site : config.schema.Site
+        Location, array and time zone.
+    period_s, first_utc : float
+        The grid: step [s] and its first instant [s UTC].
+    steps : int
+        Steps of the whole grid.
+    threshold : float
+        A day is cloudy when its clear-sky index is below this [-].
+    """
+
+    def __init__(
+        self,
+        site: Site,
+        period_s: float,
+        first_utc: float,
+        steps: int,
+        threshold: float = DEFAULT_CLOUDY_THRESHOLD,
+    ) -> None:
+        self.site, self.period_s, self.first_utc, self.steps, self.threshold = (
+            site, float(period_s), float(first_utc), int(steps), threshold
+        )  # fmt: skip
+        self.stride = max(1, math.floor(CLEAR_SKY_STEP_S / period_s + 1e-9))
+        span = np.array([self.first_utc, self.first_utc + (steps - 1) * period_s])
+        days = timeutil.local_days(span, site.tz)
+        self.first_day = int(days[0])
+        n_days = int(days[1]) - self.first_day + 1
+        self._pv = np.zeros(n_days)
+        self._cs = np.zeros(n_days)
+        self._last = (-1, -1)  # the day of the last step and of the last clear-sky point added
+
+    def _instants(self, first: int, stop: int) -> FloatArray:
+        return self.first_utc + np.arange(first, stop, dtype=np.float64) * self.period_s
+
+    @staticmethod
+    def _continue(acc: FloatArray, last: int, days: npt.NDArray[np.int64], weights: FloatArray) -> int:
+        """Add `weights` into `acc` per day, each day's sum going on from where the last chunk left it."""
+        if not days.size:
+            return last
+        if days[0] == last:  # the day goes on: its sum so far first, then this chunk's steps
+            days = np.concatenate(([last], days))
+            weights = np.concatenate(([acc[last]], weights))
+            acc[last] = 0.0
+        acc += np.bincount(days, weights=weights, minlength=len(acc))
+        return int(days[-1])
+
+    def add(self, first: int, pv_w: FloatArray) -> None:
+        """Steps `first` .. `first + len(pv_w)` of the grid's PV [W]."""
+        stop = first + len(pv_w)
+        days = timeutil.local_days(self._instants(first, stop), self.site.tz) - self.first_day
+        last_pv = self._continue(self._pv, self._last[0], days, np.clip(pv_w, 0.0, None))
+        # the clear-sky points of this chunk: every `stride` steps of the grid, with context either side
+        k0 = -(-first // self.stride) * self.stride
+        margin = math.ceil(CONTEXT_S / (self.stride * self.period_s)) * self.stride
+        lo, hi = max(0, k0 - margin), min(self.steps, stop + margin)
+        points = np.arange(-(-lo // self.stride) * self.stride, hi, self.stride)
+        last_cs = self._last[1]
+        if points.size:
+            clear = clear_sky_pv(self.first_utc + points * self.period_s, self.site)
+            mine = (points >= first) & (points < stop)
+            cs_days = timeutil.local_days(self.first_utc + points[mine] * self.period_s, self.site.tz)
+            last_cs = self._continue(self._cs, last_cs, cs_days - self.first_day, clear[mine])
+        self._last = (last_pv, last_cs)
+
+    def days(self) -> dict[dt.date, OracleDay]:
+        """Per local day with enough daylight, the oracle's verdict."""
+        pv_wh = self._pv * self.period_s / 3600.0
+        cs_wh = self._cs * self.period_s * self.stride / 3600.0
+        out: dict[dt.date, OracleDay] = {}
+        floor_wh = MIN_CLEAR_SKY_KWH_PER_KWP * self.site.pv.nameplate_w
+        for j, (e_pv, e_cs) in enumerate(zip(pv_wh, cs_wh, strict=True)):
+            if e_cs < floor_wh:
+                continue
+            day = dt.date(1970, 1, 1) + dt.timedelta(days=self.first_day + j)
+            index = float(e_pv / e_cs)
+            out[day] = OracleDay(
+                day, index, index < self.threshold, e_pv / 1000.0, e_cs / 1000.0, self.threshold
+            )
+        return out

@@ -35,25 +35,46 @@ INVERTER_ETA_REF = 0.9637
 """Reference efficiency of the PVWatts inverter curve [-] (pvlib default)."""
 
 
-def _solar_position(t_utc: FloatArray, site: Site) -> tuple[FloatArray, FloatArray]:
-    """Apparent zenith and azimuth [deg], computed on a grid of at most 60 s and interpolated."""
+def solar_grid_for(first_utc: float, last_utc: float, samples: int) -> bool:
+    """Whether `pv_from_irradiance` computes the solar position of a series on a 60 s grid (when the grid
+    has fewer points than the series) and interpolates it: a property of the whole series, so that a
+    series converted a block at a time decides as the whole would."""
+    lo, hi = math.floor(first_utc / 60.0) * 60.0, math.ceil(last_utc / 60.0) * 60.0 + 60.0
+    return len(np.arange(lo, hi, 60.0)) < samples
+
+
+def solar_position(t_utc: FloatArray, site: Site) -> tuple[FloatArray, FloatArray]:
+    """Apparent zenith and azimuth [deg] at the instants (NREL SPA, pvlib)."""
     import pandas as pd
     import pvlib
 
-    lo, hi = float(t_utc.min()), float(t_utc.max())
-    grid = np.arange(math.floor(lo / 60.0) * 60.0, math.ceil(hi / 60.0) * 60.0 + 60.0, 60.0)
-    use_grid = len(grid) < len(t_utc)
-    times = grid if use_grid else t_utc
-    index = pd.DatetimeIndex(pd.to_datetime(np.round(times * 1e3).astype(np.int64), unit="ms", utc=True))
+    index = pd.DatetimeIndex(pd.to_datetime(np.round(t_utc * 1e3).astype(np.int64), unit="ms", utc=True))
     pos = pvlib.solarposition.get_solarposition(
         index, site.latitude_deg, site.longitude_deg, altitude=site.altitude_m
     )
-    zenith = pos["apparent_zenith"].to_numpy(dtype=np.float64)
-    azimuth = pos["azimuth"].to_numpy(dtype=np.float64)
-    if not use_grid:
-        return zenith, azimuth
-    unwrapped = np.rad2deg(np.unwrap(np.deg2rad(azimuth)))
-    return np.interp(t_utc, grid, zenith), np.mod(np.interp(t_utc, grid, unwrapped), 360.0)
+    return pos["apparent_zenith"].to_numpy(dtype=np.float64), pos["azimuth"].to_numpy(dtype=np.float64)
+
+
+def _solar_position(
+    t_utc: FloatArray, site: Site, on_grid: bool | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """Apparent zenith and azimuth [deg], computed on a grid of 60 s and interpolated when `on_grid`
+    (default: when the grid has fewer points than `t_utc`, `solar_grid_for`).
+
+    Each instant is interpolated between the grid points of the minutes on either side of it, the
+    azimuth the short way round: the result depends on the instant alone, not on the span computed.
+    """
+    lo, hi = float(t_utc.min()), float(t_utc.max())
+    if on_grid is None:
+        on_grid = solar_grid_for(lo, hi, len(t_utc))
+    if not on_grid:
+        return solar_position(t_utc, site)
+    grid = np.arange(math.floor(lo / 60.0) * 60.0, math.ceil(hi / 60.0) * 60.0 + 60.0, 60.0)
+    zenith, azimuth = solar_position(grid, site)
+    j = np.clip(np.searchsorted(grid, t_utc, side="right") - 1, 0, len(grid) - 2)
+    turn = np.mod(azimuth[j + 1] - azimuth[j] + 180.0, 360.0) - 180.0
+    fraction = (t_utc - grid[j]) / 60.0
+    return np.interp(t_utc, grid, zenith), np.mod(azimuth[j] + fraction * turn, 360.0)
 
 
 def _day_of_year(t_utc: FloatArray) -> FloatArray:
@@ -108,6 +129,8 @@ def pv_from_irradiance(
     wind_speed_m_s: float = DEFAULT_WIND_SPEED_M_S,
     albedo: float = DEFAULT_ALBEDO,
     dc_loss_pct: float = DC_LOSS_PCT,
+    solar_grid: bool | None = None,
+    sun: tuple[FloatArray, FloatArray] | None = None,
 ) -> FloatArray:
     """AC power of the site's PV array from horizontal irradiance, with pvlib.
 
@@ -136,6 +159,11 @@ def pv_from_irradiance(
         Ground reflectance [-].
     dc_loss_pct : float, default `DC_LOSS_PCT`
         DC system losses [%].
+    solar_grid : bool, optional
+        Compute the solar position on a 60 s grid and interpolate (default: when that grid is shorter
+        than the series; a block of a longer series passes the whole series' `solar_grid_for`).
+    sun : (numpy.ndarray, numpy.ndarray), optional
+        Apparent zenith and azimuth [deg] at `t_utc`, when already computed (`solar_position`).
 
     Returns
     -------
@@ -151,7 +179,7 @@ def pv_from_irradiance(
     if t.size == 0:
         return np.zeros(0)
     pv = site.pv
-    zenith, azimuth = _solar_position(t, site)
+    zenith, azimuth = sun if sun is not None else _solar_position(t, site, solar_grid)
     doy = _day_of_year(t)
     dni_extra = np.asarray(pvlib.irradiance.get_extra_radiation(doy), dtype=np.float64)
     erbs = pvlib.irradiance.erbs(g, zenith, doy)
@@ -207,11 +235,16 @@ def clear_sky_pv(t_utc: ArrayLike, site: Site) -> FloatArray:
         Clear-sky AC power [W] at `DEFAULT_TEMP_AIR_C`.
     """
     t = np.asarray(t_utc, dtype=np.float64)
-    ghi, dni, dhi = clear_sky_irradiance(t, site)
-    return pv_from_irradiance(t, ghi, site, dni=dni, dhi=dhi)
+    if t.size == 0:
+        return np.zeros(0)
+    sun = solar_position(t, site)
+    ghi, dni, dhi = clear_sky_irradiance(t, site, sun=sun)
+    return pv_from_irradiance(t, ghi, site, dni=dni, dhi=dhi, sun=sun)
 
 
-def clear_sky_irradiance(t_utc: ArrayLike, site: Site) -> tuple[FloatArray, FloatArray, FloatArray]:
+def clear_sky_irradiance(
+    t_utc: ArrayLike, site: Site, *, sun: tuple[FloatArray, FloatArray] | None = None
+) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Clear-sky GHI, DNI and DHI [W/m2] at the site (Ineichen, Linke turbidity climatology).
 
     Parameters
@@ -220,6 +253,8 @@ def clear_sky_irradiance(t_utc: ArrayLike, site: Site) -> tuple[FloatArray, Floa
         Instants, seconds since 1970-01-01 UTC [s].
     site : config.schema.Site
         Location.
+    sun : (numpy.ndarray, numpy.ndarray), optional
+        Apparent zenith and azimuth [deg] at the instants (`solar_position`), when already computed.
 
     Returns
     -------
@@ -232,7 +267,12 @@ def clear_sky_irradiance(t_utc: ArrayLike, site: Site) -> tuple[FloatArray, Floa
     t = np.asarray(t_utc, dtype=np.float64)
     index = pd.DatetimeIndex(pd.to_datetime(np.round(t * 1e3).astype(np.int64), unit="ms", utc=True))
     loc = pvlib.location.Location(site.latitude_deg, site.longitude_deg, altitude=site.altitude_m)
-    cs = loc.get_clearsky(index, model="ineichen")
+    position = None
+    if sun is not None:
+        position = pd.DataFrame(
+            {"apparent_zenith": sun[0], "apparent_elevation": 90.0 - sun[0], "azimuth": sun[1]}, index=index
+        )  # Ineichen reads the zenith only
+    cs = loc.get_clearsky(index, model="ineichen", solar_position=position)
     ghi, dni, dhi = (
         np.asarray(cs[c].to_numpy(dtype=np.float64), dtype=np.float64) for c in ("ghi", "dni", "dhi")
     )

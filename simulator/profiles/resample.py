@@ -74,14 +74,47 @@ def resample(
             f"resample: the series covers {iso(t[0])} .. {iso(t[-1])}, not the requested "
             f"{iso(start_utc)} .. {iso(end_utc)}"
         )
-    out = np.interp(grid, t, v)
-    k = np.floor((t - start_utc) / period_s + 1e-9).astype(np.int64)
-    inside = (k >= 0) & (k < n)
-    counts = np.bincount(k[inside], minlength=n)
-    sums = np.bincount(k[inside], weights=v[inside], minlength=n)
-    has = counts > 0
-    out[has] = sums[has] / counts[has]
-    return grid, out
+    return grid, resample_window(t, v, period_s, start_utc, 0, n)
+
+
+def resample_window(
+    t_utc: FloatArray, values: FloatArray, period_s: float, start_utc: float, first: int, stop: int
+) -> FloatArray:
+    """Steps `first` .. `stop` of the grid ``start_utc + k * period_s``, as `resample` computes them.
+
+    The samples given must include every sample inside those steps and one on each side of them (or the
+    series' first and last): then each step's value is the same as in the resampling of the whole
+    series (the same linear interpolation between the same two samples, the same mean of the same
+    samples added in the same order), so a long series can be resampled a window at a time.
+
+    Parameters
+    ----------
+    t_utc, values : numpy.ndarray
+        Samples, strictly increasing in time [s UTC].
+    period_s, start_utc : float
+        The grid: step [s] and first instant [s UTC].
+    first, stop : int
+        The grid steps wanted.
+
+    Returns
+    -------
+    numpy.ndarray
+        One value per step.
+    """
+    grid = start_utc + np.arange(first, stop, dtype=np.float64) * period_s
+    out = np.interp(grid, t_utc, values)
+    k = np.floor((t_utc - start_utc) / period_s + 1e-9).astype(np.int64)
+    inside = (k >= first) & (k < stop)
+    bins, v = k[inside], values[inside]
+    if bins.size:  # k does not decrease: number the distinct steps, add their samples in order
+        new = np.empty(bins.size, dtype=np.bool_)
+        new[0] = True
+        np.not_equal(bins[1:], bins[:-1], out=new[1:])
+        rank = np.cumsum(new) - 1
+        counts = np.bincount(rank)
+        sums = np.bincount(rank, weights=v)
+        out[bins[new] - first] = sums / counts
+    return out
 
 
 def resample_word(input_step_s: float, period_s: float) -> str:
