@@ -246,3 +246,87 @@ def test_write_timeseries(tmp_path: Path, fmt: str) -> None:
     assert table.column("ramp_controlled").to_numpy().sum() == r.ramp_controlled.sum()
     with pytest.raises(ValueError):
         report.write_timeseries(r, tmp_path / "ts.xlsx", "xlsx")
+
+
+def test_timeseries_in_chunks_is_compact_and_equals_one_write(tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    r = fake_results(n=5000)["scm-rr"]
+    columns = {name: getattr(r, name) for name in report.TIMESERIES_COLUMNS}
+    whole = report.write_timeseries(r, tmp_path / "whole.parquet")
+    file = report.TimeseriesFile(tmp_path / "chunks.parquet")
+    writer = report.WriterThread(depth=2)
+    for a in range(0, 5000, 1234):
+        writer.put(file, file.table({k: np.asarray(v)[a : a + 1234] for k, v in columns.items()}))
+    writer.close()
+    file.close()
+    got, want = pq.read_table(file.path), pq.read_table(whole)
+    assert got.equals(want)
+    assert pq.ParquetFile(file.path).metadata.num_row_groups == 5
+    types = {f.name: str(f.type) for f in got.schema}
+    assert types["t_utc"] == "double" and types["pv_w"] == "float" and types["soc"] == "float"
+    assert types["mode"] == "int8" and types["ramp_violation"] == "bool"
+    assert pq.ParquetFile(file.path).metadata.row_group(0).column(1).compression == "ZSTD"
+    np.testing.assert_array_equal(got.column("t_utc").to_numpy(), r.t_utc)  # the instants exact
+    np.testing.assert_allclose(got.column("battery_w").to_numpy(), r.battery_w, rtol=1e-7, atol=1e-3)
+
+
+def test_timeseries_column_subset_and_resampled_view() -> None:
+    from simulator.report import timeseries
+
+    assert timeseries.check_columns(["soc", "pv_w"]) == ("t_utc", "pv_w", "soc")
+    with pytest.raises(ValueError, match="unknown time-series column 'x'"):
+        timeseries.check_columns(["soc", "x"])
+    t = T0 + DT * np.arange(7)
+    view = timeseries.resampled(
+        {"t_utc": t, "pv_w": np.arange(7.0), "mode": np.array([0, 1, 1, 2, 2, 2, 3], dtype=np.int8),
+         "ramp_violation": np.array([0, 0, 1, 0, 0, 0, 0], dtype=bool)},
+        3,
+    )  # fmt: skip
+    np.testing.assert_array_equal(view["t_utc"], t[[0, 3, 6]])
+    np.testing.assert_array_equal(view["pv_w"], [1.0, 4.0, 6.0])
+    np.testing.assert_array_equal(view["mode"], [1, 2, 3])
+    np.testing.assert_array_equal(view["ramp_violation"], [True, False, False])
+
+
+def test_writer_thread_reports_the_error_of_a_write(tmp_path: Path) -> None:
+    file = report.TimeseriesFile(tmp_path / "a.parquet")
+    bad = report.TimeseriesFile(tmp_path / "b.parquet", columns=["pv_w"])
+    writer = report.WriterThread()
+    r = fake_results(n=100)["scm"]
+    writer.put(bad, file.table({name: getattr(r, name) for name in file.columns}))  # the wrong schema
+    with pytest.raises(ValueError):
+        writer.close()
+
+
+def test_event_finder_over_chunks_picks_the_whole_series_events() -> None:
+    from simulator.report.daily import EventFinder
+    from simulator.report.plots import worst_ramp_events
+
+    t, pv = pv_profile(200_000, seed=3)
+    want = worst_ramp_events(t, pv, count=4)
+    for size in (997, 43_200, 200_000):
+        finder = EventFinder(DT, count=4)
+        for a in range(0, len(t), size):
+            finder.add(t[a : a + size], pv[a : a + size])
+        assert finder.events() == want
+
+
+def test_daily_aggregates_add_up_to_the_period() -> None:
+    from simulator.report import daily
+
+    r = fake_results(n=3 * 43_200 + 5000)["scm-rr"]
+    hours = daily.local_hours(r.t_utc, "Europe/Lisbon")
+    first = int(hours[0])
+    acc = kpi.EnergyAccumulator(DT)
+    soc = daily.SocRange()
+    for a in range(0, len(r.t_utc), 10_000):
+        s = slice(a, a + 10_000)
+        acc.add(r.pv_w[s], r.load_w[s], r.battery_w[s], bucket=hours[s] - first)
+        soc.add(r.soc[s], hours[s] - first)
+    counts = np.zeros((int(hours[-1]) - first + 1, len(ramps.COUNT_FIELDS)), dtype=np.int64)
+    d = daily.daily(first, acc.bucket_energies_wh(), counts, soc, int(hours[-1]) - first + 1)
+    assert len(d.days) == 4
+    whole = kpi.energy_flows(r.pv_w, r.load_w, r.battery_w, DT)
+    assert d.flow("pv_to_load").sum() == pytest.approx(whole.flows_wh["pv_to_load"], rel=1e-12)
+    assert np.nanmin(d.soc_min) == r.soc.min() and np.nanmax(d.soc_max) == r.soc.max()

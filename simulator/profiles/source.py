@@ -239,8 +239,8 @@ class ProfileSource:
         first_utc: float,
         steps: int,
         period_s: float,
-        pv: _Cursor,
-        load: _Cursor | tuple[float, str],
+        pv: tuple[Samples, str, int, int],
+        load: tuple[Samples, str, int, int] | tuple[float, str],
         pv_source: str,
         load_source: str,
         tz: str,
@@ -252,7 +252,6 @@ class ProfileSource:
         self._pv, self._load = pv, load
         self._folder = folder
         self._closers = list(closers)
-        self._next = 0
 
     @property
     def last_utc(self) -> float:
@@ -263,26 +262,29 @@ class ProfileSource:
     def end_utc(self) -> float:
         return self.first_utc + self.steps * self.period_s
 
-    def chunks(self, steps: int) -> Iterator[tuple[int, Profiles]]:
-        """(first step, the profiles of the next `steps` steps) until the end; once per source."""
-        if self._next:
-            raise RuntimeError("a ProfileSource is read once")
+    def chunks(self, steps: int, *, load: bool = True) -> Iterator[tuple[int, Profiles]]:
+        """(first step, the profiles of the next `steps` steps), from the first step to the last; each
+        call reads the spool afresh. ``load=False`` leaves the load out (zeros), for PV-only passes."""
+        pv = _Cursor(*self._pv)
+        lc = _Cursor(*self._load) if len(self._load) == 4 else None
         for first in range(0, self.steps, steps):
-            stop = min(self.steps, first + steps)
-            self._next = stop
-            yield first, self._chunk(first, stop)
+            yield first, self._chunk(first, min(self.steps, first + steps), pv, lc, load)
 
-    def _chunk(self, first: int, stop: int) -> Profiles:
+    def _chunk(
+        self, first: int, stop: int, pv_cursor: _Cursor, load_cursor: _Cursor | None, with_load: bool
+    ) -> Profiles:
         t0 = self.first_utc + first * self.period_s
         t_stop = self.first_utc + stop * self.period_s
-        t_in, pv_in = self._pv.take(t0, t_stop)
+        t_in, pv_in = pv_cursor.take(t0, t_stop)
         pv = resample_window(t_in, pv_in, self.period_s, self.first_utc, first, stop)
         grid = self.first_utc + np.arange(first, stop, dtype=np.float64) * self.period_s
-        if isinstance(self._load, _Cursor):
-            t_l, v_l = self._load.take(t0, t_stop)
+        if not with_load:
+            load = np.zeros(len(grid))
+        elif load_cursor is not None:
+            t_l, v_l = load_cursor.take(t0, t_stop)
             load = resample_window(t_l, v_l, self.period_s, self.first_utc, first, stop)
         else:
-            annual, zone = self._load
+            annual, zone = self._load  # type: ignore[misc]
             load = standard_load(grid, annual, zone)
         return Profiles(
             t_utc=grid, period_s=self.period_s, pv_w=pv, load_w=load, pv_source=self.pv_source,
@@ -376,9 +378,9 @@ def open_profiles(
         n = math.floor((hi - lo) / period_s + 1e-9)
         if n < 1:
             raise ProfileError(f"resample: the span {iso(lo)} .. {iso(hi)} holds no step")
-        pv_cursor = _Cursor(samples, "pv", sel_lo, sel_hi)
+        pv_cursor = (samples, "pv", sel_lo, sel_hi)
         pv_source += ", " + resample_word(step, period_s)
-        load: _Cursor | tuple[float, str]
+        load: tuple[Samples, str, int, int] | tuple[float, str]
         if load_path is None:
             annual = annual_load(annual_load_kwh)
             load = (annual, site.timezone)
@@ -396,7 +398,7 @@ def open_profiles(
             lends = np.array([lread.scan.first_utc, lread.scan.last_utc])
             _covered(str(load_path), lends, lread.scan.step_s, lo, hi, period_s)
             column = specs[0].column
-            load = _Cursor(_Renamed(lread.samples, column, "load"), "load", 0, lread.samples.rows)
+            load = (_Renamed(lread.samples, column, "load"), "load", 0, lread.samples.rows)
             load_source = load_source_of(Path(load_path).name, column, lread.scan.step_s, period_s)
         return ProfileSource(
             first_utc=lo, steps=n, period_s=float(period_s), pv=pv_cursor, load=load, pv_source=pv_source,

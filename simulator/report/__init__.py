@@ -4,6 +4,7 @@
 - `results`: what a report is made of (`StrategyResult`, `Results`) and the paper's reference figures;
 - `table`: the KPI table as text (pure);
 - `files`: kpis.json, the per-step time series, the report folder;
+- `timeseries`: the time series written a chunk at a time, in compact types, on a writer thread;
 - `plots`: the PNG plots (matplotlib, imported on first use of a plot).
 """
 
@@ -13,7 +14,6 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 from simulator.report.files import (
-    TIMESERIES_COLUMNS,
     kpis_document,
     to_jsonable,
     write_kpis_json,
@@ -30,6 +30,7 @@ from simulator.report.results import (
     StrategyResult,
 )
 from simulator.report.table import format_kpi_table, strategy_label, strategy_of
+from simulator.report.timeseries import TIMESERIES_COLUMNS, TimeseriesFile, WriterThread
 
 if TYPE_CHECKING:
     from simulator.report.plots import (
@@ -58,6 +59,8 @@ __all__ = [
     "TIMESERIES_COLUMNS",
     "Results",
     "StrategyResult",
+    "TimeseriesFile",
+    "WriterThread",
     "downsample_minmax",
     "format_kpi_table",
     "format_table",

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +13,7 @@ import numpy as np
 
 from simulator.report.results import Results, StrategyResult
 from simulator.report.table import format_kpi_table
+from simulator.report.timeseries import TIMESERIES_COLUMNS, TimeseriesFile
 
 
 def to_jsonable(x: Any) -> Any:
@@ -71,12 +72,13 @@ def write_kpis_json(results: Results, path: str | Path) -> Path:
     return out
 
 
-TIMESERIES_COLUMNS = ("t_utc", "pv_w", "load_w", "grid_w", "battery_cmd_w", "battery_w", "soc", "mode",
-                      "ramp_violation", "ramp_controlled")  # fmt: skip
-
-
-def write_timeseries(result: StrategyResult, path: str | Path, fmt: str = "parquet") -> Path:
-    """Write one strategy's per-step series (`TIMESERIES_COLUMNS`) as Parquet or CSV.
+def write_timeseries(
+    result: StrategyResult,
+    path: str | Path,
+    fmt: str = "parquet",
+    columns: Sequence[str] = TIMESERIES_COLUMNS,
+) -> Path:
+    """Write one strategy's per-step series (`TIMESERIES_COLUMNS`, or some of them) as Parquet or CSV.
 
     Parameters
     ----------
@@ -86,39 +88,19 @@ def write_timeseries(result: StrategyResult, path: str | Path, fmt: str = "parqu
         File to write.
     fmt : {"parquet", "csv"}
         File format. Units: t_utc [s UTC], powers [W] (battery + = discharge, grid + = import), soc [0..1],
-        mode = ``controller.core.MODE_*``.
+        mode = ``controller.core.MODE_*``. Parquet holds the powers and the SOC as float32, zstd
+        (`simulator.report.timeseries`).
+    columns : sequence of str
+        The columns to keep (t_utc always).
 
     Returns
     -------
     Path
         The file written.
     """
-    import pyarrow as pa
-
-    columns: dict[str, Any] = {}
-    for name in TIMESERIES_COLUMNS:
-        value = np.asarray(getattr(result, name))
-        if name == "mode":
-            value = value.astype(np.int8)
-        elif name.startswith("ramp_"):
-            value = value.astype(np.bool_)
-        else:
-            value = value.astype(np.float64)
-        columns[name] = value
-    table = pa.table(columns)
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if fmt == "parquet":
-        import pyarrow.parquet as pq
-
-        pq.write_table(table, out)
-    elif fmt == "csv":
-        import pyarrow.csv as pcsv
-
-        pcsv.write_csv(table, out)
-    else:
-        raise ValueError(f"unknown time-series format {fmt!r}; expected parquet or csv")
-    return out
+    file = TimeseriesFile(path, fmt, columns)
+    file.write(file.table({name: getattr(result, name) for name in file.columns}))
+    return file.close()
 
 
 def write_report(results: Results, out_dir: str | Path, *, plots: bool = True) -> dict[str, Path]:

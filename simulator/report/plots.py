@@ -4,7 +4,9 @@ drawn through a min/max envelope, so a week at 2 s for three strategies plots in
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -12,8 +14,10 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from controller import core
-from controller.kpi import KPI_NAMES
+from controller.kpi import FLOW_NAMES, KPI_NAMES
+from controller.ramps import GRID_VIOLATIONS, ORIGINAL
 from controller.ramps import violations as ramp_violations
+from simulator.report.daily import Daily, EventWindow
 from simulator.report.results import F64, IDEAL, RAMP_STRATEGIES, Results, StrategyResult
 from simulator.report.table import strategy_label, strategy_of
 
@@ -72,6 +76,15 @@ def save_figure(fig: Figure, path: str | Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     return out
+
+
+PLOT_FORMATS = ("png", "pdf", "svg")
+
+
+def _save_as(fig: Figure, stem: Path, formats: Sequence[str], files: dict[str, Path]) -> None:
+    """Save `fig` as ``stem.<format>`` for each format; ``files["<stem>_<format>"]`` = the file."""
+    for fmt in formats:
+        files[f"{stem.name}_{fmt}"] = save_figure(fig, stem.with_suffix(f".{fmt}"))
 
 
 def plot_soc(results: Results, path: str | Path) -> Path:
@@ -231,27 +244,50 @@ def plot_ramps(
             ax = fig.add_subplot(grid_spec[row, col])
             t = np.asarray(r.t_utc, dtype=np.float64)
             sel = (t >= at - half_width_s) & (t < at + half_width_s)
-            tt = utc_datetimes(t[sel])
-            pv = np.asarray(r.pv_w, dtype=np.float64)[sel]
-            bat = np.asarray(r.battery_w, dtype=np.float64)[sel]
-            grid = np.asarray(r.grid_w, dtype=np.float64)[sel]
-            aimed = np.asarray(r.load_w, dtype=np.float64)[sel] - pv - np.asarray(r.battery_cmd_w)[sel]
-            hit = ramp_violations(grid, dt, nameplate_w, limit_pct_per_min)
-            ax.plot(tt, pv / 1000.0, lw=0.9, color="tab:orange", label="PV")
-            ax.plot(tt, (pv + bat) / 1000.0, lw=0.9, color="tab:blue", label="PV + battery")
-            ax.plot(tt, aimed / 1000.0, lw=0.9, ls="--", color="0.55", label="grid, commanded")
-            ax.plot(tt, grid / 1000.0, lw=1.1, color="black", label="grid exchange")
-            ax.plot(tt[hit], grid[hit] / 1000.0, ls="none", marker=".", ms=4, color="tab:red",
-                    label=f"grid violation ({int(hit.sum())})")  # fmt: skip
-            when = str(utc_datetimes(np.array([at]))[0])[:16]
-            ax.set_title(f"{strategy_label(name)}, {when} UTC", fontsize="small")
-            ax.grid(alpha=0.3)
-            ax.tick_params(labelsize="x-small")
-            if col == 0:
-                ax.set_ylabel("power [kW]")
-            ax.legend(loc="best", fontsize="xx-small")
+            window = {
+                "t_utc": t[sel],
+                "pv_w": np.asarray(r.pv_w, dtype=np.float64)[sel],
+                "battery_w": np.asarray(r.battery_w, dtype=np.float64)[sel],
+                "grid_w": np.asarray(r.grid_w, dtype=np.float64)[sel],
+                "load_w": np.asarray(r.load_w, dtype=np.float64)[sel],
+                "battery_cmd_w": np.asarray(r.battery_cmd_w, dtype=np.float64)[sel],
+            }
+            draw_event(ax, window, at, name, col == 0, dt, nameplate_w, limit_pct_per_min)
         row += 1
     return save_figure(fig, path)
+
+
+def draw_event(
+    ax: Any,
+    window: Mapping[str, npt.ArrayLike],
+    at: float,
+    name: str,
+    first_column: bool,
+    dt: float,
+    nameplate_w: float,
+    limit_pct_per_min: float,
+) -> None:
+    """One run's steps around a ramp event: PV, PV + battery (delivered), the grid exchange with its
+    violating samples marked, and the grid exchange the command aimed at (``load - pv - command``)."""
+    tt = utc_datetimes(window["t_utc"])
+    pv = np.asarray(window["pv_w"], dtype=np.float64)
+    bat = np.asarray(window["battery_w"], dtype=np.float64)
+    grid = np.asarray(window["grid_w"], dtype=np.float64)
+    aimed = np.asarray(window["load_w"], dtype=np.float64) - pv - np.asarray(window["battery_cmd_w"])
+    hit = ramp_violations(grid, dt, nameplate_w, limit_pct_per_min)
+    ax.plot(tt, pv / 1000.0, lw=0.9, color="tab:orange", label="PV")
+    ax.plot(tt, (pv + bat) / 1000.0, lw=0.9, color="tab:blue", label="PV + battery")
+    ax.plot(tt, aimed / 1000.0, lw=0.9, ls="--", color="0.55", label="grid, commanded")
+    ax.plot(tt, grid / 1000.0, lw=1.1, color="black", label="grid exchange")
+    ax.plot(tt[hit], grid[hit] / 1000.0, ls="none", marker=".", ms=4, color="tab:red",
+            label=f"grid violation ({int(hit.sum())})")  # fmt: skip
+    when = str(utc_datetimes(np.array([at]))[0])[:16]
+    ax.set_title(f"{strategy_label(name)}, {when} UTC", fontsize="small")
+    ax.grid(alpha=0.3)
+    ax.tick_params(labelsize="x-small")
+    if first_column:
+        ax.set_ylabel("power [kW]")
+    ax.legend(loc="best", fontsize="xx-small")
 
 
 def plot_kpis(results: Results, path: str | Path) -> Path:
@@ -306,6 +342,7 @@ def write_plots(
     *,
     nameplate_w: float | None = None,
     limit_pct_per_min: float = 10.0,
+    formats: Sequence[str] = ("png",),
 ) -> dict[str, Path]:
     """Write soc.png (Fig. 7), ramps.png and kpis.png (Fig. 8) into ``out_dir``.
 
@@ -319,17 +356,169 @@ def write_plots(
         PV nameplate [W], for the ramp limit.
     limit_pct_per_min : float
         Ramp-rate limit [%/min of the nameplate].
+    formats : sequence of {"png", "pdf", "svg"}
+        The files written of each plot.
 
     Returns
     -------
     dict of str to Path
-        ``"soc_png"``, ``"ramps_png"``, ``"kpis_png"``.
+        ``"soc_png"``, ``"ramps_png"``, ``"kpis_png"`` (and ``"soc_pdf"``, ... for other formats).
     """
     out = Path(out_dir)
-    return {
-        "soc_png": plot_soc(results, out / "soc.png"),
-        "ramps_png": plot_ramps(
-            results, out / "ramps.png", nameplate_w=nameplate_w, limit_pct_per_min=limit_pct_per_min
-        ),
-        "kpis_png": plot_kpis(results, out / "kpis.png"),
-    }
+    files: dict[str, Path] = {}
+    for fmt in formats:
+        files[f"soc_{fmt}"] = plot_soc(results, out / f"soc.{fmt}")
+        files[f"ramps_{fmt}"] = plot_ramps(
+            results, out / f"ramps.{fmt}", nameplate_w=nameplate_w, limit_pct_per_min=limit_pct_per_min
+        )
+        files[f"kpis_{fmt}"] = plot_kpis(results, out / f"kpis.{fmt}")
+    return files
+
+
+# --- long periods: daily aggregates ---------------------------------------------------------------------
+
+
+def _day_axis(ax: Any, days: npt.NDArray[np.datetime64]) -> None:
+    ax.set_xlim(days[0], days[-1] + np.timedelta64(1, "D"))
+    ax.grid(alpha=0.3)
+    ax.tick_params(labelsize="small")
+
+
+def plot_daily_soc(days: Mapping[str, Daily], path: str | Path) -> Path:
+    """Per day, the SOC range of each run (lowest to highest), for periods too long to draw every step."""
+    fig = new_figure(11, 4)
+    ax = fig.add_subplot()
+    for name, d in days.items():
+        x = d.days.astype("datetime64[D]")
+        ax.fill_between(
+            x, 100 * d.soc_min, 100 * d.soc_max, step="post", alpha=0.35, label=strategy_label(name)
+        )
+    first = next(iter(days.values()))
+    _day_axis(ax, first.days)
+    ax.set_ylabel("SOC [%]")
+    ax.set_title("Daily SOC range per strategy (lowest to highest of the day)")
+    ax.legend(loc="best", fontsize="small")
+    return save_figure(fig, path)
+
+
+FLOW_COLOURS = {"pv_to_load": "#f0a30a", "pv_to_battery": "#7fbf3f", "pv_to_grid": "#ffd966",
+                "grid_to_load": "#7f7f7f", "grid_to_battery": "#bfbfbf", "battery_to_load": "#3f7fbf",
+                "battery_to_grid": "#9fc5e8"}  # fmt: skip
+
+
+def plot_daily_energy(days: Mapping[str, Daily], path: str | Path) -> Path:
+    """Per day and run, the energy of each of the seven flows [kWh], stacked."""
+    names = list(days)
+    fig = new_figure(11, 2.6 * len(names) + 0.6)
+    axes = fig.subplots(len(names), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, name in zip(axes, names, strict=True):
+        d = days[name]
+        x = d.days.astype("datetime64[D]")
+        bottom = np.zeros(len(x))
+        for flow in FLOW_NAMES:
+            kwh = d.flow(flow) / 1000.0
+            ax.bar(x, kwh, width=1.0, bottom=bottom, align="edge", color=FLOW_COLOURS[flow],
+                   label=flow.replace("_", " "), linewidth=0)  # fmt: skip
+            bottom += kwh
+        _day_axis(ax, d.days)
+        ax.set_ylabel("kWh / day")
+        ax.set_title(f"{strategy_label(name)}: energy per flow and day", fontsize="small")
+    axes[0].legend(loc="upper center", bbox_to_anchor=(0.5, 1.45), ncol=4, fontsize="x-small")
+    return save_figure(fig, path)
+
+
+def plot_ramp_heatmap(days: Mapping[str, Daily], path: str | Path) -> Path:
+    """Ramp violations by local day and hour: the raw PV's, then the grid exchange's of each run."""
+    names = list(days)
+    first = days[names[0]]
+    panels = [("raw PV", first.ramps_by_hour[:, :, ORIGINAL])]
+    panels += [(f"grid, {strategy_label(n)}", days[n].ramps_by_hour[:, :, GRID_VIOLATIONS]) for n in names]
+    top = max(1, max(int(p.max()) for _, p in panels))
+    fig = new_figure(11, 1.9 * len(panels) + 0.8)
+    axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
+    # matplotlib's date numbers: days since its epoch, 1970-01-01 by default
+    lo = float(first.days[0].astype("datetime64[D]").astype(np.int64))
+    hi = float(first.days[-1].astype("datetime64[D]").astype(np.int64)) + 1.0
+    image = None
+    for ax, (title, counts) in zip(axes, panels, strict=True):
+        image = ax.imshow(counts.T, aspect="auto", origin="lower", extent=(lo, hi, 0, 24), cmap="magma_r",
+                          vmin=0, vmax=top, interpolation="nearest")  # fmt: skip
+        ax.xaxis_date()
+        ax.set_yticks([0, 6, 12, 18, 24])
+        ax.set_ylabel("hour")
+        ax.set_title(f"{title}: violations per hour", fontsize="small")
+    if image is not None:
+        fig.colorbar(image, ax=list(axes), label="violations / hour", shrink=0.8)
+    return save_figure(fig, path)
+
+
+def plot_daily_ramps(
+    days: Mapping[str, Daily],
+    windows: Mapping[str, Sequence[EventWindow]],
+    path: str | Path,
+    *,
+    dt: float,
+    nameplate_w: float,
+    limit_pct_per_min: float,
+    definition: str = "paper",
+) -> Path:
+    """Ramp violations per day (raw PV and each run's grid exchange), then the worst PV ramp events
+    zoomed, one row an event and one column a run (`draw_event`)."""
+    names = list(days)
+    events = [w.at_utc for w in windows.get(names[0], [])]
+    fig = new_figure(4.2 * max(2, len(names)) + 1.0, 3.0 * (1 + len(events)))
+    grid_spec = fig.add_gridspec(1 + len(events), len(names))
+    ax = fig.add_subplot(grid_spec[0, :])
+    first = days[names[0]]
+    x = first.days.astype("datetime64[D]")
+    ax.plot(x, first.count("original"), drawstyle="steps-post", color="tab:orange", label="raw PV")
+    for name in names:
+        ax.plot(x, days[name].count("grid_violations"), drawstyle="steps-post", lw=1.0,
+                label=f"grid, {strategy_label(name)}")  # fmt: skip
+    _day_axis(ax, first.days)
+    ax.set_ylabel("violations / day")
+    ax.set_title(f"Ramp violations per day ({definition} definition, {limit_pct_per_min:g} %/min of "
+                 f"{nameplate_w:g} W, {dt:g} s samples)")  # fmt: skip
+    ax.legend(loc="upper right", fontsize="small", ncol=min(4, len(names) + 1))
+    for row, at in enumerate(events, start=1):
+        for col, name in enumerate(names):
+            match = [w for w in windows.get(name, []) if w.at_utc == at]
+            if not match:
+                continue
+            w = match[0]
+            columns = {"t_utc": w.t_utc, "pv_w": w.pv_w, "battery_w": w.battery_w, "grid_w": w.grid_w,
+                       "load_w": w.load_w, "battery_cmd_w": w.battery_cmd_w}  # fmt: skip
+            draw_event(fig.add_subplot(grid_spec[row, col]), columns, at, name, col == 0, dt, nameplate_w,
+                       limit_pct_per_min)  # fmt: skip
+    return save_figure(fig, path)
+
+
+def write_daily_plots(
+    days: Mapping[str, Daily],
+    windows: Mapping[str, Sequence[EventWindow]],
+    results: Results,
+    out_dir: str | Path,
+    *,
+    dt: float,
+    nameplate_w: float,
+    limit_pct_per_min: float,
+    definition: str = "paper",
+    formats: Sequence[str] = ("png",),
+    progress: Any = None,
+) -> dict[str, Path]:
+    """The plots of a long period: soc (daily SOC range), energy (daily flows), ramps (daily violations
+    and the worst events zoomed), ramps_heatmap (violations by day and hour), kpis (Fig. 8)."""
+    out = Path(out_dir)
+    files: dict[str, Path] = {}
+    for fmt in formats:
+        files[f"soc_{fmt}"] = plot_daily_soc(days, out / f"soc.{fmt}")
+        files[f"energy_{fmt}"] = plot_daily_energy(days, out / f"energy.{fmt}")
+        files[f"ramps_{fmt}"] = plot_daily_ramps(
+            days, windows, out / f"ramps.{fmt}", dt=dt, nameplate_w=nameplate_w,
+            limit_pct_per_min=limit_pct_per_min, definition=definition,
+        )  # fmt: skip
+        files[f"ramps_heatmap_{fmt}"] = plot_ramp_heatmap(days, out / f"ramps_heatmap.{fmt}")
+        files[f"kpis_{fmt}"] = plot_kpis(results, out / f"kpis.{fmt}")
+        if progress is not None:
+            progress(5)
+    return files
