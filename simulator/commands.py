@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +18,7 @@ from controller.errors import UserError, as_user_error
 from controller.timeutil import ClockKind, parse_instant
 
 HIL_CLOCKS = (ClockKind.STEPPED, ClockKind.REALTIME, ClockKind.ACCELERATED)
+PLOT_FORMATS = ("png", "pdf", "svg")
 
 
 def register(sub: Any) -> None:
@@ -44,7 +43,25 @@ def register(sub: Any) -> None:
         default="parquet",
         help="per-step output (default: parquet)",
     )
-    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument(
+        "--timeseries-columns",
+        metavar="COL,...",
+        help="keep only these time-series columns (t_utc always; default: all)",
+    )
+    p.add_argument(
+        "--timeseries-every",
+        type=cliargs.positive("s", 366 * 86400.0),
+        metavar="S",
+        help="write a resampled view, one row per S seconds (a multiple of the control period): means of "
+        "the powers and SOC, the mode held longest, a flag if any step had it (default: every step)",
+    )
+    p.add_argument("--no-plots", action="store_true", help="skip the plots")
+    p.add_argument(
+        "--plot-format",
+        default="png",
+        metavar="png,pdf,svg",
+        help="file formats of the plots, comma-separated (default: png)",
+    )
     p.add_argument(
         "--response",
         choices=["lagged", "ideal"],
@@ -189,52 +206,76 @@ def _inputs(args: argparse.Namespace, *, with_load: bool) -> Any:
         )
 
 
-def _progress(total: int) -> Any:
-    from tqdm import tqdm
+def _csv_list(text: str, known: tuple[str, ...], option: str) -> list[str]:
+    out = [x.strip() for x in text.split(",") if x.strip()]
+    for x in out:
+        if x not in known:
+            raise UserError(f"{option}: unknown value {x!r} (known: {', '.join(known)})")
+    if not out:
+        raise UserError(f"{option}: give at least one of {', '.join(known)}")
+    return out
 
-    return tqdm(total=total, unit="step", unit_scale=True, delay=1.0, file=sys.stderr, leave=False)
+
+def _outputs(args: argparse.Namespace, period_s: float) -> Any:
+    """The outputs the options ask for, checked before anything runs."""
+    from simulator.report.timeseries import TIMESERIES_COLUMNS
+    from simulator.stream import Outputs, every_steps
+
+    columns: tuple[str, ...] = TIMESERIES_COLUMNS
+    if args.timeseries_columns is not None:
+        columns = ("t_utc", *_csv_list(args.timeseries_columns, TIMESERIES_COLUMNS, "--timeseries-columns"))
+    with as_user_error(ValueError):
+        every_steps(args.timeseries_every, period_s)
+    return Outputs(
+        timeseries=args.timeseries,
+        columns=columns,
+        every_s=args.timeseries_every,
+        plots=not args.no_plots,
+        plot_formats=_csv_list(args.plot_format, PLOT_FORMATS, "--plot-format"),
+    )
 
 
 def simulate(args: argparse.Namespace) -> int:
     from config import ConfigError
     from simulator import report
-    from simulator.engine import Response, RunResult, simulate
-    from simulator.profiles import ProfileError
-    from simulator.runs import cases, evaluate, load_forecast, parse_methods, parse_strategies
+    from simulator.engine import Response
+    from simulator.profiles import ProfileError, demo_weather_path
+    from simulator.progress import Progress
+    from simulator.runs import cases, file_forecast, open_inputs, parse_methods, parse_strategies
+    from simulator.stream import simulate_streaming
 
     strategies = parse_strategies(args.strategy)
-    cfg, profiles = _inputs(args, with_load=True)
-    methods = parse_methods(args.ramp_method, cfg)
-    with as_user_error(ConfigError, ProfileError, ValueError):
-        response = Response.for_site(cfg, args.response)
-        forecast = load_forecast(args.weather, cfg, profiles, demo=args.pv is None)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    results: dict[str, RunResult] = {}
-    runs = cases(strategies, methods, cfg)
-    with _progress(len(profiles.t_utc) * len(runs)) as bar:
-        for name, (s, run_cfg) in runs.items():
-            results[name] = simulate(run_cfg, profiles, s, forecast, response=response, progress=bar.update)
-    for name, r in results.items():
-        evaluate(r, runs[name][1], args.ramp_definition)
-        r.meta["forecast_detail"] = {str(k): v for k, v in forecast.detail.items()}
-    elapsed = time.perf_counter() - t0
-    report.write_kpis_json(results, out / "kpis.json")
-    if args.timeseries != "none":
-        for name, r in results.items():
-            report.write_timeseries(r, out / f"timeseries-{name}.{args.timeseries}", args.timeseries)
-    if not args.no_plots:
-        report.write_plots(
-            results,
-            out,
-            nameplate_w=cfg.site.pv.nameplate_w,
-            limit_pct_per_min=cfg.setpoints.ramp_limit_pct_per_min,
-        )
-    print(report.format_table(results))
+    progress = Progress()
+    with as_user_error(ConfigError, ProfileError):
+        cfg, source = open_inputs(
+            args.config, pv=args.pv, pv_column=args.pv_column, pv_kind=args.pv_kind,
+            pv_nameplate_w=args.pv_nameplate_w, load=args.load, load_column=args.load_column,
+            annual_load_kwh=args.annual_load_kwh, start=args.start, end=args.end, progress=progress,
+        )  # fmt: skip
+    with source:
+        methods = parse_methods(args.ramp_method, cfg)
+        outputs = _outputs(args, source.period_s)
+        weather = args.weather
+        if weather is None and args.pv is None:
+            weather = str(demo_weather_path())
+        with as_user_error(ConfigError, ProfileError, ValueError):
+            response = Response.for_site(cfg, args.response)
+            forecast = None if weather in (None, "oracle") else file_forecast(weather, cfg)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        runs = cases(strategies, methods, cfg)
+        with as_user_error(ProfileError):
+            streamed = simulate_streaming(
+                source, runs, forecast, out, config=cfg, response=response, definition=args.ramp_definition,
+                outputs=outputs, progress=progress,
+            )  # fmt: skip
+    report.write_kpis_json(streamed.runs, out / "kpis.json")
+    print(report.format_table(streamed.runs))
+    weather_source = next(iter(streamed.runs.values())).meta.get("weather_source")
     print(
-        f"\n{len(profiles.t_utc):,} steps of {profiles.period_s:g} s x {len(runs)} runs "
-        f"in {elapsed:.2f} s; weather: {forecast.source}; outputs in {out}/"
+        f"\n{streamed.steps:,} steps of {streamed.period_s:g} s x {len(runs)} runs "
+        f"in {streamed.simulate_s:.2f} s (engine {streamed.engine_s:.2f} s); weather: {weather_source}; "
+        f"outputs in {out}/"
     )
     return 0
 

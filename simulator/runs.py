@@ -21,6 +21,8 @@ from simulator.profiles import (
     read_weather_file,
 )
 from simulator.profiles.build import PvKind
+from simulator.profiles.source import ProfileSource, open_profiles
+from simulator.progress import QUIET, Progress
 from simulator.vrfb import VrfbParams
 
 RAMP_METHODS = ("limiter", "paper")
@@ -86,6 +88,46 @@ def load_inputs(
     return cfg, profiles
 
 
+def open_inputs(
+    config_path: str | None,
+    *,
+    pv: str | None = None,
+    pv_column: str | None = None,
+    pv_kind: PvKind = "power",
+    pv_nameplate_w: float | None = None,
+    load: str | None = None,
+    load_column: str | None = None,
+    annual_load_kwh: float | None = None,
+    start: str | None = None,
+    end: str | None = None,
+    progress: Progress = QUIET,
+) -> tuple[Config, ProfileSource]:
+    """`load_inputs` as a stream: the configuration and the profiles, read and converted now, resampled
+    a chunk at a time later (`simulator.profiles.source.open_profiles`); the caller closes the source."""
+    cfg = load_config(config_path)
+    source = open_profiles(
+        cfg.site,
+        cfg.setpoints.control_period_s,
+        pv_path=pv,
+        pv_column=pv_column,
+        pv_kind=pv_kind,
+        pv_nameplate_w=pv_nameplate_w,
+        load_path=load,
+        load_column=load_column,
+        annual_load_kwh=annual_load_kwh,
+        start=_time(start, "--start"),
+        end=_time(end, "--end"),
+        progress=progress,
+    )
+    if pv_nameplate_w is not None:
+        array = cfg.site.pv.model_copy(update={"nameplate_w": pv_nameplate_w})
+        cfg = cfg.model_copy(update={"site": cfg.site.model_copy(update={"pv": array})})
+    if source.steps < 2:
+        source.close()
+        raise UserError("the selected period holds fewer than two control steps")
+    return cfg, source
+
+
 def load_forecast(weather: str | None, cfg: Config, profiles: Profiles, demo: bool) -> CloudyDays:
     """The per-day forecast: a weather-type file, or the oracle; the demo week brings its own file."""
     if weather is None and demo:
@@ -97,6 +139,11 @@ def load_forecast(weather: str | None, cfg: Config, profiles: Profiles, demo: bo
             cloudy={d: o.cloudy for d, o in days.items()},
             detail={d.isoformat(): round(o.clear_sky_index, 3) for d, o in days.items()},
         )
+    return file_forecast(weather, cfg)
+
+
+def file_forecast(weather: str, cfg: Config) -> CloudyDays:
+    """The per-day forecast of a weather-type file (IPMA idWeatherType per day)."""
     types = read_weather_file(weather)
     cloudy_set = cfg.setpoints.cloudy_weather_types
     return CloudyDays(

@@ -13,7 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller import kpi, ramps
-from controller.timeutil import utc_offsets_s
+from controller.timeutil import OFFSET_STEP_S, offset_calendar, utc_offsets_s
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -22,6 +22,17 @@ I64 = npt.NDArray[np.int64]
 def local_hours(t_utc: F64, tz: str) -> I64:
     """The local hour of each instant, as hours since 1970-01-01 00:00 local (daylight saving included)."""
     return np.floor((t_utc + utc_offsets_s(t_utc, tz)) / 3600.0).astype(np.int64)
+
+
+class HourClock:
+    """`local_hours` for instants within a span, from one calendar of UTC offsets built for the span."""
+
+    def __init__(self, first_utc: float, last_utc: float, tz: str) -> None:
+        self._first, self._table = offset_calendar(np.array([first_utc, last_utc]), tz)
+
+    def hours(self, t_utc: F64) -> I64:
+        offsets = self._table[(np.floor(t_utc / OFFSET_STEP_S) - self._first).astype(np.int64)]
+        return np.floor((t_utc + offsets) / 3600.0).astype(np.int64)
 
 
 class SocRange:

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from simulator.report.results import Results, StrategyResult
+from simulator.report.results import KpiResults, Results, StrategyResult
 from simulator.report.table import format_kpi_table
 from simulator.report.timeseries import TIMESERIES_COLUMNS, TimeseriesFile
 
@@ -34,7 +34,7 @@ def to_jsonable(x: Any) -> Any:
     return str(x)
 
 
-def kpis_document(results: Results) -> dict[str, Any]:
+def kpis_document(results: KpiResults) -> dict[str, Any]:
     """The content of kpis.json: strategy -> its KPI dict, with the run metadata under ``"meta"``.
 
     ``"meta"`` merges a ``"meta"`` entry already in the result's ``kpis`` with the result's ``meta``
@@ -50,7 +50,7 @@ def kpis_document(results: Results) -> dict[str, Any]:
     return doc
 
 
-def write_kpis_json(results: Results, path: str | Path) -> Path:
+def write_kpis_json(results: KpiResults, path: str | Path) -> Path:
     """Write kpis.json: ``{"scm": {...}, "scm-rr": {...}, "scm-rr-wf": {...}}``.
 
     Parameters

@@ -18,7 +18,7 @@ from controller.kpi import FLOW_NAMES, KPI_NAMES
 from controller.ramps import GRID_VIOLATIONS, ORIGINAL
 from controller.ramps import violations as ramp_violations
 from simulator.report.daily import Daily, EventWindow
-from simulator.report.results import F64, IDEAL, RAMP_STRATEGIES, Results, StrategyResult
+from simulator.report.results import F64, IDEAL, RAMP_STRATEGIES, KpiResults, Results, StrategyResult
 from simulator.report.table import strategy_label, strategy_of
 
 _PLOT_POINTS = 4000  # points per drawn line after the min/max envelope
@@ -290,7 +290,7 @@ def draw_event(
     ax.legend(loc="best", fontsize="xx-small")
 
 
-def plot_kpis(results: Results, path: str | Path) -> Path:
+def plot_kpis(results: KpiResults, path: str | Path) -> Path:
     """KPI bars per strategy with the ideal values (paper Fig. 8).
 
     Parameters
@@ -413,13 +413,15 @@ def plot_daily_energy(days: Mapping[str, Daily], path: str | Path) -> Path:
     axes = fig.subplots(len(names), 1, sharex=True, squeeze=False)[:, 0]
     for ax, name in zip(axes, names, strict=True):
         d = days[name]
-        x = d.days.astype("datetime64[D]")
+        # one stepped band a flow (a bar a day and flow is thousands of patches over a year)
+        x = np.append(d.days, d.days[-1] + np.timedelta64(1, "D")).astype("datetime64[D]")
         bottom = np.zeros(len(x))
         for flow in FLOW_NAMES:
             kwh = d.flow(flow) / 1000.0
-            ax.bar(x, kwh, width=1.0, bottom=bottom, align="edge", color=FLOW_COLOURS[flow],
-                   label=flow.replace("_", " "), linewidth=0)  # fmt: skip
-            bottom += kwh
+            top = bottom + np.append(kwh, kwh[-1])
+            ax.fill_between(x, bottom, top, step="post", color=FLOW_COLOURS[flow], linewidth=0,
+                            label=flow.replace("_", " "))  # fmt: skip
+            bottom = top
         _day_axis(ax, d.days)
         ax.set_ylabel("kWh / day")
         ax.set_title(f"{strategy_label(name)}: energy per flow and day", fontsize="small")
@@ -472,9 +474,10 @@ def plot_daily_ramps(
     first = days[names[0]]
     x = first.days.astype("datetime64[D]")
     ax.plot(x, first.count("original"), drawstyle="steps-post", color="tab:orange", label="raw PV")
-    for name in names:
+    colours = ("tab:blue", "tab:green", "tab:purple", "tab:red", "tab:brown", "tab:pink")
+    for i, name in enumerate(names):
         ax.plot(x, days[name].count("grid_violations"), drawstyle="steps-post", lw=1.0,
-                label=f"grid, {strategy_label(name)}")  # fmt: skip
+                color=colours[i % len(colours)], label=f"grid, {strategy_label(name)}")  # fmt: skip
     _day_axis(ax, first.days)
     ax.set_ylabel("violations / day")
     ax.set_title(f"Ramp violations per day ({definition} definition, {limit_pct_per_min:g} %/min of "
@@ -496,7 +499,7 @@ def plot_daily_ramps(
 def write_daily_plots(
     days: Mapping[str, Daily],
     windows: Mapping[str, Sequence[EventWindow]],
-    results: Results,
+    results: KpiResults,
     out_dir: str | Path,
     *,
     dt: float,

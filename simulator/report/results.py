@@ -59,3 +59,15 @@ class StrategyResult(Protocol):
 
 
 Results = Mapping[str, StrategyResult]
+
+
+class KpiResult(Protocol):
+    """What kpis.json, the KPI table and the KPI plot need of a run (a streamed run has no arrays)."""
+
+    @property
+    def kpis(self) -> Mapping[str, Any]: ...
+    @property
+    def meta(self) -> Mapping[str, Any]: ...
+
+
+KpiResults = Mapping[str, KpiResult]

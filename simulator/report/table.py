@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from controller.kpi import KPI_NAMES
-from simulator.report.results import IDEAL, PAPER_TABLE4, RAMP_METHOD_NAMES, STRATEGY_LABELS, Results
+from simulator.report.results import IDEAL, PAPER_TABLE4, RAMP_METHOD_NAMES, STRATEGY_LABELS, KpiResults
 
 _ENERGY_ROWS = ("E_load", "E_pv", "E_from_grid", "E_to_grid", "E_to_battery", "E_from_battery")
 
@@ -39,7 +39,7 @@ RAMP_ROWS = (
 )
 
 
-def format_kpi_table(results: Results) -> str:
+def format_kpi_table(results: KpiResults) -> str:
     """The KPIs as a text table like the paper's Table 4.
 
     Parameters
@@ -115,7 +115,7 @@ def _cells(row: list[str], widths: list[int]) -> list[str]:
     return [c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths, strict=True))]
 
 
-def _ramp_note(results: Results) -> str:
+def _ramp_note(results: KpiResults) -> str:
     seen = []
     for r in results.values():
         ramps = r.kpis.get("ramps") or {}

@@ -1,0 +1,348 @@
+"""The simulation of `vrfb-ems simulate`, streamed: periods of any length in bounded memory.
+
+The profiles come from `open_profiles` a chunk of steps at a time; every run (strategy and ramp method)
+advances over each chunk (`StrategyRun`), and what a report needs is gathered from the chunk before it
+is dropped: the energy of each flow (`EnergyAccumulator`), the ramp counts (`RampCounter`), both per
+local hour too, the SOC range, the nights charged, the steps around the worst PV ramps; the time series
+goes to its file as a row group (`simulator.report.timeseries`, on a writer thread). The KPIs are those of
+`simulator.runs.evaluate` on the whole arrays: the same counts, the same energies to rounding
+(tests/test_streaming.py). What stays in memory grows with the hours of the period, a few hundred bytes
+an hour, not with its steps.
+
+Short periods (up to `DETAIL_DAYS`) keep their steps for the step-by-step plots (soc.png, ramps.png);
+longer ones are drawn from the daily aggregates (`simulator.report.daily`).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from config import Config, Strategy
+from controller import core, kpi, ramps
+from controller.timeutil import EPOCH, local_days
+from simulator.engine import CloudyDays, Response, RunResult, StepOutputs, StrategyRun
+from simulator.profiles.oracle import OracleAccumulator
+from simulator.profiles.source import ProfileSource
+from simulator.progress import QUIET, Progress
+from simulator.report import daily
+from simulator.report.timeseries import TIMESERIES_COLUMNS, TimeseriesFile, WriterThread, resampled
+
+F64 = npt.NDArray[np.float64]
+
+CHUNK_STEPS = 131_072
+"""Steps simulated, counted and written at a time (about three days at 2 s; one Parquet row group)."""
+DETAIL_DAYS = 10.0
+"""Periods up to this long keep their steps for the step-by-step plots."""
+EVENT_HALF_WIDTH_S = 900.0
+"""The zoomed windows around the worst PV ramps: a quarter of an hour either side."""
+
+
+@dataclass(frozen=True)
+class Outputs:
+    """What a streamed simulation writes besides kpis.json.
+
+    timeseries : "parquet", "csv" or "none"
+    columns : the time-series columns kept (t_utc always)
+    every_s : a resampled view instead of every step: one row per `every_s` seconds (a multiple of the
+        control period); None = every step
+    plots : whether to draw the plots, in `plot_formats` ("png", "pdf", "svg")
+    """
+
+    timeseries: str = "parquet"
+    columns: Sequence[str] = TIMESERIES_COLUMNS
+    every_s: float | None = None
+    plots: bool = True
+    plot_formats: Sequence[str] = ("png",)
+
+
+@dataclass
+class StreamedRun:
+    """One run's report entry: what `simulator.report` needs of a result for kpis.json and the table."""
+
+    name: str
+    strategy: Strategy
+    kpis: dict[str, Any]
+    meta: dict[str, Any] = field(default_factory=dict)
+    engine_s: float = 0.0
+
+
+def every_steps(every_s: float | None, period_s: float) -> int:
+    """The steps of one row of the resampled view; ValueError unless a whole number of periods."""
+    if every_s is None:
+        return 1
+    ratio = every_s / period_s
+    if not (math.isfinite(ratio) and ratio >= 1 and abs(ratio - round(ratio)) < 1e-9):
+        raise ValueError(
+            f"--timeseries-every: {every_s:g} s is not a whole number of control periods ({period_s:g} s)"
+        )
+    return round(ratio)
+
+
+def pv_pass(
+    source: ProfileSource,
+    config: Config,
+    *,
+    oracle: bool,
+    events: bool,
+    progress: Progress = QUIET,
+    chunk_steps: int = CHUNK_STEPS,
+) -> tuple[OracleAccumulator | None, daily.EventFinder | None]:
+    """One pass over the PV alone, before the simulation, for what needs the whole period's PV first:
+    the oracle's day-ahead forecast, and the worst PV ramp events (their windows are kept as the
+    simulation passes them)."""
+    acc = OracleAccumulator(config.site, source.period_s, source.first_utc, source.steps) if oracle else None
+    finder = daily.EventFinder(source.period_s) if events else None
+    if acc is None and finder is None:
+        return None, None
+    with progress.phase("scan PV", source.steps) as bar:
+        for first, p in source.chunks(chunk_steps, load=False):
+            if acc is not None:
+                acc.add(first, p.pv_w)
+            if finder is not None:
+                finder.add(p.t_utc, p.pv_w)
+            bar.update(len(p.t_utc))
+    return acc, finder
+
+
+def oracle_forecast(acc: OracleAccumulator) -> CloudyDays:
+    """The oracle's forecast (as `simulator.runs.load_forecast` gives it for the whole profiles)."""
+    days = acc.days()
+    return CloudyDays(
+        source="oracle (clear-sky index of the day's own PV)",
+        cloudy={d: o.cloudy for d, o in days.items()},
+        detail={d.isoformat(): round(o.clear_sky_index, 3) for d, o in days.items()},
+    )
+
+
+class _Run:
+    """One run's state while the chunks go by."""
+
+    def __init__(
+        self,
+        name: str,
+        strategy: Strategy,
+        config: Config,
+        forecast: CloudyDays,
+        source: ProfileSource,
+        response: Response | None,
+        definition: str,
+        keep_steps: bool,
+    ) -> None:
+        self.name, self.strategy, self.config = name, strategy, config
+        dt_s = source.period_s
+        self.run = StrategyRun(config, strategy, forecast, source.first_utc, source.last_utc, dt_s,
+                               response=response)  # fmt: skip
+        self.energy = kpi.EnergyAccumulator(dt_s)
+        self.ramps = ramps.RampCounter(
+            dt_s, config.site.pv.nameplate_w, config.setpoints.ramp_limit_pct_per_min,
+            definition=definition, standby_w=config.battery.standby_w,
+        )  # fmt: skip
+        self.soc = daily.SocRange()
+        self.nights: set[int] = set()
+        self.parts: list[StepOutputs] | None = [] if keep_steps else None
+
+    def add(self, pv: F64, load: F64, t: F64, bucket: npt.NDArray[np.int64], tz: str) -> StepOutputs:
+        out = self.run.advance(t, pv, load)
+        grid = load - pv - out.battery_w
+        self.energy.add(pv, load, out.battery_w, bucket=bucket)
+        model, soc = self.run.model, out.soc
+
+        def available(at: npt.NDArray[np.intp]) -> tuple[F64, F64]:
+            return model.available_power_series(soc[at])
+
+        self.ramps.add(
+            pv, grid_w=grid, battery_w=out.battery_w, load_w=load, available=available,
+            ramp_controlled=(out.flags & core.FLAG_RAMP_CONTROLLED) != 0, bucket=bucket,
+        )  # fmt: skip
+        self.soc.add(out.soc, bucket)
+        charging = out.mode == core.MODE_NIGHT_CHARGE
+        if charging.any():
+            self.nights.update(int(d) for d in np.unique(local_days(t[charging], tz)))
+        if self.parts is not None:
+            self.parts.append(out)
+        return out
+
+    def result(self, source: ProfileSource, forecast: CloudyDays) -> StreamedRun:
+        k = kpi.kpis(self.energy.flows(self.run.stored_energy_delta_wh), self.ramps.counts())
+        meta = self.run.meta(self.config, source.pv_source, source.load_source, forecast.source)
+        k["meta"] = dict(meta)
+        nights = sorted(self.nights)
+        k["meta"]["nights_charged"] = [(EPOCH + dt.timedelta(days=d)).isoformat() for d in nights]
+        k["meta"]["soc_end"] = round(self.run.soc, 5)
+        meta["forecast_detail"] = {str(key): v for key, v in forecast.detail.items()}
+        return StreamedRun(self.name, self.strategy, k, meta, self.run.engine_s)
+
+
+@dataclass
+class Streamed:
+    """What `simulate_streaming` gives: the runs' report entries, the files written, the figures."""
+
+    runs: dict[str, StreamedRun]
+    files: dict[str, Path]
+    steps: int
+    period_s: float
+    engine_s: float
+    simulate_s: float
+    days: dict[str, daily.Daily] = field(default_factory=dict)
+
+
+def simulate_streaming(
+    source: ProfileSource,
+    runs: Mapping[str, tuple[Strategy, Config]],
+    forecast: CloudyDays | Callable[[OracleAccumulator], CloudyDays] | None,
+    out_dir: str | Path | None,
+    *,
+    config: Config,
+    response: Response | None = None,
+    definition: str = "paper",
+    outputs: Outputs | None = None,
+    progress: Progress = QUIET,
+    chunk_steps: int = CHUNK_STEPS,
+) -> Streamed:
+    """Simulate every run over the source, a chunk at a time, and write its outputs into `out_dir`.
+
+    Parameters
+    ----------
+    source : ProfileSource
+        The profiles (`open_profiles`).
+    runs : mapping of str to (Strategy, Config)
+        Result name -> what runs (`simulator.runs.cases`).
+    forecast : CloudyDays or None
+        The nights' forecasts; None: the oracle's, from a pass over the PV first.
+    out_dir : path or None
+        Where the time series, daily.csv and the plots go (kpis.json is the caller's); None writes nothing.
+    config : Config
+        The study's configuration (the site and the ramp limit of the plots).
+    outputs : Outputs
+        What to write (default: Parquet time series of every column and step, PNG plots).
+    """
+    outputs = Outputs() if outputs is None else outputs
+    out = None if out_dir is None else Path(out_dir)
+    dt_s, tz = source.period_s, source.tz
+    every = every_steps(outputs.every_s, dt_s)
+    chunk = max(every, chunk_steps // every * every)  # the resampled rows never straddle two chunks
+    keep_steps = source.steps * dt_s <= DETAIL_DAYS * 86400.0
+    plots = outputs.plots and out is not None
+    acc, finder = pv_pass(source, config, oracle=forecast is None, events=plots and not keep_steps,
+                          progress=progress, chunk_steps=chunk)  # fmt: skip
+    if forecast is None:
+        assert acc is not None
+        forecast = oracle_forecast(acc)
+    assert isinstance(forecast, CloudyDays)
+    state = {name: _Run(name, s, c, forecast, source, response, definition, keep_steps)
+             for name, (s, c) in runs.items()}  # fmt: skip
+    files: dict[str, Path] = {}
+    ts: dict[str, TimeseriesFile] = {}
+    if out is not None and outputs.timeseries != "none":
+        for name in state:
+            ts[name] = TimeseriesFile(out / f"timeseries-{name}.{outputs.timeseries}", outputs.timeseries,
+                                      outputs.columns)  # fmt: skip
+            files[f"timeseries_{name}"] = ts[name].path
+    windows = daily.WindowCollector(finder.events() if finder is not None else [], EVENT_HALF_WIDTH_S)
+    clock = daily.HourClock(source.first_utc, source.last_utc, tz)
+    first_hour = int(clock.hours(np.array([source.first_utc]))[0])
+    last_hour = int(clock.hours(np.array([source.last_utc]))[0])
+    t0 = time.perf_counter()
+    rows_total = -(-source.steps // every) * len(ts)
+    with progress.phase("simulate", source.steps * len(state)) as sim_bar, \
+            progress.phase("write", rows_total or None, "row", position=1) as write_bar:  # fmt: skip
+        writer = WriterThread(on_written=write_bar.update) if ts else None
+        try:
+            for _, p in source.chunks(chunk):
+                t, pv, load = p.t_utc, p.pv_w, p.load_w
+                bucket = clock.hours(t) - first_hour
+                for name, r in state.items():
+                    o = r.add(pv, load, t, bucket, tz)
+                    columns = _columns(t, pv, load, o)
+                    if windows.events:
+                        windows.add(name, columns)
+                    if writer is not None:
+                        file = ts[name]
+                        chosen = {c: columns[c] for c in file.columns}
+                        writer.put(file, file.table(chosen if every == 1 else resampled(chosen, every)))
+                    sim_bar.update(len(t))
+        finally:
+            if writer is not None:
+                writer.close()
+            for file in ts.values():
+                file.close()
+    simulate_s = time.perf_counter() - t0
+    results = {name: r.result(source, forecast) for name, r in state.items()}
+    hours = last_hour - first_hour + 1
+    days = {
+        name: daily.daily(first_hour, r.energy.bucket_energies_wh(), r.ramps.bucket_counts(), r.soc, hours)
+        for name, r in state.items()
+    }
+    if out is not None and not keep_steps:
+        files["daily_csv"] = daily.write_daily_csv(days, out / "daily.csv")
+    if plots:
+        assert out is not None
+        drawn = _plots(state, results, days, windows, source, config, definition, outputs, out, progress)
+        files.update(drawn)
+    return Streamed(
+        runs=results, files=files, steps=source.steps, period_s=dt_s,
+        engine_s=sum(r.engine_s for r in results.values()), simulate_s=simulate_s, days=days,
+    )  # fmt: skip
+
+
+def _columns(t: F64, pv: F64, load: F64, o: StepOutputs) -> dict[str, npt.NDArray[Any]]:
+    return {
+        "t_utc": t, "pv_w": pv, "load_w": load, "grid_w": load - pv - o.battery_w,
+        "battery_cmd_w": o.battery_cmd_w, "battery_w": o.battery_w, "soc": o.soc, "mode": o.mode,
+        "ramp_violation": (o.flags & core.FLAG_RAMP_VIOLATION) != 0,
+        "ramp_controlled": (o.flags & core.FLAG_RAMP_CONTROLLED) != 0,
+    }  # fmt: skip
+
+
+def _plots(
+    state: Mapping[str, _Run],
+    results: Mapping[str, StreamedRun],
+    days: Mapping[str, daily.Daily],
+    windows: daily.WindowCollector,
+    source: ProfileSource,
+    config: Config,
+    definition: str,
+    outputs: Outputs,
+    out: Path,
+    progress: Progress,
+) -> dict[str, Path]:
+    from simulator.report import plots
+
+    nameplate = config.site.pv.nameplate_w
+    limit = config.setpoints.ramp_limit_pct_per_min
+    formats = list(outputs.plot_formats)
+    long = any(r.parts is None for r in state.values())
+    with progress.phase("plot", (5 if long else 3) * len(formats), "plot") as bar:
+        if long:
+            return plots.write_daily_plots(
+                days, {name: windows.windows(name) for name in state}, results, out, dt=source.period_s,
+                nameplate_w=nameplate, limit_pct_per_min=limit, definition=definition, formats=formats,
+                progress=bar.update,
+            )  # fmt: skip
+        steps = {name: _whole(r, source, results[name]) for name, r in state.items()}
+        files = plots.write_plots(steps, out, nameplate_w=nameplate, limit_pct_per_min=limit, formats=formats)
+        bar.update(3 * len(formats))
+        return files
+
+
+def _whole(r: _Run, source: ProfileSource, entry: StreamedRun) -> RunResult:
+    """A short run's steps as one `RunResult` (for the step-by-step plots)."""
+    assert r.parts is not None
+    p = source.whole()
+    cat = {k: np.concatenate([getattr(o, k) for o in r.parts]) if r.parts else np.zeros(0)
+           for k in ("battery_cmd_w", "battery_w", "soc", "mode", "flags")}  # fmt: skip
+    return RunResult(
+        strategy=r.strategy, t_utc=p.t_utc, pv_w=p.pv_w, load_w=p.load_w, battery_cmd_w=cat["battery_cmd_w"],
+        battery_w=cat["battery_w"], soc=cat["soc"], mode=cat["mode"].astype(np.int8),
+        flags=cat["flags"].astype(np.int8), soc_end=float(r.run.soc),
+        stored_energy_delta_wh=r.run.stored_energy_delta_wh, kpis=entry.kpis, meta=entry.meta,
+    )  # fmt: skip
