@@ -1,4 +1,4 @@
-"""The simulator's commands: `simulate`, `ramps`, `plant`, `plant-fault`, `hil`, `demo`.
+"""The simulator's commands: `simulate`, `sweep`, `ramps`, `plant`, `plant-fault`, `hil`, `demo`.
 
 Registered with `vrfb-ems` through the entry-point group ``vrfb_ems.commands`` (pyproject.toml), so the
 daemon's command line never imports the simulator. This module imports nothing heavy: the handlers
@@ -76,6 +76,24 @@ def register(sub: Any) -> None:
         "run side by side",
     )
     p.set_defaults(handler=simulate)
+
+    p = sub.add_parser("sweep", help="simulate a grid of cases (parameters, strategies, files); KPI table")
+    p.add_argument("sweep_file", metavar="SWEEP.yaml", help="what varies (base, grid, cases)")
+    p.add_argument("--out", metavar="DIR", required=True, help="output folder (a rerun resumes there)")
+    p.add_argument(
+        "--workers",
+        type=cliargs.number(int, 1, 1024, "a number of processes 1..1024"),
+        metavar="N",
+        help="local processes (default: the CPU count)",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run on the Dask distributed cluster of this scheduler (tcp://host:port) instead",
+    )
+    p.add_argument("--retry-failed", action="store_true", help="rerun the cases recorded as failed")
+    p.add_argument("--no-plots", action="store_true", help="skip the plots of the KPIs")
+    p.set_defaults(handler=sweep)
 
     p = sub.add_parser("ramps", help="ramp-rate study of a PV profile (Table 1, Fig. 4b)")
     _profile_args(p)
@@ -276,6 +294,31 @@ def simulate(args: argparse.Namespace) -> int:
         f"\n{streamed.steps:,} steps of {streamed.period_s:g} s x {len(runs)} runs "
         f"in {streamed.simulate_s:.2f} s (engine {streamed.engine_s:.2f} s); weather: {weather_source}; "
         f"outputs in {out}/"
+    )
+    return 0
+
+
+def sweep(args: argparse.Namespace) -> int:
+    import os
+
+    from simulator.sweep import load_sweep, run_dask, run_local, run_sweep
+
+    if args.scheduler is not None and args.workers is not None:
+        raise UserError("--workers and --scheduler: give one (the cluster has its own workers)")
+    plan = load_sweep(args.sweep_file)
+    runner = run_dask(args.scheduler) if args.scheduler else run_local(args.workers or os.cpu_count() or 1)
+    out = Path(args.out)
+    with as_user_error(OSError):
+        out.mkdir(parents=True, exist_ok=True)
+        done = run_sweep(plan, out, runner, retry_failed=args.retry_failed, plots=not args.no_plots)
+    where = (
+        f"Dask scheduler {args.scheduler}"
+        if args.scheduler
+        else f"{args.workers or os.cpu_count()} processes"
+    )
+    print(
+        f"{done.total} cases: {done.skipped} already done, {done.ran} run on {where} in {done.wall_s:.1f} s, "
+        f"{done.failed} failed; results in {out}/results.parquet and results.csv"
     )
     return 0
 

@@ -101,10 +101,12 @@ def open_inputs(
     start: str | None = None,
     end: str | None = None,
     progress: Progress = QUIET,
+    config: Config | None = None,
 ) -> tuple[Config, ProfileSource]:
     """`load_inputs` as a stream: the configuration and the profiles, read and converted now, resampled
-    a chunk at a time later (`simulator.profiles.source.open_profiles`); the caller closes the source."""
-    cfg = load_config(config_path)
+    a chunk at a time later (`simulator.profiles.source.open_profiles`); the caller closes the source.
+    `config` is used instead of reading `config_path` when given."""
+    cfg = load_config(config_path) if config is None else config
     source = open_profiles(
         cfg.site,
         cfg.setpoints.control_period_s,

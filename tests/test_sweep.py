@@ -1,0 +1,146 @@
+"""`vrfb-ems sweep`: the sweep file, one row a case on a local pool or a Dask cluster with the same
+results, a failed case recorded while the others go on, and an interrupted sweep resumed."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from controller.cli import main
+from simulator import sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+DAY = {"start": "2018-01-02T00:00:00+00:00", "end": "2018-01-03T00:00:00+00:00"}
+PARAMS = ("battery.capacity_wh", "setpoints.ramp_control.soc_reserve", "strategy", "pv")
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def _small_sweep(tmp_path: Path) -> Path:
+    return _write(
+        tmp_path / "sweep.yaml",
+        f"""
+base: {{start: "{DAY["start"]}", end: "{DAY["end"]}", strategy: scm-rr}}
+grid:
+  battery.capacity_wh: [20000, 66500]
+  setpoints.ramp_control.soc_reserve: [0.05, 0.15]
+cases:
+  - {{strategy: scm}}
+  - {{pv: missing.csv}}
+""",
+    )
+
+
+def _rows(out: Path) -> list[dict[str, object]]:
+    import pyarrow.parquet as pq
+
+    rows = pq.read_table(out / "results.parquet").to_pylist()
+    for row in rows:  # the figures of the run, not of the case
+        row.pop("wall_s")
+        row.pop("engine_s")
+    return rows
+
+
+def test_the_sweep_file_gives_the_product_then_the_listed_cases(tmp_path: Path) -> None:
+    plan = sweep.load_sweep(_small_sweep(tmp_path))
+    assert plan.swept == ("battery.capacity_wh", "setpoints.ramp_control.soc_reserve", "strategy", "pv")
+    assert len(plan.cases) == 6
+    assert plan.cases[1].params == {"battery.capacity_wh": 20000, "setpoints.ramp_control.soc_reserve": 0.15,
+                                    "strategy": "scm-rr", "pv": None}  # fmt: skip
+    assert plan.cases[5].spec["pv"] == str(tmp_path / "missing.csv")
+    assert len({c.id for c in plan.cases}) == 6
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("grid: {battery.capacity: [1, 2]}", "'battery.capacity' is not a field of the configuration"),
+        ("grid: {colour: [1]}", "unknown parameter 'colour'"),
+        ("grid: {battery.capacity_wh: []}", "needs a non-empty list"),
+        ("cases: [{strategy: scm}, {strategy: scm}]", "case 1 repeats case 0"),
+        ("base: [1]", "base and grid are mappings"),
+        ("gird: {}", "unknown section 'gird'"),
+        ("grid: {a: [1", "not valid YAML"),
+    ],
+)
+def test_a_bad_sweep_file_is_one_line_and_exit_2(
+    text: str, message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = _write(tmp_path / "bad.yaml", text)
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err and "Traceback" not in err
+
+
+def test_local_pool_and_dask_cluster_give_the_same_rows_and_record_the_failed_case(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from distributed import LocalCluster
+
+    path = _small_sweep(tmp_path)
+    assert main(["sweep", str(path), "--out", str(tmp_path / "local"), "--workers", "2"]) == 0
+    assert "6 cases: 0 already done, 6 run on 2 processes" in capsys.readouterr().out
+    local = _rows(tmp_path / "local")
+    assert [r["status"] for r in local] == ["ok"] * 5 + ["failed"]
+    assert "ProfileError" in str(local[5]["error"]) and "missing.csv" in str(local[5]["error"])
+    assert local[0]["SCR"] is not None and local[0]["ramps_original"] > 0
+    assert local[0]["soc_end"] != local[2]["soc_end"]  # the battery size matters
+    assert (tmp_path / "local" / "results.csv").read_text().count("\n") == 7
+    assert (tmp_path / "local" / "sweep-battery_capacity_wh.png").read_bytes()[:4] == b"\x89PNG"
+    with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster:
+        rc = main(
+            ["sweep", str(path), "--out", str(tmp_path / "dask"), "--scheduler", cluster.scheduler_address]
+        )
+    assert rc == 0
+    assert _rows(tmp_path / "dask") == local
+
+
+def test_no_scheduler_there_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = _write(tmp_path / "one.yaml", "base: {strategy: scm}")
+    rc = main(["sweep", str(path), "--out", str(tmp_path / "o"), "--scheduler", "tcp://127.0.0.1:9"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "cannot reach the Dask scheduler" in err and "\n" not in err
+
+
+def test_a_killed_sweep_resumes_with_only_the_missing_cases(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = _write(
+        tmp_path / "sweep.yaml",
+        """
+base: {strategy: scm-rr}
+grid:
+  battery.capacity_wh: [20000, 30000, 40000, 50000, 60000, 66500]
+""",
+    )
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "controller.cli", "sweep", str(path), "--out", str(out), "--workers", "1"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 300
+        while len(list((out / "cases").glob("*.json"))) < 2:
+            assert proc.poll() is None, "the sweep ended before it was killed"
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the command and its pool's worker
+        proc.wait()
+    before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in (out / "cases").glob("*.json")}
+    assert 2 <= len(before) < 6 and not (out / "results.parquet").exists()
+    assert main(["sweep", str(path), "--out", str(out), "--workers", "1"]) == 0
+    assert f"6 cases: {len(before)} already done, {6 - len(before)} run" in capsys.readouterr().out
+    after = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in (out / "cases").glob("*.json")}
+    assert len(after) == 6 and all(after[name] == seen for name, seen in before.items())
+    rows = _rows(out)
+    assert [r["battery.capacity_wh"] for r in rows] == [20000, 30000, 40000, 50000, 60000, 66500]
+    assert all(r["status"] == "ok" for r in rows)
