@@ -12,14 +12,31 @@ loop is warmed up on a short run (numba's one-off compilation or cache load is n
 one full-size run touches the memory the outputs need: on a virtual machine the first touch of fresh
 memory can cost more than the simulation (1.5 s for 400 MB seen here, 0.08 s the second time). The
 best of the runs is the code's figure; the median shows the machine's noise.
+
+Then the end to end (`--only end-to-end`): `vrfb-ems simulate` as a process of its own, default
+outputs, on a year of 1-min PV power in a CSV file (525,600 rows, synthesised in a temporary folder from
+the demo week: its 2-s PV averaged over each minute, repeated), then on ten such years. One line each:
+{"bench": "simulate_end_to_end", "years": 1, "input_rows": 525600, "steps": 15768000, "runs": 3,
+ "wall_s": ..., "engine_s": ..., "loop_s": ..., "wall_over_engine": ..., "peak_rss_mb": ...,
+ "output_mb": ..., "timeseries_mb_per_strategy": {...}}
+wall_s is the process's, start to exit (imports, reading, the oracle's pass over the PV, simulation,
+writing, plots); engine_s the compiled loop's own time summed over the runs; loop_s the streamed loop
+(simulation, KPIs, time series handed to the writer thread); peak_rss_mb the process's high-water mark.
 """
 
 from __future__ import annotations
 
+import argparse
 import datetime as dt
 import json
+import os
+import re
 import resource
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -51,7 +68,76 @@ def year_profiles() -> tuple[Profiles, CloudyDays]:
     return profiles, CloudyDays(source="demo weather, cycled", cloudy=cloudy)
 
 
+def write_year_csv(path: Path, years: int = 1) -> int:
+    """A CSV of `years` x 525,600 minutes of PV power [W] from 2019-01-01 UTC: the demo week's 2-s PV
+    averaged over each minute, repeated. Returns the rows written."""
+    week = demo_week(2.0)
+    minute = week.pv_w[: len(week.pv_w) // 30 * 30].reshape(-1, 30).mean(axis=1)
+    n = 525_600 * years
+    values = np.tile(minute, -(-n // len(minute)))[:n]
+    start = np.datetime64("2019-01-01T00:00:00")
+    with path.open("w", encoding="ascii") as fh:
+        fh.write("timestamp_utc,pv_w\n")
+        for a in range(0, n, 200_000):
+            b = min(n, a + 200_000)
+            stamps = np.datetime_as_string(start + np.arange(a, b).astype("timedelta64[m]"), unit="s")
+            fh.write("".join(f"{s}Z,{v:.1f}\n" for s, v in zip(stamps, values[a:b], strict=True)))
+    return n
+
+
+STATUS = re.compile(r"([\d,]+) steps of [\d.]+ s x (\d+) runs in ([\d.]+) s \(engine ([\d.]+) s\)")
+
+
+def end_to_end(years: int, folder: Path) -> dict[str, object]:
+    """`vrfb-ems simulate --pv <years of 1-min power>` with the default outputs, as a process of its own."""
+    csv = folder / f"pv-{years}y.csv"
+    rows = write_year_csv(csv, years)
+    out = folder / f"out-{years}y"
+    cmd = [sys.executable, "-m", "controller.cli", "simulate", "--pv", str(csv), "--out", str(out)]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    assert proc.stdout is not None
+    stdout = proc.stdout.read().decode()
+    _, status, usage = os.wait4(proc.pid, 0)  # this child's own rusage: its peak RSS
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise SystemExit(f"simulate failed ({proc.returncode}): {stdout.strip()[-500:]}")
+    found = STATUS.search(stdout)
+    if found is None:
+        raise SystemExit(f"unexpected output of simulate: {stdout.strip()[-300:]}")
+    steps, runs = int(found[1].replace(",", "")), int(found[2])
+    loop_s, engine_s = float(found[3]), float(found[4])
+    sizes = {p.name: p.stat().st_size for p in out.iterdir()}
+    per_strategy = {name.removeprefix("timeseries-").split(".")[0]: round(b / 1e6, 1)
+                    for name, b in sizes.items() if name.startswith("timeseries-")}  # fmt: skip
+    for name in sizes:
+        (out / name).unlink()
+    csv.unlink()
+    return {
+        "bench": "simulate_end_to_end", "years": years, "input_rows": rows, "steps": steps, "runs": runs,
+        "wall_s": round(wall, 2), "engine_s": engine_s, "loop_s": loop_s,
+        "wall_over_engine": round(wall / engine_s, 2), "peak_rss_mb": round(usage.ru_maxrss / 1024.0, 1),
+        "output_mb": round(sum(sizes.values()) / 1e6, 1), "timeseries_mb_per_strategy": per_strategy,
+    }  # fmt: skip
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description="one simulated year: the engine, then end to end")
+    parser.add_argument("--only", choices=["engine", "end-to-end"], help="one part (default: both)")
+    parser.add_argument(
+        "--years", type=int, nargs="*", default=[1, 10], help="end-to-end periods [years] (default: 1 10)"
+    )
+    args = parser.parse_args()
+    if args.only != "end-to-end":
+        engine()
+    if args.only != "engine":
+        with tempfile.TemporaryDirectory(prefix="vrfb-ems-bench-") as folder:
+            for years in args.years:
+                print(json.dumps(end_to_end(years, Path(folder))), flush=True)
+
+
+def engine() -> None:
     cfg = load_config()
     profiles, forecast = year_profiles()
     warm = Profiles(

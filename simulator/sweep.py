@@ -290,17 +290,26 @@ class CaseStore:
         os.replace(tmp, self.path(case))
 
 
+PRELOAD = ["numpy", "pandas", "pvlib", "pyarrow", "simulator.sweep", "simulator.stream", "simulator.runs"]
+"""Imported once by the fork server the local workers fork from."""
+
 Runner = Callable[[Sequence[Case]], Iterator[tuple[Case, dict[str, Any]]]]
 
 
 def run_local(workers: int) -> Runner:
-    """Cases on a pool of `workers` local processes (started fresh: nothing of the caller is inherited)."""
+    """Cases on a pool of `workers` local processes. Where the platform has it, they are forked from a
+    fork server that imported the simulation stack once (a worker then starts in milliseconds, not the
+    seconds of its imports); elsewhere they are spawned. Nothing of the caller's state is inherited."""
 
     def run(cases: Sequence[Case]) -> Iterator[tuple[Case, dict[str, Any]]]:
         import concurrent.futures as cf
         import multiprocessing
 
-        context = multiprocessing.get_context("spawn")
+        if "forkserver" in multiprocessing.get_all_start_methods():
+            context: Any = multiprocessing.get_context("forkserver")
+            context.set_forkserver_preload(PRELOAD)
+        else:
+            context = multiprocessing.get_context("spawn")
         with cf.ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
             futures = {pool.submit(run_case, c.spec): c for c in cases}
             try:
