@@ -422,7 +422,7 @@ ACCUMULATED: tuple[str, ...] = FLOW_NAMES + TOTAL_NAMES
 """The columns of `EnergyAccumulator.bucket_energies_wh`: the seven flows, then the six totals."""
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _accumulate(
     pv: FloatArray,
     load: FloatArray,

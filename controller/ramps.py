@@ -600,7 +600,7 @@ Available = Callable[[IntArray], tuple[FloatArray, FloatArray]]
 """The battery's available (charge, discharge) AC power [W] at the given steps of the current chunk."""
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _count_samples(
     pv: FloatArray,
     grid: FloatArray,

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import datetime as dt
 import enum
+import functools
 import math
 import zoneinfo
 from collections.abc import Iterable
@@ -101,9 +102,13 @@ def offset_calendar(t_utc: npt.ArrayLike, tz: str | dt.tzinfo) -> Calendar:
         return 0, np.zeros(1)
     first = math.floor(float(np.nanmin(t)) / OFFSET_STEP_S)
     last = math.floor(float(np.nanmax(t)) / OFFSET_STEP_S)
-    place = zone(tz)
-    table = np.array([utc_offset_s((first + i) * OFFSET_STEP_S, place) for i in range(last - first + 1)])
-    return first, table  # a year is 35,040 quarter hours: about 0.1 s
+    return first, _table(first, last, zone(tz)).copy()  # a copy: the caller may write to it
+
+
+@functools.lru_cache(maxsize=4)
+def _table(first: int, last: int, place: dt.tzinfo) -> FloatArray:
+    # a year is 35,040 quarter hours: about 0.3 s, built once for the runs of a study of that year
+    return np.array([utc_offset_s((first + i) * OFFSET_STEP_S, place) for i in range(last - first + 1)])
 
 
 def utc_offsets_s(t_utc: npt.ArrayLike, tz: str | dt.tzinfo) -> FloatArray:

@@ -45,7 +45,7 @@ def _quantised(soc: float, per_unit: float) -> float:
     return soc
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _simulate(
     pv_w: F64,
     load_w: F64,
@@ -323,7 +323,7 @@ class StrategyRun:
         self._lag_mean = tau / self.dt_s * (1.0 - self._lag_end) if tau > 0 else 0.0
         self._per_unit = 1.0 / self.response.soc_resolution if self.response.soc_resolution > 0 else 0.0
         self.steps = 0
-        self.engine_s = 0.0  # time spent in the compiled loop [s]
+        self.engine_s = 0.0  # CPU time of the compiled loop [s] (its thread's: not another's share)
 
     def advance(
         self,
@@ -340,14 +340,14 @@ class StrategyRun:
         stop = n if stop is None else stop
         if out is None:
             out = StepOutputs.empty(n)
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         self.soc, self._p_inverter, self._metered = _simulate(
             pv_w, load_w, t_utc, self._offsets, self._nights, self._sp, self._state.record, self._state.ring,
             self.model.tables, self.soc, self._p_inverter, self._metered, self.response.kind == "lagged",
             self._lag_mean, self._lag_end, self._per_unit, self.dt_s, start, stop,
             out.battery_cmd_w, out.battery_w, out.soc, out.mode, out.flags,
         )  # fmt: skip
-        self.engine_s += time.perf_counter() - t0
+        self.engine_s += time.thread_time() - t0
         self.steps += stop - start
         return out
 

@@ -16,9 +16,12 @@ longer ones are drawn from the daily aggregates (`simulator.report.daily`).
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import math
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,6 +43,8 @@ F64 = npt.NDArray[np.float64]
 
 CHUNK_STEPS = 131_072
 """Steps simulated, counted and written at a time (about three days at 2 s; one Parquet row group)."""
+PV_PASS_CHUNKS = 4
+"""The PV-only pass reads this many chunks at a time (fewer calls into pvlib for the clear sky)."""
 DETAIL_DAYS = 10.0
 """Periods up to this long keep their steps for the step-by-step plots."""
 EVENT_HALF_WIDTH_S = 900.0
@@ -207,6 +212,7 @@ def simulate_streaming(
     outputs: Outputs | None = None,
     progress: Progress = QUIET,
     chunk_steps: int = CHUNK_STEPS,
+    threads: int | None = None,
 ) -> Streamed:
     """Simulate every run over the source, a chunk at a time, and write its outputs into `out_dir`.
 
@@ -224,6 +230,8 @@ def simulate_streaming(
         The study's configuration (the site and the ramp limit of the plots).
     outputs : Outputs
         What to write (default: Parquet time series of every column and step, PNG plots).
+    threads : int, optional
+        Runs advanced side by side over a chunk (default: one a run, up to the CPU count).
     """
     outputs = Outputs() if outputs is None else outputs
     out = None if out_dir is None else Path(out_dir)
@@ -233,7 +241,7 @@ def simulate_streaming(
     keep_steps = source.steps * dt_s <= DETAIL_DAYS * 86400.0
     plots = outputs.plots and out is not None
     acc, finder = pv_pass(source, config, oracle=forecast is None, events=plots and not keep_steps,
-                          progress=progress, chunk_steps=chunk)  # fmt: skip
+                          progress=progress, chunk_steps=PV_PASS_CHUNKS * chunk)  # fmt: skip
     if forecast is None:
         assert acc is not None
         forecast = oracle_forecast(acc)
@@ -256,21 +264,25 @@ def simulate_streaming(
     with progress.phase("simulate", source.steps * len(state)) as sim_bar, \
             progress.phase("write", rows_total or None, "row", position=1) as write_bar:  # fmt: skip
         writer = WriterThread(on_written=write_bar.update) if ts else None
+        threads = min(len(state), os.cpu_count() or 1) if threads is None else max(1, threads)
+        pool = ThreadPoolExecutor(threads, thread_name_prefix="run") if threads > 1 else None
         try:
             for _, p in source.chunks(chunk):
                 t, pv, load = p.t_utc, p.pv_w, p.load_w
                 bucket = clock.hours(t) - first_hour
-                for name, r in state.items():
-                    o = r.add(pv, load, t, bucket, tz)
-                    columns = _columns(t, pv, load, o)
+                # the runs of a chunk side by side: the compiled loops release the interpreter
+                step = functools.partial(_advance, t=t, pv=pv, load=load, bucket=bucket, tz=tz, every=every)
+                runs_files = ([state[name] for name in state], [ts.get(name) for name in state])
+                done = pool.map(step, *runs_files) if pool is not None else map(step, *runs_files)
+                for name, (columns, table) in zip(state, done, strict=True):
                     if windows.events:
                         windows.add(name, columns)
                     if writer is not None:
-                        file = ts[name]
-                        chosen = {c: columns[c] for c in file.columns}
-                        writer.put(file, file.table(chosen if every == 1 else resampled(chosen, every)))
+                        writer.put(ts[name], table)
                     sim_bar.update(len(t))
         finally:
+            if pool is not None:
+                pool.shutdown()
             if writer is not None:
                 writer.close()
             for file in ts.values():
@@ -292,6 +304,26 @@ def simulate_streaming(
         runs=results, files=files, steps=source.steps, period_s=dt_s,
         engine_s=sum(r.engine_s for r in results.values()), simulate_s=simulate_s, days=days,
     )  # fmt: skip
+
+
+def _advance(
+    r: _Run,
+    file: TimeseriesFile | None,
+    *,
+    t: F64,
+    pv: F64,
+    load: F64,
+    bucket: npt.NDArray[np.int64],
+    tz: str,
+    every: int,
+) -> tuple[dict[str, npt.NDArray[Any]], Any]:
+    """One run over a chunk: its steps, what is counted of them, and the table of its file."""
+    o = r.add(pv, load, t, bucket, tz)
+    columns = _columns(t, pv, load, o)
+    if file is None:
+        return columns, None
+    chosen = {c: columns[c] for c in file.columns}
+    return columns, file.table(chosen if every == 1 else resampled(chosen, every))
 
 
 def _columns(t: F64, pv: F64, load: F64, o: StepOutputs) -> dict[str, npt.NDArray[Any]]:
