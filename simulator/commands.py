@@ -280,14 +280,15 @@ def simulate(args: argparse.Namespace) -> int:
             response = Response.for_site(cfg, args.response)
             forecast = None if weather in (None, "oracle") else file_forecast(weather, cfg)
         out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
+        with as_user_error(OSError):
+            out.mkdir(parents=True, exist_ok=True)
         runs = cases(strategies, methods, cfg)
-        with as_user_error(ProfileError):
+        with as_user_error(ProfileError), as_user_error(OSError, exit_code=1):  # OSError: writing failed
             streamed = simulate_streaming(
                 source, runs, forecast, out, config=cfg, response=response, definition=args.ramp_definition,
                 outputs=outputs, progress=progress,
             )  # fmt: skip
-    report.write_kpis_json(streamed.runs, out / "kpis.json")
+            report.write_kpis_json(streamed.runs, out / "kpis.json")
     print(report.format_table(streamed.runs))
     weather_source = next(iter(streamed.runs.values())).meta.get("weather_source")
     print(

@@ -121,7 +121,9 @@ def dt_utc(day: str) -> Any:
     return dt.datetime.fromisoformat(day).replace(tzinfo=dt.UTC)
 
 
-def test_simulate_command_streams_and_writes_what_it_is_asked(tmp_path: Path) -> None:
+def test_simulate_command_streams_and_writes_what_it_is_asked(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """Two weeks at 2 s: beyond the step-by-step plots (daily aggregates, SVG too), a resampled view; 15
     local days (Zurich) in daily.csv."""
     from controller.cli import main
@@ -134,6 +136,7 @@ def test_simulate_command_streams_and_writes_what_it_is_asked(tmp_path: Path) ->
         "--timeseries-columns", "pv_w,grid_w,mode", "--plot-format", "png,svg", "--out", str(out),
     ])  # fmt: skip
     assert rc == 0
+    assert capsys.readouterr().err == ""  # no progress display: stderr is not a terminal
     import pyarrow.parquet as pq
 
     table = pq.read_table(out / "timeseries-scm-rr.parquet")
@@ -144,6 +147,21 @@ def test_simulate_command_streams_and_writes_what_it_is_asked(tmp_path: Path) ->
     rows = (out / "daily.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 15 and rows[0].startswith("run,date,pv_to_load_kwh")
     assert json.loads((out / "kpis.json").read_text())["scm-rr"]["ramps"]["original"] > 0
+
+
+def test_progress_shows_one_named_display_a_phase_on_a_terminal(monkeypatch: pytest.MonkeyPatch) -> None:
+    import io
+
+    from simulator import progress
+
+    monkeypatch.setattr(progress, "_is_terminal", lambda: True)
+    shown = io.StringIO()
+    monkeypatch.setattr(progress.sys, "stderr", shown)
+    display = progress.Progress()
+    with display.phase("simulate", 1000) as bar:
+        bar.update(400)
+    assert "simulate" in shown.getvalue() and "/1.00k" in shown.getvalue()
+    assert progress.Progress(quiet=True).quiet
 
 
 @pytest.mark.parametrize(
