@@ -235,6 +235,8 @@ def simulate_streaming(
     """
     outputs = Outputs() if outputs is None else outputs
     out = None if out_dir is None else Path(out_dir)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
     dt_s, tz = source.period_s, source.tz
     every = every_steps(outputs.every_s, dt_s)
     chunk = max(every, chunk_steps // every * every)  # the resampled rows never straddle two chunks

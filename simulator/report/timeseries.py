@@ -2,11 +2,11 @@
 a chunk of steps at a time, on a writer thread, in types sized to their values.
 
 Parquet (the default): ``t_utc`` float64 seconds (exact), powers and the SOC float32 (a relative
-precision of 6e-8: a milliwatt at 10 kW, far below any meter's), ``mode`` int8, the ramp flags
-bool; floats byte-stream-split, everything zstd. A year at 2 s is about 80 MB a strategy (float64 and
-snappy: 595 MB). CSV keeps float64 values, as text. A subset of the columns can be kept, and a
-resampled view written instead of every step (`every_steps`: means of the powers and the SOC, the
-mode held longest, a flag if any step had it).
+precision of 6e-8: a milliwatt at 10 kW, far below any meter's), ``mode`` int8, the ramp flags bool;
+floats byte-stream-split, everything zstd at level 1 (level 3: 4 % smaller, 30 % more CPU). A year at
+2 s is 65-80 MB a strategy (float64 and snappy: 595 MB). CSV keeps float64 values, as text. A subset
+of the columns can be kept, and a resampled view written instead of every step (`every_steps`: means
+of the powers and the SOC, the mode held longest, a flag if any step had it).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ TIMESERIES_COLUMNS = ("t_utc", "pv_w", "load_w", "grid_w", "battery_cmd_w", "bat
 FLOAT32 = frozenset({"pv_w", "load_w", "grid_w", "battery_cmd_w", "battery_w", "soc"})
 FLAGS = frozenset({"ramp_violation", "ramp_controlled"})
 FORMATS = ("parquet", "csv")
-ZSTD_LEVEL = 3
+ZSTD_LEVEL = 1
 WRITE_TIMEOUT_S = 600.0
 """The longest a chunk may wait for the writer thread (a disk that stopped answering)."""
 
