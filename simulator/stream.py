@@ -141,7 +141,9 @@ class _Run:
         response: Response | None,
         definition: str,
         keep_steps: bool,
+        hour_of_day: int,
     ) -> None:
+        self.hour_of_day = hour_of_day  # the local hour of the day of the period's first step
         self.name, self.strategy, self.config = name, strategy, config
         dt_s = source.period_s
         self.run = StrategyRun(config, strategy, forecast, source.first_utc, source.last_utc, dt_s,
@@ -156,9 +158,11 @@ class _Run:
         self.parts: list[StepOutputs] | None = [] if keep_steps else None
 
     def add(self, pv: F64, load: F64, t: F64, bucket: npt.NDArray[np.int64], tz: str) -> StepOutputs:
+        """The next chunk; `bucket`: each step's local hour of the period (the first hour's is 0)."""
         out = self.run.advance(t, pv, load)
         grid = load - pv - out.battery_w
-        self.energy.add(pv, load, out.battery_w, bucket=bucket)
+        # the energies per local day (a day needs no more for its plots: a decade is 3,653 rows)
+        self.energy.add(pv, load, out.battery_w, bucket=(bucket + self.hour_of_day) // 24)
         model, soc = self.run.model, out.soc
 
         def available(at: npt.NDArray[np.intp]) -> tuple[F64, F64]:
@@ -248,7 +252,10 @@ def simulate_streaming(
         assert acc is not None
         forecast = oracle_forecast(acc)
     assert isinstance(forecast, CloudyDays)
-    state = {name: _Run(name, s, c, forecast, source, response, definition, keep_steps)
+    clock = daily.HourClock(source.first_utc, source.last_utc, tz)
+    first_hour = int(clock.hours(np.array([source.first_utc]))[0])
+    last_hour = int(clock.hours(np.array([source.last_utc]))[0])
+    state = {name: _Run(name, s, c, forecast, source, response, definition, keep_steps, first_hour % 24)
              for name, (s, c) in runs.items()}  # fmt: skip
     files: dict[str, Path] = {}
     ts: dict[str, TimeseriesFile] = {}
@@ -258,9 +265,6 @@ def simulate_streaming(
                                       outputs.columns)  # fmt: skip
             files[f"timeseries_{name}"] = ts[name].path
     windows = daily.WindowCollector(finder.events() if finder is not None else [], EVENT_HALF_WIDTH_S)
-    clock = daily.HourClock(source.first_utc, source.last_utc, tz)
-    first_hour = int(clock.hours(np.array([source.first_utc]))[0])
-    last_hour = int(clock.hours(np.array([source.last_utc]))[0])
     t0 = time.perf_counter()
     rows_total = -(-source.steps // every) * len(ts)
     with progress.phase("simulate", source.steps * len(state)) as sim_bar, \

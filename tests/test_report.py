@@ -322,7 +322,7 @@ def test_daily_aggregates_add_up_to_the_period() -> None:
     soc = daily.SocRange()
     for a in range(0, len(r.t_utc), 10_000):
         s = slice(a, a + 10_000)
-        acc.add(r.pv_w[s], r.load_w[s], r.battery_w[s], bucket=hours[s] - first)
+        acc.add(r.pv_w[s], r.load_w[s], r.battery_w[s], bucket=hours[s] // 24 - first // 24)
         soc.add(r.soc[s], hours[s] - first)
     counts = np.zeros((int(hours[-1]) - first + 1, len(ramps.COUNT_FIELDS)), dtype=np.int64)
     d = daily.daily(first, acc.bucket_energies_wh(), counts, soc, int(hours[-1]) - first + 1)

@@ -88,7 +88,8 @@ class Daily:
 
 
 def daily(first_hour: int, energy_wh: F64, counts: I64, soc: SocRange, hours: int) -> Daily:
-    """Fold `hours` hourly buckets (the first at local hour `first_hour` since the epoch) into days."""
+    """Fold `hours` hourly buckets of ramp counts and SOC range (the first at local hour `first_hour`
+    since the epoch) into days; `energy_wh` is already per local day (the first: ``first_hour // 24``)."""
     first_day = first_hour // 24
     last_day = (first_hour + hours - 1) // 24
     n_days = last_day - first_day + 1
@@ -104,7 +105,7 @@ def daily(first_hour: int, energy_wh: F64, counts: I64, soc: SocRange, hours: in
         out[: min(size, len(x))] = x[:size]
         return out
 
-    energy = by_hour(pad(energy_wh, hours, 0.0), 0.0).sum(axis=1)
+    energy = pad(energy_wh, n_days, 0.0)
     counted = by_hour(pad(counts, hours, 0), 0)
     low = by_hour(pad(soc.low, hours, np.inf), np.inf).min(axis=1)
     high = by_hour(pad(soc.high, hours, -np.inf), -np.inf).max(axis=1)
