@@ -21,7 +21,8 @@ the demo week: its 2-s PV averaged over each minute, repeated), then on ten such
  "output_mb": ..., "timeseries_mb_per_strategy": {...}}
 wall_s is the process's, start to exit (imports, reading, the oracle's pass over the PV, simulation,
 writing, plots); engine_s the compiled loop's own time summed over the runs; loop_s the streamed loop
-(simulation, KPIs, time series handed to the writer thread); peak_rss_mb the process's high-water mark.
+(simulation, KPIs, time series handed to the writer thread); peak_rss_mb the process's high-water mark
+(VmHWM, read every 20 ms).
 """
 
 from __future__ import annotations
@@ -29,12 +30,12 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
-import os
 import re
 import resource
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -88,6 +89,25 @@ def write_year_csv(path: Path, years: int = 1) -> int:
 STATUS = re.compile(r"([\d,]+) steps of [\d.]+ s x (\d+) runs in ([\d.]+) s \(engine ([\d.]+) s\)")
 
 
+def _watch_hwm(pid: int, peak_kb: list[int], done: threading.Event) -> None:
+    """The process's peak RSS (VmHWM, Linux) until it exits, read every 20 ms. Not its rusage: a child's
+    ru_maxrss starts from the RSS of the parent it was forked from (here, a year of profiles)."""
+    path = Path(f"/proc/{pid}/status")
+    while not done.is_set():
+        try:
+            if b"controller.cli" not in Path(f"/proc/{pid}/cmdline").read_bytes():
+                time.sleep(0.005)  # not yet the command: the fork before its exec shares our memory
+                continue
+            text = path.read_text()
+        except OSError:
+            return
+        found = re.search(r"VmHWM:\s+(\d+) kB", text)
+        if found is None:  # a zombie: exited, not yet reaped
+            return
+        peak_kb[0] = max(peak_kb[0], int(found[1]))
+        time.sleep(0.02)
+
+
 def end_to_end(years: int, folder: Path) -> dict[str, object]:
     """`vrfb-ems simulate --pv <years of 1-min power>` with the default outputs, as a process of its own."""
     csv = folder / f"pv-{years}y.csv"
@@ -96,16 +116,19 @@ def end_to_end(years: int, folder: Path) -> dict[str, object]:
     cmd = [sys.executable, "-m", "controller.cli", "simulate", "--pv", str(csv), "--out", str(out)]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
-    assert proc.stdout is not None
-    stdout = proc.stdout.read().decode()
-    _, status, usage = os.wait4(proc.pid, 0)  # this child's own rusage: its peak RSS
+    peak_kb, done = [0], threading.Event()
+    watcher = threading.Thread(target=_watch_hwm, args=(proc.pid, peak_kb, done), daemon=True)
+    watcher.start()
+    stdout, _ = proc.communicate()
     wall = time.perf_counter() - t0
-    proc.returncode = os.waitstatus_to_exitcode(status)
+    done.set()
+    watcher.join()
+    text = stdout.decode()
     if proc.returncode != 0:
-        raise SystemExit(f"simulate failed ({proc.returncode}): {stdout.strip()[-500:]}")
-    found = STATUS.search(stdout)
+        raise SystemExit(f"simulate failed ({proc.returncode}): {text.strip()[-500:]}")
+    found = STATUS.search(text)
     if found is None:
-        raise SystemExit(f"unexpected output of simulate: {stdout.strip()[-300:]}")
+        raise SystemExit(f"unexpected output of simulate: {text.strip()[-300:]}")
     steps, runs = int(found[1].replace(",", "")), int(found[2])
     loop_s, engine_s = float(found[3]), float(found[4])
     sizes = {p.name: p.stat().st_size for p in out.iterdir()}
@@ -117,7 +140,7 @@ def end_to_end(years: int, folder: Path) -> dict[str, object]:
     return {
         "bench": "simulate_end_to_end", "years": years, "input_rows": rows, "steps": steps, "runs": runs,
         "wall_s": round(wall, 2), "engine_s": engine_s, "loop_s": loop_s,
-        "wall_over_engine": round(wall / engine_s, 2), "peak_rss_mb": round(usage.ru_maxrss / 1024.0, 1),
+        "wall_over_engine": round(wall / engine_s, 2), "peak_rss_mb": round(peak_kb[0] / 1024.0, 1),
         "output_mb": round(sum(sizes.values()) / 1e6, 1), "timeseries_mb_per_strategy": per_strategy,
     }  # fmt: skip
 

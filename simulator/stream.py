@@ -20,7 +20,7 @@ import functools
 import math
 import os
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -207,7 +207,7 @@ class Streamed:
 def simulate_streaming(
     source: ProfileSource,
     runs: Mapping[str, tuple[Strategy, Config]],
-    forecast: CloudyDays | Callable[[OracleAccumulator], CloudyDays] | None,
+    forecast: CloudyDays | None,
     out_dir: str | Path | None,
     *,
     config: Config,
@@ -251,7 +251,6 @@ def simulate_streaming(
     if forecast is None:
         assert acc is not None
         forecast = oracle_forecast(acc)
-    assert isinstance(forecast, CloudyDays)
     clock = daily.HourClock(source.first_utc, source.last_utc, tz)
     first_hour = int(clock.hours(np.array([source.first_utc]))[0])
     last_hour = int(clock.hours(np.array([source.last_utc]))[0])
