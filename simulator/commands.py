@@ -106,7 +106,8 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--scheduler",
         metavar="ADDRESS",
-        help="run on the Dask distributed cluster of this scheduler (tcp://host:port) instead",
+        help="run on the Dask distributed cluster of this scheduler (tcp://host:port) instead (default: "
+        "none, the local processes)",
     )
     p.add_argument("--retry-failed", action="store_true", help="rerun the cases recorded as failed")
     p.add_argument("--no-plots", action="store_true", help="skip the plots of the KPIs")
