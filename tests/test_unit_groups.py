@@ -144,6 +144,21 @@ async def test_a_silent_unit_is_taken_out_logged_once_and_the_others_carry_its_s
     assert started == ["inverter-2"] and cleared == ["inverter-2"]
 
 
+async def test_under_shadow_a_silent_unit_is_still_named_and_no_unit_is_commanded() -> None:
+    from controller.daemon.shadow import ShadowInverter
+
+    s = Site(site())
+    shadow = ShadowInverter(s.group, keepalive_s=10.0, clock=s.clock.monotonic)
+    loop = ControlLoop(s.loop.config, pv_meter=s.pv, grid_meter=s.grid,  # type: ignore[arg-type]
+                       inverter=shadow, clock=s.clock, sinks=[s.rec])  # fmt: skip
+    s.deficit(4500.0)
+    s.units[1].fail = True
+    await run_cycles(loop, 3)
+    assert all("inverter-2" in r.faults for r in s.rec.records), [r.faults for r in s.rec.records]
+    assert all(not u.commands for u in s.units)  # nothing written to any unit
+    assert shadow.last_w == pytest.approx(4500.0)  # the would-be command
+
+
 async def test_a_silent_units_power_counts_as_its_last_command_until_its_revert_timeout() -> None:
     s = Site(site())
     s.deficit(4500.0)

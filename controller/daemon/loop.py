@@ -143,7 +143,9 @@ class ControlLoop:
 
     def _groups(self) -> list[UnitReport]:
         """The devices that are groups of units (`controller.daemon.units`)."""
-        devices: tuple[object, ...] = (self.pv_meter, self.grid_meter, self.inverter.inner)
+        inverter = self.inverter.inner
+        shadowed = getattr(inverter, "inner", None)  # run --shadow: the group is inside the ShadowInverter
+        devices: tuple[object, ...] = (self.pv_meter, self.grid_meter, inverter, shadowed)
         return [d for d in devices if isinstance(d, UnitReport)]
 
     @property
