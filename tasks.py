@@ -3,6 +3,7 @@
 
     python3 tasks.py demo       # the main job on embedded defaults
     python3 tasks.py test       # every check CI runs: ruff check and format, mypy --strict, pytest
+    python3 tasks.py test --fast   # the same, without the tests marked slow (real processes, HIL runs)
     python3 tasks.py simulate   # the offline simulation of the demo week
     python3 tasks.py bench      # the benchmarks
     python3 tasks.py lock       # regenerate deploy/requirements.lock (after a dependency change)
@@ -50,6 +51,8 @@ def ensure_venv() -> None:
 
 
 def test(extra: list[str]) -> int:
+    if "--fast" in extra:  # a quick loop while working; CI runs everything
+        extra = [*(a for a in extra if a != "--fast"), "-m", "not slow"]
     steps: list[tuple[str | Path, ...]] = [
         (BIN / "ruff", "check", "."),
         (BIN / "ruff", "format", "--check", "."),

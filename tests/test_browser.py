@@ -31,6 +31,8 @@ from tests.ipma_server import IpmaServer
 from tests.ports import listening_socket
 from tests.test_daemon import config_doc, daemon, ipma_document, wait_for, write_yaml
 
+pytestmark = pytest.mark.slow  # real processes or long runs: left out by `tasks.py test --fast`
+
 WAIT_S = 120.0
 START = dt.datetime(
     2018, 1, 2, 1, 20, tzinfo=dt.UTC

@@ -21,6 +21,8 @@ from simulator.plant import Plant
 from tests.plant_helpers import flat_profiles
 from tests.plant_site import WAIT_S, finish, killed_on_exit, run_command, site_doc, start_command, write_site
 
+pytestmark = pytest.mark.slow  # real processes or long runs: left out by `tasks.py test --fast`
+
 MAX_LINE = 300
 STEP_W = 1000.0
 

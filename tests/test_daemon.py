@@ -29,6 +29,8 @@ from tests.ipma_server import IpmaServer
 from tests.plant_helpers import T0_UTC, ramp_profiles
 from tests.ports import activated, refused_port
 
+pytestmark = pytest.mark.slow  # real processes or long runs: left out by `tasks.py test --fast`
+
 WAIT_S = 60.0  # generous: a loaded 2-core machine; nothing here asserts on speed
 START_PV_S = 1000.0  # ramp profile at 2 W/s: 2000 W of PV at the start, load 1000 W, so the battery charges
 

@@ -15,6 +15,8 @@ from config import Strategy
 from controller.daemon.telemetry import read_cycles
 from simulator.hil import HilSpec, run_hil
 
+pytestmark = pytest.mark.slow  # real processes or long runs: left out by `tasks.py test --fast`
+
 START = dt.datetime(2018, 1, 3, 10, 0, tzinfo=dt.UTC)
 
 

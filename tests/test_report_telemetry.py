@@ -17,6 +17,8 @@ from controller.daemon.record import CycleRecord
 from tests.test_architecture import without_sim_stack
 from tests.test_page import DAY0, ROWS, synthetic_day, write_rows
 
+pytestmark = pytest.mark.slow  # real processes or long runs: left out by `tasks.py test --fast`
+
 PNG = b"\x89PNG\r\n\x1a\n"
 
 

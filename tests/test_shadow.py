@@ -27,6 +27,8 @@ from tests.plant_helpers import flat_profiles
 from tests.plant_site import run_command, site_doc, write_site
 from tests.test_loop import Recorder, still_fakes
 
+pytestmark = pytest.mark.slow  # real processes or long runs: left out by `tasks.py test --fast`
+
 CYCLES = 100
 
 

@@ -26,6 +26,8 @@ from tests.ports import listening_socket, refused_port
 from tests.test_daemon import config_doc, daemon, sunny_plant, wait_for, write_yaml
 from tests.test_page import DAY0, TOKEN, Decisions
 
+pytestmark = pytest.mark.slow  # real processes or long runs: left out by `tasks.py test --fast`
+
 
 def run_status(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "controller.cli", "status", *args], capture_output=True,

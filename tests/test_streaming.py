@@ -21,6 +21,8 @@ from simulator.profiles.source import open_profiles
 from simulator.runs import cases, evaluate, load_forecast, parse_methods, parse_strategies
 from simulator.stream import Outputs, oracle_forecast, pv_pass, simulate_streaming
 
+pytestmark = pytest.mark.slow  # real processes or long runs: left out by `tasks.py test --fast`
+
 ROOT = Path(__file__).resolve().parents[1]
 PAYERNE = ROOT / "tests" / "data" / "bsrn_payerne_2016-06_1min.csv"
 PAYERNE_CONFIG = ROOT / "config" / "examples" / "payerne-bsrn.yaml"

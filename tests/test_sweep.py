@@ -15,6 +15,8 @@ import pytest
 from controller.cli import main
 from simulator import sweep
 
+pytestmark = pytest.mark.slow  # real processes or long runs: left out by `tasks.py test --fast`
+
 ROOT = Path(__file__).resolve().parents[1]
 DAY = {"start": "2018-01-02T00:00:00+00:00", "end": "2018-01-03T00:00:00+00:00"}
 PARAMS = ("battery.capacity_wh", "setpoints.ramp_control.soc_reserve", "strategy", "pv")
