@@ -248,29 +248,7 @@ def register(sub: Any) -> None:
     p.set_defaults(handler=plant_fault)
 
     p = sub.add_parser("hil", help="hardware-in-the-loop run: plant + daemon processes vs the simulation")
-    p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
-    p.add_argument(
-        "--clock",
-        type=cliargs.clock(*HIL_CLOCKS),
-        default="stepped",
-        metavar="stepped|realtime|accelerated:N",
-        help="stepped: the plant advances one period per daemon cycle; realtime; accelerated:N (default: "
-        "stepped)",
-    )
-    p.add_argument(
-        "--strategy", default="scm-rr-wf", metavar="S", help="scm, scm-rr or scm-rr-wf (default: scm-rr-wf)"
-    )
-    p.add_argument(
-        "--start", type=cliargs.instant("--start"), metavar="ISO", default="2018-01-03T10:00:00+00:00",
-        help="first instant of the demo week replayed (default: 2018-01-03T10:00:00+00:00)",
-    )  # fmt: skip
-    p.add_argument(
-        "--hours",
-        type=cliargs.positive("hours", cliargs.HOURS_MAX),
-        default=3.0,
-        metavar="H",
-        help="plant hours to run (default: 3)",
-    )
+    _hil_args(p, hours=3.0, start="2018-01-03T10:00:00+00:00", start_says="")
     p.add_argument("--out", metavar="DIR", required=True, help="the run folder (required)")
     p.add_argument(
         "--fault-at", action="append", metavar="H:DEVICE:KIND",
@@ -279,6 +257,23 @@ def register(sub: Any) -> None:
     p.set_defaults(handler=hil)
 
     p = sub.add_parser("demo", help="plant + daemon on the demo week, as fast as they go, live status, KPIs")
+    _hil_args(p, hours=24.0, start="2018-01-02T00:00:00+00:00", start_says=", a cloudy day")
+    p.add_argument(
+        "--out", metavar="DIR", default="vrfb-ems-demo", help="the run folder (default: vrfb-ems-demo)"
+    )
+    p.add_argument(
+        "--page-port",
+        type=cliargs.PORT,
+        default=0,
+        metavar="PORT",
+        help="serve the daemon's live page (and /metrics) on 127.0.0.1:PORT while it runs; 0: a free port "
+        "(default: 0)",
+    )
+    p.set_defaults(handler=demo)
+
+
+def _hil_args(p: argparse.ArgumentParser, *, hours: float, start: str, start_says: str) -> None:
+    """The options `hil` and `demo` share: the site, the clock, the strategy, the window replayed."""
     p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
     p.add_argument(
         "--clock",
@@ -292,28 +287,19 @@ def register(sub: Any) -> None:
         "--strategy", default="scm-rr-wf", metavar="S", help="scm, scm-rr or scm-rr-wf (default: scm-rr-wf)"
     )
     p.add_argument(
+        "--start",
+        type=cliargs.instant("--start"),
+        metavar="ISO",
+        default=start,
+        help=f"first instant of the demo week replayed (default: {start}{start_says})",
+    )
+    p.add_argument(
         "--hours",
         type=cliargs.positive("hours", cliargs.HOURS_MAX),
-        default=24.0,
+        default=hours,
         metavar="H",
-        help="plant hours to run (default: 24)",
+        help=f"plant hours to run (default: {hours:g})",
     )
-    p.add_argument(
-        "--start", type=cliargs.instant("--start"), metavar="ISO", default="2018-01-02T00:00:00+00:00",
-        help="first instant of the demo week replayed (default: 2018-01-02T00:00:00+00:00, a cloudy day)",
-    )  # fmt: skip
-    p.add_argument(
-        "--out", metavar="DIR", default="vrfb-ems-demo", help="the run folder (default: vrfb-ems-demo)"
-    )
-    p.add_argument(
-        "--page-port",
-        type=cliargs.PORT,
-        default=0,
-        metavar="PORT",
-        help="serve the daemon's live page (and /metrics) on 127.0.0.1:PORT while it runs; 0: a free port "
-        "(default: 0)",
-    )
-    p.set_defaults(handler=demo)
 
 
 def _profile_args(p: argparse.ArgumentParser) -> None:

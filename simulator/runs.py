@@ -49,6 +49,14 @@ def parse_strategies(text: str) -> list[Strategy]:
     return out
 
 
+def _with_nameplate(cfg: Config, nameplate_w: float | None) -> Config:
+    """`cfg` with the PV array's nameplate given on the command line (--pv-nameplate-w), if any."""
+    if nameplate_w is None:
+        return cfg
+    array = cfg.site.pv.model_copy(update={"nameplate_w": nameplate_w})
+    return cfg.model_copy(update={"site": cfg.site.model_copy(update={"pv": array})})
+
+
 def load_inputs(
     config_path: str | None,
     *,
@@ -80,9 +88,7 @@ def load_inputs(
         start=_time(start, "--start"),
         end=_time(end, "--end"),
     )
-    if pv_nameplate_w is not None:
-        array = cfg.site.pv.model_copy(update={"nameplate_w": pv_nameplate_w})
-        cfg = cfg.model_copy(update={"site": cfg.site.model_copy(update={"pv": array})})
+    cfg = _with_nameplate(cfg, pv_nameplate_w)
     if len(profiles.t_utc) < 2:
         raise UserError("the selected period holds fewer than two control steps")
     return cfg, profiles
@@ -121,9 +127,7 @@ def open_inputs(
         end=_time(end, "--end"),
         progress=progress,
     )
-    if pv_nameplate_w is not None:
-        array = cfg.site.pv.model_copy(update={"nameplate_w": pv_nameplate_w})
-        cfg = cfg.model_copy(update={"site": cfg.site.model_copy(update={"pv": array})})
+    cfg = _with_nameplate(cfg, pv_nameplate_w)
     if source.steps < 2:
         source.close()
         raise UserError("the selected period holds fewer than two control steps")
