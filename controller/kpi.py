@@ -450,6 +450,25 @@ ACCUMULATED: tuple[str, ...] = FLOW_NAMES + TOTAL_NAMES
 """The columns of `EnergyAccumulator.bucket_energies_wh`: the seven flows, then the six totals."""
 
 
+RUN_STEPS = 2048
+"""`_accumulate` sums at most this many steps plainly before compensating (error <= 2048 ulp)."""
+
+
+@njit(cache=True, nogil=True)
+def _flush(row: int, run: FloatArray, sums: FloatArray, compensation: FloatArray) -> None:
+    """Add a run's sums into its bucket with Neumaier's compensation, and clear the run."""
+    for i in range(len(run)):
+        x = run[i]
+        s = sums[row, i]
+        t = s + x
+        if abs(s) >= abs(x):
+            compensation[row, i] += (s - t) + x
+        else:
+            compensation[row, i] += (x - t) + s
+        sums[row, i] = t
+        run[i] = 0.0
+
+
 @njit(cache=True, nogil=True)
 def _accumulate(
     pv: FloatArray,
@@ -464,13 +483,22 @@ def _accumulate(
     compensation: FloatArray,
     steps: npt.NDArray[np.int64],
 ) -> None:
-    """`step_flows` and the totals of `energy_flows`, step by step, into per-bucket sums [Wh] kept with
-    Neumaier's compensation (so a year of steps adds up to the exact sum, not to its rounding)."""
-    values = np.empty(13)
+    """`step_flows` and the totals of `energy_flows`, step by step, into per-bucket sums [Wh].
+
+    The steps of a run of one bucket (an hour: 1,800 steps of 2 s; at most `RUN_STEPS`) are summed
+    plainly, then each run's sums go into its bucket with Neumaier's compensation: a year of steps adds
+    up to the exact sum within about 1e-13 relative, at a fifth of the cost of compensating every step."""
+    run = np.zeros(13)
+    row = bucket[0] if use_bucket and len(pv) else 0
+    length = 0
     for k in range(len(pv)):
         p, lw, b = pv[k], load[k], battery[k]
         g = grid[k] if use_grid else 0.0
-        row = bucket[k] if use_bucket else 0
+        if (use_bucket and bucket[k] != row) or length == RUN_STEPS:
+            _flush(row, run, sums, compensation)
+            row = bucket[k] if use_bucket else 0
+            length = 0
+        length += 1
         if p != p or lw != lw or b != b or g != g:
             steps[row, 1] += 1
             continue
@@ -486,37 +514,30 @@ def _accumulate(
         battery_to_load = min(discharge, deficit)
         if not use_grid:
             g = use - gen - b
-        values[0] = pv_to_load
-        values[1] = pv_to_battery
-        values[2] = surplus - pv_to_battery
-        values[3] = deficit - battery_to_load
-        values[4] = charge - pv_to_battery
-        values[5] = battery_to_load
-        values[6] = discharge - battery_to_load
-        values[7] = use
-        values[8] = gen
-        values[9] = max(g, 0.0)
-        values[10] = max(-g, 0.0)
-        values[11] = charge
-        values[12] = discharge
-        for i in range(13):
-            x = values[i] * hours
-            s = sums[row, i]
-            t = s + x
-            if abs(s) >= abs(x):
-                compensation[row, i] += (s - t) + x
-            else:
-                compensation[row, i] += (x - t) + s
-            sums[row, i] = t
+        run[0] += pv_to_load * hours
+        run[1] += pv_to_battery * hours
+        run[2] += (surplus - pv_to_battery) * hours
+        run[3] += (deficit - battery_to_load) * hours
+        run[4] += (charge - pv_to_battery) * hours
+        run[5] += battery_to_load * hours
+        run[6] += (discharge - battery_to_load) * hours
+        run[7] += use * hours
+        run[8] += gen * hours
+        run[9] += max(g, 0.0) * hours
+        run[10] += max(-g, 0.0) * hours
+        run[11] += charge * hours
+        run[12] += discharge * hours
+    _flush(row, run, sums, compensation)
 
 
 class EnergyAccumulator:
     """`energy_flows` over series that arrive in consecutive chunks (one control step `dt_s`).
 
     One compiled pass per chunk splits each step into the seven flows and the six totals, exactly as
-    `step_flows` and `energy_flows` do, and adds them up with compensated summation: the result is the
-    exact sum of the steps' energies to within a few units of the last place, whatever the chunking (the
-    whole-array `energy_flows` agrees with it to about 1e-15 relative). Sums can also be kept per bucket
+    `step_flows` and `energy_flows` do, and adds them up: plainly within a bucket's run of at most
+    `RUN_STEPS` steps, with compensated summation from run to run. The result is the exact sum of the
+    steps' energies to within about 1e-13 relative, whatever the chunking (the whole-array
+    `energy_flows` agrees with it as closely). Sums can also be kept per bucket
     (an integer per step, e.g. the hour of the period): `bucket_energies_wh`.
 
     Parameters
