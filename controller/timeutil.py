@@ -105,10 +105,22 @@ def offset_calendar(t_utc: npt.ArrayLike, tz: str | dt.tzinfo) -> Calendar:
     return first, _table(first, last, zone(tz)).copy()  # a copy: the caller may write to it
 
 
-@functools.lru_cache(maxsize=4)
+PROBE_QUARTERS = 24
+"""`_table` asks the zone every this many quarter hours (6 h), and each quarter hour only between two
+probes that differ: a zone changes its offset a few times a year, never twice within hours."""
+
+
+@functools.lru_cache(maxsize=16)
 def _table(first: int, last: int, place: dt.tzinfo) -> FloatArray:
-    # a year is 35,040 quarter hours: about 0.3 s, built once for the runs of a study of that year
-    return np.array([utc_offset_s((first + i) * OFFSET_STEP_S, place) for i in range(last - first + 1)])
+    # a year is 35,040 quarter hours: 1,460 probes and 48 quarter hours per change, not 35,040 calls
+    n = last - first + 1
+    probes = np.arange(0, n + PROBE_QUARTERS, PROBE_QUARTERS)
+    at = np.array([utc_offset_s((first + int(i)) * OFFSET_STEP_S, place) for i in probes])
+    table = np.repeat(at[:-1], PROBE_QUARTERS)[:n]
+    for j in np.flatnonzero(at[1:] != at[:-1]):
+        lo, hi = int(probes[j]), min(n, int(probes[j + 1]))
+        table[lo:hi] = [utc_offset_s((first + i) * OFFSET_STEP_S, place) for i in range(lo, hi)]
+    return table
 
 
 def utc_offsets_s(t_utc: npt.ArrayLike, tz: str | dt.tzinfo) -> FloatArray:

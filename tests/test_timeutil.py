@@ -36,6 +36,16 @@ def test_offsets_follow_daylight_saving_to_the_quarter_hour() -> None:
     assert offsets.tolist() == [10.5 * 3600, 11 * 3600]
 
 
+@pytest.mark.parametrize("zone", [LISBON, "America/Santiago", "Australia/Lord_Howe", "Asia/Kathmandu", "UTC"])
+def test_the_offset_table_of_a_long_span_agrees_with_zoneinfo_at_every_quarter_hour(zone: str) -> None:
+    # the table asks the zone every few hours and between probes that differ only: every change of
+    # a decade (1970-1980: Lisbon's zone changes of the 1970s included) must still land on its quarter hour
+    start = dt.datetime(1970, 1, 1, tzinfo=dt.UTC).timestamp()
+    quarters = start + tu.OFFSET_STEP_S * np.arange(10 * 35_064)
+    expected = [tu.utc_offset_s(float(t), zone) for t in quarters]
+    assert tu.utc_offsets_s(quarters, zone).tolist() == expected
+
+
 @settings(max_examples=200, deadline=None)
 @given(t=st.floats(-2e9, 7e9), zone=st.sampled_from([LISBON, "America/New_York", "Asia/Kolkata", "UTC"]))
 def test_the_offset_table_agrees_with_zoneinfo_at_any_instant(t: float, zone: str) -> None:
