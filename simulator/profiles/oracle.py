@@ -73,7 +73,10 @@ CLEAR_SKY_STEP_S = 300.0
 """The clear-sky PV of the oracle's daily energies is computed every this many seconds [s] (a smooth
 curve: its daily energy on 5-min points is within 0.01 % of the 1-min one, at a fifth of the cost)."""
 CONTEXT_S = 3600.0
-"""Clear-sky PV computed before (and after) a chunk, for the module temperature's memory [s]."""
+"""Clear-sky PV computed before (and after) a block, for the module temperature's memory [s]."""
+CLEAR_SKY_BLOCK = 8192
+"""Clear-sky points computed in one call (about four weeks at 5 min: pvlib's cost per point is lowest
+around there; a year in one call costs twice as much a point)."""
 
 
 def oracle_weather(
@@ -110,9 +113,9 @@ def oracle_weather(
 class OracleAccumulator:
     """`oracle_weather` over PV that arrives in consecutive chunks of the grid, with the same result.
 
-    The daily sums continue from chunk to chunk in the order the whole-array sums add the steps, and the
-    clear-sky PV of a chunk is computed with `CONTEXT_S` of the grid on either side (the module
-    temperature remembers the last 20 minutes), then cut to the chunk.
+    The daily PV sums continue from chunk to chunk in the order the whole-array sums add the steps. The
+    clear-sky PV depends on the grid alone (`clear_sky`): it is computed in blocks of its own, each with
+    `CONTEXT_S` of the grid on either side (the module temperature remembers the last 20 minutes).
 
     Parameters
     ----------
@@ -143,8 +146,8 @@ class OracleAccumulator:
         self.first_day = int(days[0])
         n_days = int(days[1]) - self.first_day + 1
         self._pv = np.zeros(n_days)
-        self._cs = np.zeros(n_days)
-        self._last = (-1, -1)  # the day of the last step and of the last clear-sky point added
+        self._last_pv = -1  # the day of the last step added
+        self._cs: FloatArray | None = None  # the clear-sky sums per day, once `clear_sky` has run
 
     def _instants(self, first: int, stop: int) -> FloatArray:
         return self.first_utc + np.arange(first, stop, dtype=np.float64) * self.period_s
@@ -165,22 +168,32 @@ class OracleAccumulator:
         """Steps `first` .. `first + len(pv_w)` of the grid's PV [W]."""
         stop = first + len(pv_w)
         days = timeutil.local_days(self._instants(first, stop), self.site.tz) - self.first_day
-        last_pv = self._continue(self._pv, self._last[0], days, np.clip(pv_w, 0.0, None))
-        # the clear-sky points of this chunk: every `stride` steps of the grid, with context either side
-        k0 = -(-first // self.stride) * self.stride
-        margin = math.ceil(CONTEXT_S / (self.stride * self.period_s)) * self.stride
-        lo, hi = max(0, k0 - margin), min(self.steps, stop + margin)
-        points = np.arange(-(-lo // self.stride) * self.stride, hi, self.stride)
-        last_cs = self._last[1]
-        if points.size:
-            clear = clear_sky_pv(self.first_utc + points * self.period_s, self.site)
-            mine = (points >= first) & (points < stop)
-            cs_days = timeutil.local_days(self.first_utc + points[mine] * self.period_s, self.site.tz)
-            last_cs = self._continue(self._cs, last_cs, cs_days - self.first_day, clear[mine])
-        self._last = (last_pv, last_cs)
+        self._last_pv = self._continue(self._pv, self._last_pv, days, np.clip(pv_w, 0.0, None))
+
+    def clear_sky(self) -> None:
+        """The clear-sky side of the days: the grid's clear-sky PV every `stride` steps, summed per day.
+
+        It depends on the grid alone, not on the PV: computed once (`days` calls it), in blocks of
+        `CLEAR_SKY_BLOCK` points with `CONTEXT_S` of context either side, whatever the chunks of `add`;
+        a caller may run it on a thread of its own while the PV is read."""
+        if self._cs is not None:
+            return
+        cs = np.zeros(len(self._pv))
+        points = np.arange(0, self.steps, self.stride)
+        margin = math.ceil(CONTEXT_S / (self.stride * self.period_s))
+        last = -1
+        for lo in range(0, len(points), CLEAR_SKY_BLOCK):
+            hi = min(len(points), lo + CLEAR_SKY_BLOCK)
+            a, b = max(0, lo - margin), min(len(points), hi + margin)
+            clear = clear_sky_pv(self.first_utc + points[a:b] * self.period_s, self.site)[lo - a : hi - a]
+            days = timeutil.local_days(self.first_utc + points[lo:hi] * self.period_s, self.site.tz)
+            last = self._continue(cs, last, days - self.first_day, clear)
+        self._cs = cs
 
     def days(self) -> dict[dt.date, OracleDay]:
         """Per local day with enough daylight, the oracle's verdict."""
+        self.clear_sky()
+        assert self._cs is not None
         pv_wh = self._pv * self.period_s / 3600.0
         cs_wh = self._cs * self.period_s * self.stride / 3600.0
         out: dict[dt.date, OracleDay] = {}
