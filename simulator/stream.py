@@ -103,18 +103,23 @@ def pv_pass(
 ) -> tuple[OracleAccumulator | None, daily.EventFinder | None]:
     """One pass over the PV alone, before the simulation, for what needs the whole period's PV first:
     the oracle's day-ahead forecast, and the worst PV ramp events (their windows are kept as the
-    simulation passes them)."""
+    simulation passes them). The oracle's clear-sky side runs on a thread of its own meanwhile."""
     acc = OracleAccumulator(config.site, source.period_s, source.first_utc, source.steps) if oracle else None
     finder = daily.EventFinder(source.period_s) if events else None
     if acc is None and finder is None:
         return None, None
-    with progress.phase("scan PV", source.steps) as bar:
-        for first, p in source.chunks(chunk_steps, load=False):
-            if acc is not None:
-                acc.add(first, p.pv_w)
-            if finder is not None:
-                finder.add(p.t_utc, p.pv_w)
-            bar.update(len(p.t_utc))
+    # the oracle's clear sky depends on the grid alone: computed on a thread while the PV is read
+    with ThreadPoolExecutor(1, thread_name_prefix="clear-sky") as pool:
+        clear_sky = pool.submit(acc.clear_sky) if acc is not None else None
+        with progress.phase("scan PV", source.steps) as bar:
+            for first, p in source.chunks(chunk_steps, load=False):
+                if acc is not None:
+                    acc.add(first, p.pv_w)
+                if finder is not None:
+                    finder.add(p.t_utc, p.pv_w)
+                bar.update(len(p.t_utc))
+        if clear_sky is not None:
+            clear_sky.result()
     return acc, finder
 
 
@@ -246,8 +251,12 @@ def simulate_streaming(
     chunk = max(every, chunk_steps // every * every)  # the resampled rows never straddle two chunks
     keep_steps = source.steps * dt_s <= DETAIL_DAYS * 86400.0
     plots = outputs.plots and out is not None
-    acc, finder = pv_pass(source, config, oracle=forecast is None, events=plots and not keep_steps,
-                          progress=progress, chunk_steps=PV_PASS_CHUNKS * chunk)  # fmt: skip
+    # what every run needs once per process, loaded on a thread while the PV is scanned
+    with ThreadPoolExecutor(1, thread_name_prefix="prepare") as prepare:
+        ready = prepare.submit(_prepare, source, runs, response, plots)
+        acc, finder = pv_pass(source, config, oracle=forecast is None, events=plots and not keep_steps,
+                              progress=progress, chunk_steps=PV_PASS_CHUNKS * chunk)  # fmt: skip
+        ready.result()
     if forecast is None:
         assert acc is not None
         forecast = oracle_forecast(acc)
@@ -309,6 +318,21 @@ def simulate_streaming(
         runs=results, files=files, steps=source.steps, period_s=dt_s,
         engine_s=sum(r.engine_s for r in results.values()), simulate_s=simulate_s, days=days,
     )  # fmt: skip
+
+
+def _prepare(
+    source: ProfileSource, runs: Mapping[str, tuple[Strategy, Config]], response: Response | None, plots: bool
+) -> None:
+    """The one-off costs of a process, paid while the PV is scanned: a run of each configuration is
+    built and dropped (the battery model's tables, the span's UTC offsets, the compiled loop's load
+    from numba's cache stay for the real runs), and the plotting library is imported when plots are
+    drawn."""
+    nothing = CloudyDays(source="", cloudy={}, detail={})
+    span = (source.first_utc, source.last_utc, source.period_s)
+    for strategy, c in runs.values():
+        StrategyRun(c, strategy, nothing, *span, response=response)
+    if plots:
+        import simulator.report.plots  # noqa: F401
 
 
 def _advance(
