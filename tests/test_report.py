@@ -330,3 +330,23 @@ def test_daily_aggregates_add_up_to_the_period() -> None:
     whole = kpi.energy_flows(r.pv_w, r.load_w, r.battery_w, DT)
     assert d.flow("pv_to_load").sum() == pytest.approx(whole.flows_wh["pv_to_load"], rel=1e-12)
     assert np.nanmin(d.soc_min) == r.soc.min() and np.nanmax(d.soc_max) == r.soc.max()
+
+
+@pytest.mark.parametrize(
+    ("first", "last"),
+    [("2019-01-01", "2019-01-11"), ("2019-01-01", "2019-02-28"), ("2019-01-01", "2019-12-31"),
+     ("2019-03-15", "2020-09-30"), ("2019-01-01", "2028-12-31"), ("1990-06-01", "2049-12-31")],
+)  # fmt: skip
+def test_the_day_ticks_of_a_long_plot_are_few_and_inside_the_period(first: str, last: str) -> None:
+    from simulator.report.plots import day_ticks
+
+    lo, hi = np.datetime64(first, "D"), np.datetime64(last, "D")
+    ticks, labels = day_ticks(lo, hi)
+    assert 1 <= len(ticks) <= 13 and len(labels) == len(ticks)
+    assert (ticks >= lo).all() and (ticks <= hi + np.timedelta64(1, "D")).all()
+    assert (np.diff(ticks) > np.timedelta64(0, "D")).all()
+    span_days = int((hi - lo).astype(np.int64))
+    if span_days > 62:  # months or years: each tick the first of its month, named by it
+        assert all(
+            str(t)[8:] == "01" and str(t).startswith(label) for t, label in zip(ticks, labels, strict=True)
+        )

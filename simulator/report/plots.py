@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -65,8 +65,12 @@ def utc_datetimes(t_utc: npt.ArrayLike) -> npt.NDArray[np.datetime64]:
     return ms.astype("datetime64[ms]")
 
 
-def new_figure(width: float, height: float) -> Figure:
-    fig = Figure(figsize=(width, height), layout="constrained")
+def new_figure(
+    width: float, height: float, *, layout: Literal["constrained"] | None = "constrained"
+) -> Figure:
+    """A figure on its own Agg canvas; `layout` None for figures that place their axes themselves
+    (matplotlib's constrained layout measures every tick label: half the time of a large figure)."""
+    fig = Figure(figsize=(width, height), layout=layout)
     FigureCanvasAgg(fig)
     return fig
 
@@ -282,6 +286,11 @@ def draw_event(
     ax.plot(tt[hit], grid[hit] / 1000.0, ls="none", marker=".", ms=4, color="tab:red",
             label=f"grid violation ({int(hit.sum())})")  # fmt: skip
     when = str(utc_datetimes(np.array([at]))[0])[:16]
+    # fixed ticks every ten minutes (the date locators cost more than the drawing of a panel)
+    minutes = np.arange(np.datetime64(int(at - 3600.0) // 600 * 600, "s"), np.datetime64(int(at) + 3600, "s"),
+                        np.timedelta64(600, "s"))  # fmt: skip
+    inside = minutes[(minutes >= tt[0]) & (minutes <= tt[-1])] if len(tt) else minutes[:0]
+    ax.set_xticks(inside.astype("datetime64[ms]"), [str(m)[11:16] for m in inside])
     ax.set_title(f"{strategy_label(name)}, {when} UTC", fontsize="small")
     ax.grid(alpha=0.3)
     ax.tick_params(labelsize="x-small")
@@ -378,8 +387,29 @@ def write_plots(
 # --- long periods: daily aggregates ---------------------------------------------------------------------
 
 
+def day_ticks(first: np.datetime64, last: np.datetime64) -> tuple[npt.NDArray[np.datetime64], list[str]]:
+    """Ticks for an axis of days, `first` to `last` (datetime64[D]): about ten days apart up to two
+    months, then the first of each month (of each quarter beyond 13 months), then the first of each
+    year; at most about a dozen whatever the period (fixed ticks: matplotlib's date locators cost more
+    than the rest of a year's daily plot)."""
+    span = int((last - first).astype(np.int64)) + 1
+    if span <= 62:
+        ticks = np.arange(first, last + np.timedelta64(1, "D"), max(1, span // 10)).astype("datetime64[D]")
+        return ticks, [str(d)[5:] for d in ticks]
+    if span <= 3 * 366:
+        months = np.arange(first.astype("datetime64[M]") + 1, last.astype("datetime64[M]") + 1)
+        marks = months[:: 3 if span > 400 else 1]
+    else:
+        years = np.arange(first.astype("datetime64[Y]") + 1, last.astype("datetime64[Y]") + 1)
+        marks = years[:: -(-len(years) // 12) if len(years) else 1]
+    return marks.astype("datetime64[D]"), [str(m) for m in marks]
+
+
 def _day_axis(ax: Any, days: npt.NDArray[np.datetime64]) -> None:
-    ax.set_xlim(days[0], days[-1] + np.timedelta64(1, "D"))
+    first, last = days[0].astype("datetime64[D]"), days[-1].astype("datetime64[D]")
+    ax.set_xlim(first, last + np.timedelta64(1, "D"))
+    ticks, labels = day_ticks(first, last)
+    ax.set_xticks(ticks, labels)
     ax.grid(alpha=0.3)
     ax.tick_params(labelsize="small")
 
@@ -445,7 +475,11 @@ def plot_ramp_heatmap(days: Mapping[str, Daily], path: str | Path) -> Path:
     for ax, (title, counts) in zip(axes, panels, strict=True):
         image = ax.imshow(counts.T, aspect="auto", origin="lower", extent=(lo, hi, 0, 24), cmap="magma_r",
                           vmin=0, vmax=top, interpolation="nearest")  # fmt: skip
-        ax.xaxis_date()
+        ticks, labels = day_ticks(
+            first.days[0].astype("datetime64[D]"), first.days[-1].astype("datetime64[D]")
+        )
+        ax.set_xticks(ticks.astype(np.int64).astype(np.float64), labels)
+        ax.tick_params(labelsize="small")
         ax.set_yticks([0, 6, 12, 18, 24])
         ax.set_ylabel("hour")
         ax.set_title(f"{title}: violations per hour", fontsize="small")
@@ -468,8 +502,13 @@ def plot_daily_ramps(
     zoomed, one row an event and one column a run (`draw_event`)."""
     names = list(days)
     events = [w.at_utc for w in windows.get(names[0], [])]
-    fig = new_figure(4.2 * max(2, len(names)) + 1.0, 3.0 * (1 + len(events)))
-    grid_spec = fig.add_gridspec(1 + len(events), len(names))
+    width, height = 4.2 * max(2, len(names)) + 1.0, 3.0 * (1 + len(events))
+    fig = new_figure(width, height, layout=None)
+    # margins in inches, as fractions of the figure: room for the labels, the titles and the legends
+    grid_spec = fig.add_gridspec(
+        1 + len(events), len(names), left=0.75 / width, right=1 - 0.2 / width, bottom=0.45 / height,
+        top=1 - 0.4 / height, hspace=0.85 / 3.0, wspace=0.5 / 4.2,
+    )  # fmt: skip
     ax = fig.add_subplot(grid_spec[0, :])
     first = days[names[0]]
     x = first.days.astype("datetime64[D]")
