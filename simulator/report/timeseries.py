@@ -113,7 +113,7 @@ class TimeseriesFile:
             floats = [c for c in self.columns if c not in FLAGS and c != "mode"]
             return pq.ParquetWriter(
                 self.path, self.schema, compression="zstd", compression_level=ZSTD_LEVEL,
-                use_dictionary=["mode"] if "mode" in self.columns else False,
+                use_dictionary=False,
                 use_byte_stream_split=floats, write_statistics=["t_utc"],
             )  # fmt: skip
         import pyarrow.csv as pcsv
