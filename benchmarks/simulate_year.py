@@ -17,12 +17,14 @@ Then the end to end (`--only end-to-end`): `vrfb-ems simulate` as a process of i
 outputs, on a year of 1-min PV power in a CSV file (525,600 rows, synthesised in a temporary folder from
 the demo week: its 2-s PV averaged over each minute, repeated), then on ten such years. One line each:
 {"bench": "simulate_end_to_end", "years": 1, "input_rows": 525600, "steps": 15768000, "runs": 3,
- "wall_s": ..., "engine_s": ..., "loop_s": ..., "wall_over_engine": ..., "peak_rss_mb": ...,
- "output_mb": ..., "timeseries_mb_per_strategy": {...}}
+ "wall_s": ..., "engine_s": ..., "loop_s": ..., "wall_over_engine": ..., "cpu_s": ...,
+ "cpu_over_cores_s": ..., "peak_rss_mb": ..., "output_mb": ..., "timeseries_mb_per_strategy": {...}}
 wall_s is the process's, start to exit (imports, reading, the oracle's pass over the PV, simulation,
 writing, plots); engine_s the compiled loop's own time summed over the runs; loop_s the streamed loop
-(simulation, KPIs, time series handed to the writer thread); peak_rss_mb the process's high-water mark
-(VmHWM, read every 20 ms).
+(simulation, KPIs, time series handed to the writer thread); cpu_s the process's CPU time (user +
+system, every thread), and cpu_over_cores_s that over the machine's cores: the shortest wall the same
+work could take with every core busy all the time; peak_rss_mb the process's high-water mark (VmHWM,
+read every 20 ms).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import os
 import re
 import resource
 import subprocess
@@ -114,6 +117,7 @@ def end_to_end(years: int, folder: Path) -> dict[str, object]:
     rows = write_year_csv(csv, years)
     out = folder / f"out-{years}y"
     cmd = [sys.executable, "-m", "controller.cli", "simulate", "--pv", str(csv), "--out", str(out)]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
     peak_kb, done = [0], threading.Event()
@@ -121,6 +125,8 @@ def end_to_end(years: int, folder: Path) -> dict[str, object]:
     watcher.start()
     stdout, _ = proc.communicate()
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)  # the child, reaped by communicate
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     done.set()
     watcher.join()
     text = stdout.decode()
@@ -140,8 +146,10 @@ def end_to_end(years: int, folder: Path) -> dict[str, object]:
     return {
         "bench": "simulate_end_to_end", "years": years, "input_rows": rows, "steps": steps, "runs": runs,
         "wall_s": round(wall, 2), "engine_s": engine_s, "loop_s": loop_s,
-        "wall_over_engine": round(wall / engine_s, 2), "peak_rss_mb": round(peak_kb[0] / 1024.0, 1),
-        "output_mb": round(sum(sizes.values()) / 1e6, 1), "timeseries_mb_per_strategy": per_strategy,
+        "wall_over_engine": round(wall / engine_s, 2), "cpu_s": round(cpu, 2),
+        "cpu_over_cores_s": round(cpu / (os.cpu_count() or 1), 2),
+        "peak_rss_mb": round(peak_kb[0] / 1024.0, 1), "output_mb": round(sum(sizes.values()) / 1e6, 1),
+        "timeseries_mb_per_strategy": per_strategy,
     }  # fmt: skip
 
 
