@@ -100,17 +100,19 @@ def pv_pass(
     events: bool,
     progress: Progress = QUIET,
     chunk_steps: int = CHUNK_STEPS,
+    background: bool = True,
 ) -> tuple[OracleAccumulator | None, daily.EventFinder | None]:
     """One pass over the PV alone, before the simulation, for what needs the whole period's PV first:
     the oracle's day-ahead forecast, and the worst PV ramp events (their windows are kept as the
-    simulation passes them). The oracle's clear-sky side runs on a thread of its own meanwhile."""
+    simulation passes them). The oracle's clear-sky side runs on a thread of its own meanwhile
+    (`background`), or after the pass."""
     acc = OracleAccumulator(config.site, source.period_s, source.first_utc, source.steps) if oracle else None
     finder = daily.EventFinder(source.period_s) if events else None
     if acc is None and finder is None:
         return None, None
     # the oracle's clear sky depends on the grid alone: computed on a thread while the PV is read
     with ThreadPoolExecutor(1, thread_name_prefix="clear-sky") as pool:
-        clear_sky = pool.submit(acc.clear_sky) if acc is not None else None
+        clear_sky = pool.submit(acc.clear_sky) if acc is not None and background else None
         with progress.phase("scan PV", source.steps) as bar:
             for first, p in source.chunks(chunk_steps, load=False):
                 if acc is not None:
@@ -240,7 +242,10 @@ def simulate_streaming(
     outputs : Outputs
         What to write (default: Parquet time series of every column and step, PNG plots).
     threads : int, optional
-        Runs advanced side by side over a chunk (default: one a run, up to the CPU count).
+        Threads the simulation may keep busy (default: the CPU count): the runs advanced side by side
+        over a chunk (at most one a run), and the one-off work beside the PV pass (the oracle's clear
+        sky, the process's first loads). 1 does everything in turn, for callers that run several
+        simulations side by side already (`vrfb-ems sweep`).
     """
     outputs = Outputs() if outputs is None else outputs
     out = None if out_dir is None else Path(out_dir)
@@ -251,12 +256,15 @@ def simulate_streaming(
     chunk = max(every, chunk_steps // every * every)  # the resampled rows never straddle two chunks
     keep_steps = source.steps * dt_s <= DETAIL_DAYS * 86400.0
     plots = outputs.plots and out is not None
+    threads = (os.cpu_count() or 1) if threads is None else max(1, threads)
     # what every run needs once per process, loaded on a thread while the PV is scanned
     with ThreadPoolExecutor(1, thread_name_prefix="prepare") as prepare:
-        ready = prepare.submit(_prepare, source, runs, response, plots)
+        ready = prepare.submit(_prepare, source, runs, response, plots) if threads > 1 else None
         acc, finder = pv_pass(source, config, oracle=forecast is None, events=plots and not keep_steps,
-                              progress=progress, chunk_steps=PV_PASS_CHUNKS * chunk)  # fmt: skip
-        ready.result()
+                              progress=progress, chunk_steps=PV_PASS_CHUNKS * chunk,
+                              background=threads > 1)  # fmt: skip
+        if ready is not None:
+            ready.result()
     if forecast is None:
         assert acc is not None
         forecast = oracle_forecast(acc)
@@ -278,8 +286,8 @@ def simulate_streaming(
     with progress.phase("simulate", source.steps * len(state)) as sim_bar, \
             progress.phase("write", rows_total or None, "row", position=1) as write_bar:  # fmt: skip
         writer = WriterThread(on_written=write_bar.update) if ts else None
-        threads = min(len(state), os.cpu_count() or 1) if threads is None else max(1, threads)
-        pool = ThreadPoolExecutor(threads, thread_name_prefix="run") if threads > 1 else None
+        side_by_side = min(len(state), threads)
+        pool = ThreadPoolExecutor(side_by_side, thread_name_prefix="run") if side_by_side > 1 else None
         try:
             for _, p in source.chunks(chunk):
                 t, pv, load = p.t_utc, p.pv_w, p.load_w

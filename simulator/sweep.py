@@ -246,7 +246,7 @@ def _simulate_case(spec: Mapping[str, Any]) -> dict[str, Any]:
         streamed = simulate_streaming(
             source, runs, forecast, None, config=cfg, response=response,
             definition=str(spec.get("ramp_definition", "paper")),
-            outputs=Outputs(timeseries="none", plots=False),
+            outputs=Outputs(timeseries="none", plots=False), threads=1,  # the sweep runs cases side by side
         )  # fmt: skip
     (entry,) = streamed.runs.values()
     k = entry.kpis

@@ -89,9 +89,13 @@ def test_streamed_kpis_equal_the_whole_array_kpis_on_the_demo_week(chunk_steps: 
     assert got["scm-rr"]["ramps"]["original"] > 100
 
 
-def test_streamed_kpis_equal_the_whole_array_kpis_on_payerne_with_the_oracle(tmp_path: Path) -> None:
+@pytest.mark.parametrize("threads", [None, 1])
+def test_streamed_kpis_equal_the_whole_array_kpis_on_payerne_with_the_oracle(
+    threads: int | None, tmp_path: Path
+) -> None:
     """Nine days of Payerne's 1-min irradiance (pvlib, oracle forecast), three ramp definitions' worth of
-    chunk edges: the sliding-window definition, chunks of 50,001 steps."""
+    chunk edges: the sliding-window definition, chunks of 50,001 steps; the oracle's clear sky on its
+    thread while the PV is scanned (threads None) and after it (threads 1, as a sweep runs a case)."""
     cfg = load_config(PAYERNE_CONFIG)
     span = {"start": dt_utc("2016-06-03"), "end": dt_utc("2016-06-12")}
     profiles = build_profiles(cfg.site, 2.0, **PAYERNE_ARGS, **span)
@@ -103,7 +107,7 @@ def test_streamed_kpis_equal_the_whole_array_kpis_on_payerne_with_the_oracle(tmp
         assert acc is not None and oracle_forecast(acc).cloudy == forecast.cloudy
         streamed = simulate_streaming(
             source, runs, None, tmp_path, config=cfg, definition="sliding-window", chunk_steps=50_001,
-            outputs=Outputs(timeseries="parquet", columns=("soc", "mode"), plots=False),
+            outputs=Outputs(timeseries="parquet", columns=("soc", "mode"), plots=False), threads=threads,
         )  # fmt: skip
     got = report.kpis_document(streamed.runs)
     for name in runs:
