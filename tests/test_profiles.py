@@ -308,6 +308,24 @@ def test_oracle_skips_days_with_too_little_daylight_covered() -> None:
     assert P.oracle_weather(night_only, EVORA) == {}
 
 
+def test_the_oracles_clear_sky_is_kept_for_the_same_site_and_grid_only() -> None:
+    # a sweep's cases share the site: the second accumulator reuses the clear sky, and its verdicts are
+    # those of a fresh computation; another site (or grid) is computed afresh
+    from simulator.profiles import oracle
+
+    week = P.demo_week(60.0)
+    first = P.oracle_weather(week, EVORA)
+    oracle._CLEAR_SKY_DAYS.clear()
+    fresh = P.oracle_weather(week, EVORA)
+    assert len(oracle._CLEAR_SKY_DAYS) == 1
+    assert P.oracle_weather(week, EVORA) == fresh == first
+    north = EVORA.model_copy(update={"latitude_deg": 60.0})
+    far = P.oracle_weather(week, north)
+    assert len(oracle._CLEAR_SKY_DAYS) == 2
+    day = dt.date(2018, 1, 3)
+    assert far[day].clear_sky_kwh < 0.8 * fresh[day].clear_sky_kwh  # January at 60 N: far less sun
+
+
 # --- the embedded demo week ------------------------------------------------------------------------------
 
 

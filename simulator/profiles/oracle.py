@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -74,6 +75,10 @@ CLEAR_SKY_STEP_S = 300.0
 curve: its daily energy on 5-min points is within 0.01 % of the 1-min one, at a fifth of the cost)."""
 CONTEXT_S = 3600.0
 """Clear-sky PV computed before (and after) a block, for the module temperature's memory [s]."""
+CLEAR_SKY_CACHE = 8
+"""The per-day clear-sky sums of this many (site, grid) pairs are kept (a few kB each)."""
+_CLEAR_SKY_DAYS: dict[tuple[Site, float, float, int, int], FloatArray] = {}
+_CLEAR_SKY_LOCK = threading.Lock()
 CLEAR_SKY_BLOCK = 8192
 """Clear-sky points computed in one call (about four weeks at 5 min: pvlib's cost per point is lowest
 around there; a year in one call costs twice as much a point)."""
@@ -173,11 +178,24 @@ class OracleAccumulator:
     def clear_sky(self) -> None:
         """The clear-sky side of the days: the grid's clear-sky PV every `stride` steps, summed per day.
 
-        It depends on the grid alone, not on the PV: computed once (`days` calls it), in blocks of
-        `CLEAR_SKY_BLOCK` points with `CONTEXT_S` of context either side, whatever the chunks of `add`;
-        a caller may run it on a thread of its own while the PV is read."""
+        It depends on the site and the grid alone, not on the PV: computed once (`days` calls it), in
+        blocks of `CLEAR_SKY_BLOCK` points with `CONTEXT_S` of context either side, whatever the chunks
+        of `add`, and kept for the process's next accumulator of the same site and grid (the cases of a
+        sweep); a caller may run it on a thread of its own while the PV is read."""
         if self._cs is not None:
             return
+        key = (self.site, self.period_s, self.first_utc, self.steps, self.stride)
+        with _CLEAR_SKY_LOCK:
+            cached = _CLEAR_SKY_DAYS.get(key)
+        if cached is None:
+            cached = self._clear_sky_days()
+            with _CLEAR_SKY_LOCK:
+                _CLEAR_SKY_DAYS[key] = cached
+                while len(_CLEAR_SKY_DAYS) > CLEAR_SKY_CACHE:
+                    del _CLEAR_SKY_DAYS[next(iter(_CLEAR_SKY_DAYS))]
+        self._cs = cached.copy()
+
+    def _clear_sky_days(self) -> FloatArray:
         cs = np.zeros(len(self._pv))
         points = np.arange(0, self.steps, self.stride)
         margin = math.ceil(CONTEXT_S / (self.stride * self.period_s))
@@ -188,7 +206,7 @@ class OracleAccumulator:
             clear = clear_sky_pv(self.first_utc + points[a:b] * self.period_s, self.site)[lo - a : hi - a]
             days = timeutil.local_days(self.first_utc + points[lo:hi] * self.period_s, self.site.tz)
             last = self._continue(cs, last, days - self.first_day, clear)
-        self._cs = cs
+        return cs
 
     def days(self) -> dict[dt.date, OracleDay]:
         """Per local day with enough daylight, the oracle's verdict."""
