@@ -19,6 +19,7 @@ import datetime as dt
 import functools
 import math
 import os
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -111,8 +112,9 @@ def pv_pass(
     if acc is None and finder is None:
         return None, None
     # the oracle's clear sky depends on the grid alone: computed on a thread while the PV is read
-    with ThreadPoolExecutor(1, thread_name_prefix="clear-sky") as pool:
-        clear_sky = pool.submit(acc.clear_sky) if acc is not None and background else None
+    pool, stop = ThreadPoolExecutor(1, thread_name_prefix="clear-sky"), threading.Event()
+    try:
+        clear_sky = pool.submit(acc.clear_sky, stop) if acc is not None and background else None
         with progress.phase("scan PV", source.steps) as bar:
             for first, p in source.chunks(chunk_steps, load=False):
                 if acc is not None:
@@ -122,6 +124,11 @@ def pv_pass(
                 bar.update(len(p.t_utc))
         if clear_sky is not None:
             clear_sky.result()
+    except BaseException:  # a reading error, Ctrl-C: the clear sky stops at its next block
+        stop.set()
+        raise
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
     return acc, finder
 
 
@@ -242,10 +249,10 @@ def simulate_streaming(
     outputs : Outputs
         What to write (default: Parquet time series of every column and step, PNG plots).
     threads : int, optional
-        Threads the simulation may keep busy (default: the CPU count): the runs advanced side by side
-        over a chunk (at most one a run), and the one-off work beside the PV pass (the oracle's clear
-        sky, the process's first loads). 1 does everything in turn, for callers that run several
-        simulations side by side already (`vrfb-ems sweep`).
+        Threads the simulation may use (default: the CPU count): the runs advanced side by side over a
+        chunk (at most one a run) and, when above 1, two helper threads beside the PV pass (the
+        oracle's clear sky, the process's first loads). 1 does everything in turn, for callers that run
+        several simulations side by side already (`vrfb-ems sweep`).
     """
     outputs = Outputs() if outputs is None else outputs
     out = None if out_dir is None else Path(out_dir)
@@ -257,14 +264,18 @@ def simulate_streaming(
     keep_steps = source.steps * dt_s <= DETAIL_DAYS * 86400.0
     plots = outputs.plots and out is not None
     threads = (os.cpu_count() or 1) if threads is None else max(1, threads)
-    # what every run needs once per process, loaded on a thread while the PV is scanned
-    with ThreadPoolExecutor(1, thread_name_prefix="prepare") as prepare:
+    # what every run needs once per process, loaded on a thread while the PV is scanned (under a second:
+    # on an error it is left to finish on its own, not waited for)
+    prepare = ThreadPoolExecutor(1, thread_name_prefix="prepare")
+    try:
         ready = prepare.submit(_prepare, source, runs, response, plots) if threads > 1 else None
         acc, finder = pv_pass(source, config, oracle=forecast is None, events=plots and not keep_steps,
                               progress=progress, chunk_steps=PV_PASS_CHUNKS * chunk,
                               background=threads > 1)  # fmt: skip
         if ready is not None:
             ready.result()
+    finally:
+        prepare.shutdown(wait=False, cancel_futures=True)
     if forecast is None:
         assert acc is not None
         forecast = oracle_forecast(acc)

@@ -186,3 +186,45 @@ def test_simulate_refuses_bad_output_options_in_one_line(
     assert main(["simulate", "--out", str(tmp_path), *extra]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err and "Traceback" not in err
+
+
+class _FailingSource:
+    """Ten years at 2 s whose reading fails at its second chunk (a profile error found mid-file)."""
+
+    period_s, first_utc, steps = 2.0, 1_546_300_800.0, 10 * 15_768_000
+
+    def chunks(self, steps: int, *, load: bool = True) -> Any:
+        from simulator.profiles import ProfileError, Profiles
+
+        t = self.first_utc + 2.0 * np.arange(steps, dtype=np.float64)
+        yield 0, Profiles(t, 2.0, np.zeros(steps), np.zeros(steps), "test", "test")
+        raise ProfileError("line 12345: a value that is not a number")
+
+
+def test_an_error_in_the_pv_pass_stops_the_clear_sky_on_its_thread_and_caches_nothing(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import threading
+
+    from simulator.profiles import ProfileError, oracle
+
+    blocks: list[int] = []
+
+    def clear_sky_pv(t_utc: Any, site: Any) -> Any:  # pvlib's cost stood in for by a wait
+        blocks.append(len(t_utc))
+        threading.Event().wait(0.02)
+        return np.zeros(len(t_utc))
+
+    monkeypatch.setattr(oracle, "clear_sky_pv", clear_sky_pv)
+    monkeypatch.setattr(oracle, "_CLEAR_SKY_DAYS", {})
+    source = _FailingSource()
+    total = math.ceil(source.steps / 150 / oracle.CLEAR_SKY_BLOCK)  # a point every 150 steps of 2 s
+    with pytest.raises(ProfileError, match="line 12345"):
+        pv_pass(source, load_config(), oracle=True, events=False, chunk_steps=1000)  # type: ignore[arg-type]
+    workers = [t for t in threading.enumerate() if t.name.startswith("clear-sky")]
+    for t in workers:
+        t.join(10.0)
+    assert not any(t.is_alive() for t in workers)
+    # before: the error came out once all the blocks were computed (1 s a year of the real clear sky)
+    assert len(blocks) < total / 10, f"{len(blocks)} of {total} blocks computed after the error"
+    assert oracle._CLEAR_SKY_DAYS == {}

@@ -75,6 +75,12 @@ CLEAR_SKY_STEP_S = 300.0
 curve: its daily energy on 5-min points is within 0.01 % of the 1-min one, at a fifth of the cost)."""
 CONTEXT_S = 3600.0
 """Clear-sky PV computed before (and after) a block, for the module temperature's memory [s]."""
+
+
+class ClearSkyStopped(Exception):
+    """`OracleAccumulator.clear_sky` gave up because its caller asked it to."""
+
+
 CLEAR_SKY_CACHE = 8
 """The per-day clear-sky sums of this many (site, grid) pairs are kept (a few kB each)."""
 _CLEAR_SKY_DAYS: dict[tuple[Site, float, float, int, int], FloatArray] = {}
@@ -175,32 +181,35 @@ class OracleAccumulator:
         days = timeutil.local_days(self._instants(first, stop), self.site.tz) - self.first_day
         self._last_pv = self._continue(self._pv, self._last_pv, days, np.clip(pv_w, 0.0, None))
 
-    def clear_sky(self) -> None:
+    def clear_sky(self, stop: threading.Event | None = None) -> None:
         """The clear-sky side of the days: the grid's clear-sky PV every `stride` steps, summed per day.
 
         It depends on the site and the grid alone, not on the PV: computed once (`days` calls it), in
         blocks of `CLEAR_SKY_BLOCK` points with `CONTEXT_S` of context either side, whatever the chunks
         of `add`, and kept for the process's next accumulator of the same site and grid (the cases of a
-        sweep); a caller may run it on a thread of its own while the PV is read."""
+        sweep); a caller may run it on a thread of its own while the PV is read, and set `stop` to have
+        it give up (`ClearSkyStopped`) at its next block, a few hundredths of a second, caching nothing."""
         if self._cs is not None:
             return
         key = (self.site, self.period_s, self.first_utc, self.steps, self.stride)
         with _CLEAR_SKY_LOCK:
             cached = _CLEAR_SKY_DAYS.get(key)
         if cached is None:
-            cached = self._clear_sky_days()
+            cached = self._clear_sky_days(stop)
             with _CLEAR_SKY_LOCK:
                 _CLEAR_SKY_DAYS[key] = cached
                 while len(_CLEAR_SKY_DAYS) > CLEAR_SKY_CACHE:
                     del _CLEAR_SKY_DAYS[next(iter(_CLEAR_SKY_DAYS))]
         self._cs = cached.copy()
 
-    def _clear_sky_days(self) -> FloatArray:
+    def _clear_sky_days(self, stop: threading.Event | None) -> FloatArray:
         cs = np.zeros(len(self._pv))
         points = np.arange(0, self.steps, self.stride)
         margin = math.ceil(CONTEXT_S / (self.stride * self.period_s))
         last = -1
         for lo in range(0, len(points), CLEAR_SKY_BLOCK):
+            if stop is not None and stop.is_set():
+                raise ClearSkyStopped("the clear sky was stopped before its end")
             hi = min(len(points), lo + CLEAR_SKY_BLOCK)
             a, b = max(0, lo - margin), min(len(points), hi + margin)
             clear = clear_sky_pv(self.first_utc + points[a:b] * self.period_s, self.site)[lo - a : hi - a]
