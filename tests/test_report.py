@@ -334,8 +334,9 @@ def test_daily_aggregates_add_up_to_the_period() -> None:
 
 @pytest.mark.parametrize(
     ("first", "last"),
-    [("2019-01-01", "2019-01-11"), ("2019-01-01", "2019-02-28"), ("2019-01-01", "2019-12-31"),
-     ("2019-03-15", "2020-09-30"), ("2019-01-01", "2028-12-31"), ("1990-06-01", "2049-12-31")],
+    [("2019-01-01", "2019-01-11"), ("2019-01-01", "2019-01-19"), ("2019-01-01", "2019-02-28"),
+     ("2019-01-01", "2019-12-31"), ("2019-03-15", "2020-09-30"), ("2019-01-01", "2028-12-31"),
+     ("1990-06-01", "2049-12-31")],
 )  # fmt: skip
 def test_the_day_ticks_of_a_long_plot_are_few_and_inside_the_period(first: str, last: str) -> None:
     from simulator.report.plots import day_ticks
@@ -350,3 +351,5 @@ def test_the_day_ticks_of_a_long_plot_are_few_and_inside_the_period(first: str, 
         assert all(
             str(t)[8:] == "01" and str(t).startswith(label) for t, label in zip(ticks, labels, strict=True)
         )
+    if 400 < span_days <= 3 * 366:  # calendar quarters
+        assert {str(t)[5:7] for t in ticks} <= {"01", "04", "07", "10"}

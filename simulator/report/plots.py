@@ -388,17 +388,17 @@ def write_plots(
 
 
 def day_ticks(first: np.datetime64, last: np.datetime64) -> tuple[npt.NDArray[np.datetime64], list[str]]:
-    """Ticks for an axis of days, `first` to `last` (datetime64[D]): about ten days apart up to two
-    months, then the first of each month (of each quarter beyond 13 months), then the first of each
-    year; at most about a dozen whatever the period (fixed ticks: matplotlib's date locators cost more
-    than the rest of a year's daily plot)."""
+    """Ticks for an axis of days, `first` to `last` (datetime64[D]): up to two months about ten ticks a
+    whole number of days apart, up to 400 days the first of each month, up to three years the first of
+    each calendar quarter, beyond that the first of each year (of every k-th year past a dozen); at most
+    14 (fixed ticks: matplotlib's date locators cost more than the rest of a year's daily plot)."""
     span = int((last - first).astype(np.int64)) + 1
     if span <= 62:
-        ticks = np.arange(first, last + np.timedelta64(1, "D"), max(1, span // 10)).astype("datetime64[D]")
+        ticks = np.arange(first, last + np.timedelta64(1, "D"), -(-span // 10)).astype("datetime64[D]")
         return ticks, [str(d)[5:] for d in ticks]
     if span <= 3 * 366:
         months = np.arange(first.astype("datetime64[M]") + 1, last.astype("datetime64[M]") + 1)
-        marks = months[:: 3 if span > 400 else 1]
+        marks = months if span <= 400 else months[months.astype(np.int64) % 3 == 0]
     else:
         years = np.arange(first.astype("datetime64[Y]") + 1, last.astype("datetime64[Y]") + 1)
         marks = years[:: -(-len(years) // 12) if len(years) else 1]
