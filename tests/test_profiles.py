@@ -514,6 +514,21 @@ def test_a_missing_file(tmp_path: Path) -> None:
     assert "no such file" in reason(exc)
 
 
+def test_a_folder_or_a_pipe_is_named_for_what_it_is_and_never_read(tmp_path: Path) -> None:
+    import os
+
+    folder = tmp_path / "pv.csv"
+    folder.mkdir()
+    with pytest.raises(ProfileError) as exc:
+        P.build_profiles(EVORA, 2.0, pv_path=folder)
+    assert "a folder, not a CSV file" in reason(exc)
+    pipe = tmp_path / "pv-pipe.csv"
+    os.mkfifo(pipe)  # before: "no such file"; opening it would wait for a writer forever
+    with pytest.raises(ProfileError) as exc:
+        P.build_profiles(EVORA, 2.0, pv_path=pipe)
+    assert "not a regular file" in reason(exc)
+
+
 def test_the_nan_and_gap_limits_are_settable(tmp_path: Path) -> None:
     t = T0 + np.arange(10) * 60.0
     v = np.array([1.0, np.nan, np.nan, np.nan, 5, 6, 7, 8, 9, 10])

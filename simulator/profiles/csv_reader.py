@@ -74,10 +74,17 @@ _ISO_START = r"^\d{4}-\d{2}-\d{2}"
 
 
 def check_text(path: Path, name: str) -> None:
-    if not path.is_file():
+    if not path.exists():
         raise ProfileError(f"{name}: no such file")
-    with path.open("rb") as fh:
-        head = fh.read(65536)
+    if path.is_dir():
+        raise ProfileError(f"{name}: a folder, not a CSV file")
+    if not path.is_file():
+        raise ProfileError(f"{name}: not a regular file (a pipe or a device?), not a CSV file")
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(65536)
+    except OSError as exc:  # no permission, an I/O error
+        raise ProfileError(f"{name}: cannot be read ({exc.strerror or type(exc).__name__})") from exc
     if not head.strip():
         raise ProfileError(f"{name}: empty file")
     if b"\x00" in head:
