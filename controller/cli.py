@@ -50,7 +50,36 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def numba_cache_fallback() -> None:
+    """Give numba a cache folder it can write when it would find none (set before numba is imported).
+
+    numba caches compiled code beside the source, or else in the user's cache folder (~/.cache/numba);
+    a user who can write neither (an install owned by root, run by a service account without a home)
+    got `RuntimeError: cannot cache function ... no locator available` from the first compiled call.
+    Then a folder of this user's in the temporary folder is used. NUMBA_CACHE_DIR, when set, wins
+    (deploy/vrfb-ems.service sets it to the unit's cache directory)."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    source = Path(__file__).resolve().parent
+    if os.access(source, os.W_OK):
+        return
+    try:
+        user_cache = Path(os.path.expanduser("~/.cache/numba"))
+        user_cache.mkdir(parents=True, exist_ok=True)
+        if os.access(user_cache, os.W_OK):
+            return
+    except OSError:
+        pass
+    uid = os.getuid() if hasattr(os, "getuid") else 0
+    os.environ["NUMBA_CACHE_DIR"] = str(Path(tempfile.gettempdir()) / f"vrfb-ems-numba-{uid}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    numba_cache_fallback()
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as exc:  # --help, --version (0) or a usage error (2, its line already printed)
@@ -62,6 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{name}: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
+        print(f"{name}: interrupted", file=sys.stderr)
         return 130
     except ModuleNotFoundError as exc:
         if (exc.name or "").split(".")[0] in SIM_MODULES:

@@ -4,6 +4,7 @@ code (2; 1 for check-config), never a traceback."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -311,3 +312,29 @@ def test_version_answers_everywhere(command: str, capsys: pytest.CaptureFixture[
     assert main([command, "--version"]) == 0
     assert main(["--version"]) == 0
     assert capsys.readouterr().out.splitlines() == [f"vrfb-ems {version()}"] * 2
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    not hasattr(os, "geteuid") or os.geteuid() != 0 or shutil.which("setpriv") is None,
+    reason="needs root and setpriv to run a command as a user who can write neither the install nor a home",
+)
+def test_a_user_who_can_write_neither_the_install_nor_a_home_can_still_simulate(tmp_path: Path) -> None:
+    """Before: `internal error: RuntimeError: cannot cache function '_count_samples': no locator
+    available` (exit 1) for any such user: numba found no folder to cache its compiled code in."""
+    import tempfile
+
+    folder = Path(tempfile.mkdtemp(prefix="vrfb-ems-nobody-"))
+    try:
+        folder.chmod(0o777)
+        env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+        env.update(HOME="/nonexistent", TMPDIR=str(folder))
+        cmd = ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", sys.executable, "-m",
+               "controller.cli", "simulate", "--strategy", "scm", "--no-plots", "--timeseries", "none",
+               "--out", str(folder / "out")]  # fmt: skip
+        done = subprocess.run(cmd, cwd=folder, env=env, capture_output=True, text=True, timeout=600)
+        assert done.returncode == 0, done.stderr
+        assert (folder / "out" / "kpis.json").is_file()
+        assert any(p.name.startswith("vrfb-ems-numba-") for p in folder.iterdir())
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
