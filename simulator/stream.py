@@ -15,13 +15,14 @@ longer ones are drawn from the daily aggregates (`simulator.report.daily`).
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import functools
 import math
 import os
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -299,6 +300,7 @@ def simulate_streaming(
         writer = WriterThread(on_written=write_bar.update) if ts else None
         side_by_side = min(len(state), threads)
         pool = ThreadPoolExecutor(side_by_side, thread_name_prefix="run") if side_by_side > 1 else None
+        finished = False
         try:
             for _, p in source.chunks(chunk):
                 t, pv, load = p.t_utc, p.pv_w, p.load_w
@@ -313,13 +315,18 @@ def simulate_streaming(
                     if writer is not None:
                         writer.put(ts[name], table)
                     sim_bar.update(len(t))
+            finished = True
         finally:
-            if pool is not None:
-                pool.shutdown()
-            if writer is not None:
-                writer.close()
-            for file in ts.values():
-                file.close()
+            try:
+                if pool is not None:
+                    pool.shutdown()
+                if writer is not None:
+                    writer.close()
+                for file in ts.values():
+                    file.close()
+            finally:
+                if not finished:  # an error or Ctrl-C: what was written is kept, named for what it is
+                    _mark_partial(ts.values())
     simulate_s = time.perf_counter() - t0
     results = {name: r.result(source, forecast) for name, r in state.items()}
     hours = last_hour - first_hour + 1
@@ -337,6 +344,14 @@ def simulate_streaming(
         runs=results, files=files, steps=source.steps, period_s=dt_s,
         engine_s=sum(r.engine_s for r in results.values()), simulate_s=simulate_s, days=days,
     )  # fmt: skip
+
+
+def _mark_partial(files: Iterable[TimeseriesFile]) -> None:
+    """Rename the time series of an interrupted simulation ``<name>.partial``: valid files that hold only
+    the steps before the interruption, which a complete file's name would hide."""
+    for file in files:
+        with contextlib.suppress(OSError):
+            file.path.replace(file.path.with_name(file.path.name + ".partial"))
 
 
 def _prepare(

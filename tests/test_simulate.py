@@ -193,3 +193,46 @@ def test_a_changed_core_or_model_drops_the_simulators_cached_machine_code(tmp_pa
     core_py.write_text("a = 2\n")  # an edit of the decision core
     assert drop_stale_cache(tmp_path, "engine", [core_py, model_py])
     assert not any(f.exists() for f in cached)
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_a_long_simulation_says_so_and_leaves_no_time_series_that_looks_complete(
+    tmp_path: Path,
+) -> None:
+    """Before: exit 130 with nothing on stderr, and timeseries-*.parquet under their final names holding
+    only the steps before the interruption (kpis.json missing the only sign)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    minutes = np.arange(0, 180 * 1440)  # half a year of 1-min PV power
+    pv = np.clip(4000.0 * np.sin(np.pi * ((minutes % 1440) / 1440.0 * 2.0 - 0.5)), 0.0, None)
+    stamps = np.datetime64("2019-01-01T00:00") + minutes.astype("timedelta64[m]")
+    lines = [f"{s}Z,{p:.1f}" for s, p in zip(stamps.astype(str), pv, strict=True)]
+    csv = tmp_path / "pv.csv"
+    csv.write_text("timestamp_utc,pv_w\n" + "\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "controller.cli", "simulate", "--pv", str(csv), "--out", str(out)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120.0
+        while not list(out.glob("timeseries-*.parquet")) and proc.poll() is None:
+            assert time.monotonic() < deadline, "the simulation never started writing"
+            time.sleep(0.02)
+        os.kill(proc.pid, signal.SIGINT)  # mid-simulation: the first row groups are being written
+        _, err = proc.communicate(timeout=60.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10.0)
+    assert proc.returncode == 130
+    assert err.strip().splitlines() == ["vrfb-ems simulate: interrupted"]
+    names = sorted(p.name for p in out.iterdir())
+    assert not any(n.endswith(".parquet") for n in names), names
+    assert "timeseries-scm.parquet.partial" in names and "kpis.json" not in names
+    partial = pq.read_table(out / "timeseries-scm.parquet.partial")
+    assert 0 < partial.num_rows < 180 * 43_200  # valid, and only the steps before the interruption
