@@ -50,16 +50,22 @@ def _hhmm(value: object) -> object:
     return value
 
 
+MAX_POWER_W = 1e9
+"""The largest power a site's field may hold [W] (a gigawatt: far beyond any building, and far below
+where a year's energy in Wh or a ramp in W/s stops being a finite float)."""
+MAX_ENERGY_WH = 1e10
+"""The largest battery capacity [Wh] (10 GWh)."""
+
 LocalTime = Annotated[dt.time, Field(description="local wall-clock time HH:MM")]
 
 
 class PvArray(_Strict):
     nameplate_w: float = Field(
-        6740.0, gt=0, description="PV nameplate DC power [W]; the ramp limit refers to it"
+        6740.0, gt=0, le=MAX_POWER_W, description="PV nameplate DC power [W]; the ramp limit refers to it"
     )
     tilt_deg: float = Field(35.0, ge=0, le=90, description="array tilt from horizontal [deg]")
     azimuth_deg: float = Field(180.0, ge=0, lt=360, description="array azimuth, 180 = south [deg]")
-    inverter_efficiency: float = Field(0.96, gt=0, le=1, description="PV inverter nominal efficiency [-]")
+    inverter_efficiency: float = Field(0.96, ge=0.5, le=1, description="PV inverter nominal efficiency [-]")
     temperature_coefficient_per_c: float = Field(
         -0.004, ge=-0.01, le=0, description="PV power temperature coefficient [1/degC]"
     )
@@ -88,19 +94,30 @@ class Site(_Strict):
 
 
 class Battery(_Strict):
-    capacity_wh: float = Field(66_500.0, gt=0, description="useful DC capacity [Wh] (paper: 66.5 +- 4 kWh)")
-    charge_power_max_w: float = Field(5000.0, gt=0, description="AC charge power limit of the inverter [W]")
-    discharge_power_max_w: float = Field(5000.0, gt=0, description="AC discharge limit of the inverter [W]")
+    capacity_wh: float = Field(
+        66_500.0, gt=0, le=MAX_ENERGY_WH, description="useful DC capacity [Wh] (paper: 66.5 +- 4 kWh)"
+    )
+    charge_power_max_w: float = Field(
+        5000.0, gt=0, le=MAX_POWER_W, description="AC charge power limit of the inverter [W]"
+    )
+    discharge_power_max_w: float = Field(
+        5000.0, gt=0, le=MAX_POWER_W, description="AC discharge limit of the inverter [W]"
+    )
     soc_min: float = Field(0.20, ge=0, lt=1, description="lower end of the SOC control window [0..1]")
     soc_max: float = Field(0.70, gt=0, le=1, description="upper end of the SOC control window [0..1]")
-    ac_dc_efficiency: float = Field(0.88, gt=0, le=1, description="inverter AC/DC efficiency, each way [-]")
-    standby_w: float = Field(30.0, ge=0, description="standby consumption of the battery system, AC side [W]")
+    ac_dc_efficiency: float = Field(0.88, ge=0.5, le=1, description="inverter AC/DC efficiency, each way [-]")
+    standby_w: float = Field(
+        30.0, ge=0, le=MAX_POWER_W, description="standby consumption of the battery system, AC side [W]"
+    )
     initial_soc: float = Field(0.30, ge=0, le=1, description="SOC at the start of a simulation [0..1]")
     capacity_soc_span: float = Field(
-        0.85, gt=0, le=1, description="SOC span over which capacity_wh is delivered [0..1] (paper: 85 % DOD)"
+        0.85,
+        ge=0.05,
+        le=1,
+        description="SOC span over which capacity_wh is delivered [0..1] (paper: 85 % DOD)",
     )
     dc_round_trip_efficiency: float = Field(
-        0.771, gt=0, le=1, description="battery round trip on the DC side [-] (paper: 77.1 +- 3.4 %)"
+        0.771, ge=0.2, le=1, description="battery round trip on the DC side [-] (paper: 77.1 +- 3.4 %)"
     )
 
     @model_validator(mode="after")
@@ -257,8 +274,8 @@ class MeterUnit(DeviceEndpoint):
         None, description="the phase it measures (a single-phase analyser on a three-phase site); null = all"
     )
     nameplate_w: float | None = Field(
-        None, gt=0, description="PV meters: nameplate DC power of the array behind it [W] (the plant splits "
-        "the PV between the meters in proportion); give it on every PV meter or on none"
+        None, gt=0, le=MAX_POWER_W, description="PV meters: nameplate DC power of the array behind it [W] "
+        "(the plant splits the PV between the meters in proportion); give it on every PV meter or on none"
     )  # fmt: skip
 
 
@@ -268,15 +285,18 @@ class InverterUnit(DeviceEndpoint):
     name: str | None = _UNIT_NAME
     phase: Phase | None = Field(None, description="the phase it feeds (a single-phase unit); null = all")
     rated_power_w: float | None = Field(
-        None, gt=0, description="rated AC power of the unit, both ways [W]; the default of the two limits"
+        None,
+        gt=0,
+        le=MAX_POWER_W,
+        description="rated AC power of the unit, both ways [W]; the default of the two limits",
     )
     charge_power_max_w: float | None = Field(
-        None, gt=0, description="AC charge limit of the unit [W]; default rated_power_w, else "
-        "battery.charge_power_max_w over the number of units"
+        None, gt=0, le=MAX_POWER_W, description="AC charge limit of the unit [W]; default rated_power_w, "
+        "else battery.charge_power_max_w over the number of units"
     )  # fmt: skip
     discharge_power_max_w: float | None = Field(
-        None, gt=0, description="AC discharge limit of the unit [W]; default rated_power_w, else "
-        "battery.discharge_power_max_w over the number of units"
+        None, gt=0, le=MAX_POWER_W, description="AC discharge limit of the unit [W]; default rated_power_w, "
+        "else battery.discharge_power_max_w over the number of units"
     )  # fmt: skip
     capacity_share: float | None = Field(
         None, gt=0, le=1, description="soc_source per-unit: its battery's share of battery.capacity_wh "

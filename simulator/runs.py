@@ -53,7 +53,14 @@ def _with_nameplate(cfg: Config, nameplate_w: float | None) -> Config:
     """`cfg` with the PV array's nameplate given on the command line (--pv-nameplate-w), if any."""
     if nameplate_w is None:
         return cfg
-    array = cfg.site.pv.model_copy(update={"nameplate_w": nameplate_w})
+    from pydantic import ValidationError
+
+    from config.schema import PvArray
+
+    try:  # validated as the YAML's would be (model_copy would take any float)
+        array = PvArray.model_validate({**cfg.site.pv.model_dump(), "nameplate_w": nameplate_w})
+    except ValidationError as exc:
+        raise UserError(f"pv_nameplate_w {nameplate_w!r}: {exc.errors()[0]['msg']}") from exc
     return cfg.model_copy(update={"site": cfg.site.model_copy(update={"pv": array})})
 
 

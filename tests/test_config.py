@@ -479,3 +479,25 @@ def test_loopback_or_an_explicit_remote_binding_with_a_token_is_accepted(text: s
     assert TOKEN not in dumped and TOKEN not in repr(cfg), "the token is never shown"
     if cfg.observability.token is not None:
         assert cfg.observability.token.get_secret_value() == TOKEN
+
+
+@pytest.mark.parametrize(
+    ("text", "field"),
+    [
+        ("battery: {ac_dc_efficiency: 1.0e-300}", "battery.ac_dc_efficiency"),
+        ("battery: {dc_round_trip_efficiency: 1.0e-300}", "battery.dc_round_trip_efficiency"),
+        ("site: {pv: {nameplate_w: 1.0e+308}}", "site.pv.nameplate_w"),
+        ("site: {pv: {inverter_efficiency: 0.01}}", "site.pv.inverter_efficiency"),
+        ("battery: {charge_power_max_w: 1.0e+308}", "battery.charge_power_max_w"),
+        ("battery: {capacity_wh: 1.0e+300}", "battery.capacity_wh"),
+        ("battery: {capacity_soc_span: 1.0e-9}", "battery.capacity_soc_span"),
+    ],
+)
+def test_physically_absurd_battery_and_array_values_are_refused_where_simulate_crashed(
+    text: str, field: str
+) -> None:
+    # before: check-config accepted them and simulate ended in ZeroDivisionError (efficiencies of 1e-300),
+    # "OverflowError: intermediate overflow in fsum" (a 1e308 W array) or an overflow warning (1e308 W limits)
+    with pytest.raises(ConfigError) as exc:
+        parse_model(Config, text)
+    assert exc.value.field == field
