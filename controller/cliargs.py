@@ -45,6 +45,17 @@ def positive(what: str, hi: float = 1e12) -> Callable[[str], float]:
     return number(float, sys.float_info.min, hi, f"a positive number of {what} up to {hi:g}")
 
 
+def folder(text: str) -> str:
+    """An output folder: not empty (an empty --out wrote into the current folder), not an existing file."""
+    import os
+
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a folder, got an empty path")
+    if os.path.exists(text) and not os.path.isdir(text):
+        raise argparse.ArgumentTypeError(f"{one_line(repr(text), 80)} is a file, not a folder")
+    return text
+
+
 PORT = number(int, 0, 65535, "a TCP port 0..65535 (0: any free one)")
 REMOTE_PORT = number(int, 1, 65535, "a TCP port 1..65535")
 COUNT = number(int, 1, 10**12, "a positive whole number")

@@ -96,7 +96,13 @@ def register(sub: Any) -> None:
 
     p = sub.add_parser("sweep", help="simulate a grid of cases (parameters, strategies, files); KPI table")
     p.add_argument("sweep_file", metavar="SWEEP.yaml", help="what varies (base, grid, cases)")
-    p.add_argument("--out", metavar="DIR", required=True, help="output folder (a rerun resumes there)")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        required=True,
+        type=cliargs.folder,
+        help="output folder (a rerun resumes there)",
+    )
     p.add_argument(
         "--workers",
         type=cliargs.number(int, 1, 1024, "a number of processes 1..1024"),
@@ -147,7 +153,9 @@ def register(sub: Any) -> None:
         metavar="ISO",
         help="window end, excluded, ISO 8601 (default: after the last row)",
     )
-    p.add_argument("--out", metavar="DIR", required=True, help="output folder (required)")
+    p.add_argument(
+        "--out", metavar="DIR", required=True, type=cliargs.folder, help="output folder (required)"
+    )
     p.add_argument(
         "--export",
         choices=["parquet", "csv", "none"],
@@ -249,7 +257,9 @@ def register(sub: Any) -> None:
 
     p = sub.add_parser("hil", help="hardware-in-the-loop run: plant + daemon processes vs the simulation")
     _hil_args(p, hours=3.0, start="2018-01-03T10:00:00+00:00", start_says="")
-    p.add_argument("--out", metavar="DIR", required=True, help="the run folder (required)")
+    p.add_argument(
+        "--out", metavar="DIR", required=True, type=cliargs.folder, help="the run folder (required)"
+    )
     p.add_argument(
         "--fault-at", action="append", metavar="H:DEVICE:KIND",
         help="a plant fault at H hours into the run, e.g. 0.5:inverter-2:silent (repeatable; default: none)",
@@ -259,7 +269,11 @@ def register(sub: Any) -> None:
     p = sub.add_parser("demo", help="plant + daemon on the demo week, as fast as they go, live status, KPIs")
     _hil_args(p, hours=24.0, start="2018-01-02T00:00:00+00:00", start_says=", a cloudy day")
     p.add_argument(
-        "--out", metavar="DIR", default="vrfb-ems-demo", help="the run folder (default: vrfb-ems-demo)"
+        "--out",
+        metavar="DIR",
+        default="vrfb-ems-demo",
+        type=cliargs.folder,
+        help="the run folder (default: vrfb-ems-demo)",
     )
     p.add_argument(
         "--page-port",
@@ -341,7 +355,9 @@ def _profile_args(p: argparse.ArgumentParser) -> None:
         help="how violating ramps are counted: paper (Eq. 1 per sample), sliding-window (60 s), "
         "interval-average (60 s averages) (default: paper)",
     )
-    p.add_argument("--out", metavar="DIR", required=True, help="output folder (required)")
+    p.add_argument(
+        "--out", metavar="DIR", required=True, type=cliargs.folder, help="output folder (required)"
+    )
 
 
 def _inputs(args: argparse.Namespace, *, with_load: bool) -> Any:

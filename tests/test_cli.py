@@ -165,6 +165,9 @@ def test_every_command_refuses_a_hostile_configuration_in_one_line(
         ["commission", "pv-meter", "--step", "100"],
         ["commission", "battery-inverter", "--step", "1e5"],
         ["no-such-command"],
+        ["simulate", "--out", ""],  # before: exit 0, kpis.json written into the current folder
+        ["report", "--db", "x.sqlite", "--out", " "],
+        ["simulate", "--out", str(Path(__file__))],  # a file, not a folder (before: a raw [Errno 17])
     ],
     ids=lambda a: " ".join(a)[:40],
 )
