@@ -61,6 +61,11 @@ def _grid_bounds(
 
 def _covered(name: str, t: FloatArray, step_s: float, lo: float, hi: float, period_s: float) -> None:
     last_step = lo + (math.floor((hi - lo) / period_s + 1e-9) - 1) * period_s
+    if hi <= lo:  # one bound given, the other the file's: a start after the file's end, or the reverse
+        raise ProfileError(
+            f"{name}: the simulated span {iso(lo)} .. {iso(hi)} ends before it starts (the file covers "
+            f"{iso(t[0])} .. {iso(t[-1] + step_s)})"
+        )
     if lo < t[0] - step_s - 1e-6 or last_step > t[-1] + step_s + 1e-6 or hi <= lo:
         raise ProfileError(
             f"{name}: the file covers {iso(t[0])} .. {iso(t[-1] + step_s)}, not the simulated "
