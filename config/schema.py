@@ -42,12 +42,20 @@ class Strategy(enum.StrEnum):
 def _hhmm(value: object) -> object:
     if isinstance(value, str):
         try:
-            return dt.time.fromisoformat(value)
+            parsed = dt.time.fromisoformat(value)
         except ValueError as exc:
             raise ValueError(f"expected a local time 'HH:MM', got {value!r}") from exc
-    if isinstance(value, int):  # YAML 1.1 reads an unquoted 01:30 as the sexagesimal number 90
-        return dt.time(value // 60 % 24, value % 60)
-    return value
+        if parsed.tzinfo is not None:  # the site's zone says which offset is in force
+            raise ValueError(f"expected a local time 'HH:MM' without an offset, got {value!r}")
+        return parsed
+    if isinstance(value, int) and not isinstance(value, bool):
+        # YAML 1.1 reads an unquoted 01:30 as the sexagesimal number 90: 00:00 .. 23:59 are 0 .. 1439
+        if not 0 <= value < 24 * 60:
+            raise ValueError("expected a local time 'HH:MM', got a number outside 0..1439 (00:00..23:59)")
+        return dt.time(value // 60, value % 60)
+    if isinstance(value, dt.time):
+        return value
+    raise ValueError(f"expected a local time 'HH:MM', got {type(value).__name__} {value!r:.40}")
 
 
 MAX_POWER_W = 1e9

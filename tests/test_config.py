@@ -501,3 +501,24 @@ def test_physically_absurd_battery_and_array_values_are_refused_where_simulate_c
     with pytest.raises(ConfigError) as exc:
         parse_model(Config, text)
     assert exc.value.field == field
+
+
+@pytest.mark.parametrize(
+    ("value", "words"),
+    [
+        ("-5", "outside 0..1439"),  # before: 23:55
+        ("99999999999999999999", "outside 0..1439"),  # before: 10:39
+        (
+            '"01:30+05:00"',
+            "without an offset",
+        ),  # before: 01:30 with a +05:00 offset, whatever the site's zone
+        ("true", "got bool"),
+        ("1.5", "got float"),
+    ],
+)
+def test_a_local_time_is_hh_mm_of_one_day_and_nothing_else(value: str, words: str) -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse_model(Config, f"setpoints:\n  night_charge:\n    decision_time: {value}\n")
+    assert exc.value.field == "setpoints.night_charge.decision_time" and words in exc.value.reason
+    sexagesimal = parse_model(Config, "setpoints:\n  night_charge:\n    decision_time: 01:10\n")
+    assert sexagesimal.setpoints.night_charge.decision_time.isoformat() == "01:10:00"  # YAML 1.1's 70
