@@ -468,6 +468,12 @@ def rows(times: list[str], values: list[str] | None = None) -> str:
             rows(stamps(5, 3600)), "the series' step is 3600 s, outside 1 s .. 900 s", id="step-too-long"
         ),
         pytest.param("", "empty file", id="empty"),
+        pytest.param(",\n1,2\n3,4\n", "has no column names", id="nameless-header"),  # was "empty file"
+        pytest.param(  # was Arrow's "straddling object straddles two block boundaries"
+            GOOD_HEAD + "2018-01-01T00:00:00Z,1\n2018-01-01T00:01:00Z," + "1" * (9 << 20) + "\n",
+            "a line longer than 4 MiB",
+            id="huge-number",
+        ),
         pytest.param(GOOD_HEAD + "2018-01-01T00:00:00Z,1\n", "fewer than 2 data rows", id="one-row"),
         pytest.param("2018-01-01T00:00:00Z,1\n2018-01-01T00:01:00Z,2\n", "no header row", id="no-header"),
         pytest.param("timestamp;pv_w\n2018-01-01T00:00:00Z;1\n", "only one column", id="semicolons"),

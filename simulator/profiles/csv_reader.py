@@ -167,8 +167,10 @@ def read_layout(path: PathLike) -> CsvLayout:
     except (csv.Error, UnicodeDecodeError, OSError) as exc:
         raise _unreadable(name, exc) from exc
     header = [c.strip() for c in raw]
-    if not header or not any(header):
+    if not header:
         raise ProfileError(f"{name}: empty file")
+    if not any(header):
+        raise ProfileError(f"{name}: the header row (line 1) has no column names")
     if len(header) < 2:
         raise ProfileError(
             f"{name}: only one column ({quoted(header[0])}); need a timestamp column and a value column, "
@@ -216,6 +218,10 @@ def _blocks(
         return "error"  # Arrow raises; the reason above is the one reported
 
     def unreadable(exc: BaseException) -> ProfileError:
+        if not refused and "straddl" in str(exc):  # Arrow: a row longer than a whole read block
+            return ProfileError(
+                f"{layout.name}: a line longer than {BLOCK_BYTES // 2**20} MiB, not a CSV file of values"
+            )
         return _unreadable(layout.name, refused[0] if refused else exc)
 
     try:
