@@ -9,15 +9,26 @@ from __future__ import annotations
 import datetime as dt
 import enum
 import ipaddress
+import typing
 import zoneinfo
 from typing import Annotated, Literal
 from urllib.parse import urlsplit
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationInfo, field_validator, model_validator
 
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_for_a_number(cls, value: object, info: ValidationInfo) -> object:
+        """`capacity_wh: true` is a slip, not 1 Wh: a boolean is refused where a number is expected."""
+        if isinstance(value, bool) and info.field_name is not None:
+            annotation = cls.model_fields[info.field_name].annotation
+            if annotation in (int, float) or set(typing.get_args(annotation)) & {int, float}:
+                raise ValueError(f"expected a number, got {str(value).lower()}")
+        return value
 
 
 class RuleError(ValueError):
@@ -222,6 +233,15 @@ class Setpoints(_Strict):
         frozenset({4, 5, 14, 16, 17, 18}),
         description="IPMA idWeatherType values that count as cloudy (paper Table 3, bold set)",
     )
+
+    @field_validator("cloudy_weather_types")
+    @classmethod
+    def _ipma_types(cls, value: frozenset[int]) -> frozenset[int]:
+        unknown = sorted(t for t in value if not (t == -99 or 0 <= t <= 30))
+        if unknown:
+            raise ValueError(f"IPMA weather types are -99 and 0..30, got {str(unknown[0])[:20]}")
+        return value
+
     night_charge: NightCharge = NightCharge()
     fallback_power_w: float = Field(
         0.0, description="battery command when measurements are missing or implausible [W], + = discharge"

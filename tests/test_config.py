@@ -522,3 +522,23 @@ def test_a_local_time_is_hh_mm_of_one_day_and_nothing_else(value: str, words: st
     assert exc.value.field == "setpoints.night_charge.decision_time" and words in exc.value.reason
     sexagesimal = parse_model(Config, "setpoints:\n  night_charge:\n    decision_time: 01:10\n")
     assert sexagesimal.setpoints.night_charge.decision_time.isoformat() == "01:10:00"  # YAML 1.1's 70
+
+
+@pytest.mark.parametrize(
+    ("text", "field", "words"),
+    [
+        ("battery: {capacity_wh: true}", "battery.capacity_wh", "expected a number"),  # before: 1 Wh
+        ("battery: {soc_min: false}", "battery.soc_min", "expected a number"),
+        (
+            "setpoints: {cloudy_weather_types: [99999999999999999999999]}",
+            "setpoints.cloudy_weather_types",
+            "-99 and 0..30",
+        ),
+    ],
+)
+def test_a_boolean_for_a_number_and_an_unknown_weather_type_are_refused(
+    text: str, field: str, words: str
+) -> None:
+    with pytest.raises(ConfigError) as exc:
+        parse_model(Config, text)
+    assert exc.value.field == field and words in exc.value.reason
