@@ -360,11 +360,21 @@ def _profile_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _needs_files(args: argparse.Namespace) -> None:
+    """Options about an input file given without the file (they would be ignored without a word)."""
+    if args.pv is None and (args.pv_kind != "power" or args.pv_column is not None):
+        option = "--pv-kind irradiance" if args.pv_kind != "power" else "--pv-column"
+        raise UserError(f"{option} needs --pv FILE (the embedded demo week is PV power)")
+    if getattr(args, "load", None) is None and getattr(args, "load_column", None) is not None:
+        raise UserError("--load-column needs --load FILE")
+
+
 def _inputs(args: argparse.Namespace, *, with_load: bool) -> Any:
     from config import ConfigError
     from simulator.profiles import ProfileError
     from simulator.runs import load_inputs
 
+    _needs_files(args)
     with as_user_error(ConfigError, ProfileError):
         return load_inputs(
             args.config,
@@ -419,6 +429,7 @@ def simulate(args: argparse.Namespace) -> int:
     from simulator.stream import simulate_streaming
 
     strategies = parse_strategies(args.strategy)
+    _needs_files(args)
     progress = Progress()
     with as_user_error(ConfigError, ProfileError):
         cfg, source = open_inputs(

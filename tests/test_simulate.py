@@ -148,6 +148,8 @@ def test_the_ramp_study_runs_on_real_one_second_irradiance(tmp_path: Path) -> No
         (["--start", "yesterday"], "not an ISO 8601 time"),
         (["--start", "2030-01-01"], "ends before it starts"),  # before: "the file covers ..., not ..."
         (["--end", "2000-01-01"], "ends before it starts"),
+        (["--pv-kind", "irradiance"], "needs --pv FILE"),  # before: ignored, the demo week's power simulated
+        (["--load-column", "x"], "needs --load FILE"),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(
