@@ -18,11 +18,13 @@ plotted against each swept parameter (``sweep-<parameter>.png``).
 
 from __future__ import annotations
 
+import datetime as dt
 import hashlib
 import itertools
 import json
 import math
 import os
+import stat
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -74,11 +76,22 @@ def load_sweep(path: str | Path) -> Sweep:
     import yaml
 
     p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            data = fh.read(MAX_FILE_BYTES + 1)
+    try:  # non-blocking: opening a named pipe does not wait for a writer; only a regular file is read
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
     except OSError as exc:
         raise SweepError(f"{p}: cannot read the sweep file: {exc.strerror or exc}") from exc
+    try:
+        kind = _file_kind(os.fstat(fd).st_mode)
+        if kind != "a regular file":
+            raise SweepError(f"{p}: the sweep file is {kind}, not a regular file")
+        os.set_blocking(fd, True)
+        data = b""
+        while len(data) <= MAX_FILE_BYTES and (block := os.read(fd, MAX_FILE_BYTES + 1 - len(data))):
+            data += block
+    except OSError as exc:
+        raise SweepError(f"{p}: cannot read the sweep file: {exc.strerror or exc}") from exc
+    finally:
+        os.close(fd)
     if len(data) > MAX_FILE_BYTES:
         raise SweepError(f"{p}: the sweep file is larger than {MAX_FILE_BYTES} bytes")
     try:
@@ -88,6 +101,15 @@ def load_sweep(path: str | Path) -> Sweep:
     except (ValueError, RecursionError) as exc:
         raise SweepError(f"{p}: not valid YAML: {type(exc).__name__}") from exc
     return parse_sweep(tree, p)
+
+
+def _file_kind(mode: int) -> str:
+    for test, kind in ((stat.S_ISREG, "a regular file"), (stat.S_ISDIR, "a directory"),
+                       (stat.S_ISFIFO, "a named pipe"), (stat.S_ISSOCK, "a socket"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device")):  # fmt: skip
+        if test(mode):
+            return kind
+    return "a special file"
 
 
 def parse_sweep(tree: Any, path: Path) -> Sweep:
@@ -104,23 +126,23 @@ def parse_sweep(tree: Any, path: Path) -> Sweep:
     listed = tree.get("cases") or []
     if not isinstance(base, dict) or not isinstance(grid, dict) or not isinstance(listed, list):
         raise SweepError(f"{where}: base and grid are mappings, cases a list of mappings")
-    for key, value in base.items():
-        _check_key(key, value, f"{where}: base")
+    base = {key: _check_key(key, value, f"{where}: base") for key, value in base.items()}
     swept: list[str] = []
+    checked: dict[str, list[Any]] = {}
     for key, values in grid.items():
         _check_key(key, None, f"{where}: grid")
         if not isinstance(values, list) or not values:
             raise SweepError(f"{where}: grid: {key} needs a non-empty list of values")
-        for value in values:
-            _check_key(key, value, f"{where}: grid")
+        checked[key] = [_check_key(key, value, f"{where}: grid") for value in values]
         swept.append(str(key))
+    grid = checked
+    entries: list[dict[str, Any]] = []
     for i, entry in enumerate(listed):
         if not isinstance(entry, dict) or not entry:
             raise SweepError(f"{where}: cases[{i}] is not a non-empty mapping of parameters")
-        for key, value in entry.items():
-            _check_key(key, value, f"{where}: cases[{i}]")
-            if key not in swept:
-                swept.append(str(key))
+        entries.append({key: _check_key(key, value, f"{where}: cases[{i}]") for key, value in entry.items()})
+        swept += [str(key) for key in entry if key not in swept]
+    listed = entries
     combos: list[dict[str, Any]] = []
     if grid:
         keys = list(grid)
@@ -147,13 +169,22 @@ def parse_sweep(tree: Any, path: Path) -> Sweep:
     return Sweep(path, tuple(swept), tuple(cases))
 
 
-def _check_key(key: Any, value: Any, where: str) -> None:
+def _check_key(key: Any, value: Any, where: str) -> Any:
+    """`value` as the case runs it (a YAML date of start/end as ISO text); SweepError naming `where` and
+    `key` for a name that is not a parameter or a value that cannot be one."""
     if not isinstance(key, str):
         raise SweepError(f"{where}: parameter names are strings, got {key!r}")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise SweepError(f"{where}: {key}: {value!r} is not a finite number")
     if key in INPUT_KEYS:
+        if key in ("start", "end") and isinstance(value, dt.date):  # an unquoted YAML date or datetime
+            return value.isoformat()
         if (value is not None and not isinstance(value, str | int | float)) or isinstance(value, bool):
-            raise SweepError(f"{where}: {key} takes a single value, got {value!r}")
-        return
+            kind = type(value).__name__
+            raise SweepError(
+                f"{where}: {key} takes a single text or number, got a {kind}: {one_line(value, 60)}"
+            )
+        return value
     parts = key.split(".")
     if parts[0] not in CONFIG_SECTIONS or len(parts) < 2:
         raise SweepError(
@@ -169,7 +200,8 @@ def _check_key(key: Any, value: Any, where: str) -> None:
             raise SweepError(f"{where}: {key!r} is not a field of the configuration ({part!r} unknown)")
         model = fields[part].annotation
     if isinstance(value, dict | list):
-        raise SweepError(f"{where}: {key} takes a single value, got {value!r}")
+        raise SweepError(f"{where}: {key} takes a single value, got {one_line(value, 60)}")
+    return value
 
 
 # --- one case ---------------------------------------------------------------------------------------

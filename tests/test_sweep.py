@@ -72,6 +72,16 @@ def test_the_sweep_file_gives_the_product_then_the_listed_cases(tmp_path: Path) 
         ("base: [1]", "base and grid are mappings"),
         ("gird: {}", "unknown section 'gird'"),
         ("grid: {a: [1", "not valid YAML"),
+        ("cases: [{annual_load_kwh: .nan}]", "cases[0]: annual_load_kwh: nan is not a finite number"),
+        (
+            "cases: [{strategy: scm}, {battery.capacity_wh: .nan}]",
+            "cases[1]: battery.capacity_wh: nan is not",
+        ),
+        (
+            "grid: {setpoints.ramp_limit_pct_per_min: [5, .inf]}",
+            "ramp_limit_pct_per_min: inf is not a finite",
+        ),
+        ("base: {pv: 2018-01-03}", "pv takes a single text or number, got a date: 2018-01-03"),
     ],
 )
 def test_a_bad_sweep_file_is_one_line_and_exit_2(
@@ -81,6 +91,31 @@ def test_a_bad_sweep_file_is_one_line_and_exit_2(
     assert main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("kind", ["fifo", "directory"])
+def test_a_sweep_file_that_is_not_a_regular_file_is_refused_at_once(
+    kind: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "sweep.yaml"
+    if kind == "fifo":
+        os.mkfifo(path)  # no writer: reading it would wait forever
+    else:
+        path.mkdir()
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    name = "a named pipe" if kind == "fifo" else "a directory"
+    assert f"{path}: the sweep file is {name}, not a regular file" in err and "\n" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_unquoted_yaml_date_of_start_and_end_is_taken_as_iso_text(tmp_path: Path) -> None:
+    path = _write(
+        tmp_path / "s.yaml", "base: {start: 2018-01-03}\ngrid: {end: [2018-01-04, 2018-01-04 12:00:00+01:00]}"
+    )
+    plan = sweep.load_sweep(path)
+    assert [c.spec["start"] for c in plan.cases] == ["2018-01-03", "2018-01-03"]
+    assert [c.spec["end"] for c in plan.cases] == ["2018-01-04", "2018-01-04T12:00:00+01:00"]
 
 
 def test_local_pool_and_dask_cluster_give_the_same_rows_and_record_the_failed_case(
