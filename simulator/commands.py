@@ -109,6 +109,12 @@ def register(sub: Any) -> None:
         help="run on the Dask distributed cluster of this scheduler (tcp://host:port) instead (default: "
         "none, the local processes)",
     )
+    p.add_argument(
+        "--scheduler-timeout",
+        type=cliargs.positive("s", 3600.0),
+        metavar="S",
+        help="deadline for reaching the --scheduler and hearing it answer [s] (default: 30)",
+    )
     p.add_argument("--retry-failed", action="store_true", help="rerun the cases recorded as failed")
     p.add_argument("--no-plots", action="store_true", help="skip the plots of the KPIs")
     p.set_defaults(handler=sweep)
@@ -442,12 +448,17 @@ def simulate(args: argparse.Namespace) -> int:
 def sweep(args: argparse.Namespace) -> int:
     import os
 
-    from simulator.sweep import load_sweep, run_dask, run_local, run_sweep
+    from simulator.sweep import SCHEDULER_TIMEOUT_S, load_sweep, run_dask, run_local, run_sweep
 
     if args.scheduler is not None and args.workers is not None:
         raise UserError("--workers and --scheduler: give one (the cluster has its own workers)")
     plan = load_sweep(args.sweep_file)
-    runner = run_dask(args.scheduler) if args.scheduler else run_local(args.workers or os.cpu_count() or 1)
+    if args.scheduler_timeout is not None and args.scheduler is None:
+        raise UserError("--scheduler-timeout goes with --scheduler")
+    if args.scheduler:
+        runner = run_dask(args.scheduler, args.scheduler_timeout or SCHEDULER_TIMEOUT_S)
+    else:
+        runner = run_local(args.workers or os.cpu_count() or 1)
     out = Path(args.out)
     with as_user_error(OSError):
         out.mkdir(parents=True, exist_ok=True)

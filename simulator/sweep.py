@@ -354,9 +354,14 @@ def run_local(workers: int) -> Runner:
     return run
 
 
-def run_dask(address: str) -> Runner:
+SCHEDULER_TIMEOUT_S = 30.0
+"""Default deadline for reaching the Dask scheduler and hearing it answer (``--scheduler-timeout``)."""
+
+
+def run_dask(address: str, timeout_s: float = SCHEDULER_TIMEOUT_S) -> Runner:
     """Cases on the Dask distributed cluster whose scheduler is at `address` (its workers need this
-    project installed, and the profile files at the same paths)."""
+    project installed, and the profile files at the same paths). Within `timeout_s` the scheduler must
+    accept the connection and answer as a Dask scheduler, else UserError naming the address (exit 2)."""
 
     def run(cases: Sequence[Case]) -> Iterator[tuple[Case, dict[str, Any]]]:
         import importlib
@@ -365,12 +370,22 @@ def run_dask(address: str) -> Runner:
             distributed: Any = importlib.import_module("distributed")  # untyped: used as Any
         except ImportError as exc:
             raise UserError("--scheduler needs Dask distributed: pip install 'vrfb-ems[sim]'") from exc
-        try:
-            client = distributed.Client(address, timeout=30, set_as_default=False)
-        except (OSError, TimeoutError, ValueError) as exc:
+        deadline = time.monotonic() + timeout_s
+        try:  # a Client of an address that does not answer would wait forever, and complain at exit
+            _probe_scheduler(distributed, address, timeout_s)
+            client = distributed.Client(
+                address, timeout=max(1.0, deadline - time.monotonic()), set_as_default=False
+            )
+        except Exception as exc:  # whatever the far end did
+            if isinstance(exc, TimeoutError) and not str(exc):
+                why = f"no answer within {timeout_s:g} s"
+            elif isinstance(exc, MemoryError):  # an HTTP answer read as Dask's frame header
+                why = "what it answered is not Dask's protocol"
+            else:
+                why = f"{type(exc).__name__}: {one_line(exc, 120)}"
             raise UserError(
-                f"--scheduler: cannot reach the Dask scheduler at {address}: {one_line(exc)}"
-            ) from exc
+                f"--scheduler: cannot reach the Dask scheduler at {one_line(address, 80)}: {why}"
+            ) from None
         try:
             with client.as_current():
                 futures = {client.submit(run_case, c.spec, key=f"vrfb-case-{c.id}", pure=False): c
@@ -381,6 +396,28 @@ def run_dask(address: str) -> Runner:
             client.close()
 
     return run
+
+
+def _probe_scheduler(distributed: Any, address: str, timeout_s: float) -> None:
+    """Connect to `address` and ask who it is, all within `timeout_s`, on a loop of our own; raises
+    whatever went wrong (TimeoutError for silence), ValueError when the answer is not a scheduler's."""
+    import asyncio
+
+    async def probe() -> None:
+        comm = await distributed.comm.connect(address, timeout=timeout_s)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            reply = await comm.read()
+        finally:
+            comm.abort()
+        if not isinstance(reply, dict) or reply.get("type") != "Scheduler":
+            kind = reply.get("type") if isinstance(reply, dict) else type(reply).__name__
+            raise ValueError(f"it answered, but not as a Dask scheduler ({one_line(kind, 40)})")
+
+    async def bounded() -> None:
+        await asyncio.wait_for(probe(), timeout_s)
+
+    asyncio.run(bounded())
 
 
 def _result(fut: Any) -> dict[str, Any]:

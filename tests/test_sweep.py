@@ -3,11 +3,15 @@ results, a failed case recorded while the others go on, and an interrupted sweep
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -146,6 +150,76 @@ def test_no_scheduler_there_is_one_line(tmp_path: Path, capsys: pytest.CaptureFi
     rc = main(["sweep", str(path), "--out", str(tmp_path / "o"), "--scheduler", "tcp://127.0.0.1:9"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "cannot reach the Dask scheduler" in err and "\n" not in err
+
+
+def _serve(answer: bytes | None) -> tuple[int, Callable[[], None]]:
+    """A real listening socket on loopback that accepts connections and, if `answer`, sends it to each
+    and hangs up; else never says a word. Its port and its stop."""
+    server = socket.create_server(("127.0.0.1", 0))
+    server.settimeout(0.2)
+    stop = threading.Event()
+    kept: list[socket.socket] = []
+
+    def serve() -> None:
+        while not stop.is_set():
+            try:
+                conn, _ = server.accept()
+            except TimeoutError:
+                continue
+            kept.append(conn)
+            if answer is not None:
+                with contextlib.suppress(OSError):
+                    conn.settimeout(5)
+                    conn.recv(65536)
+                    conn.sendall(answer)
+                    conn.close()
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+
+    def close() -> None:
+        stop.set()
+        thread.join(10)
+        for conn in kept:
+            conn.close()
+        server.close()
+
+    return server.getsockname()[1], close
+
+
+@pytest.mark.parametrize(
+    ("answer", "message"),
+    [
+        (None, "no answer within 2 s"),
+        (
+            b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\nConnection: close\r\n\r\n",
+            "not Dask's protocol",
+        ),
+        (b"", "unknown address scheme 'http'"),
+        (b"", "missing port number in address 'junk'"),
+    ],
+    ids=["silent", "http-400", "http-url", "junk"],
+)
+def test_a_scheduler_that_does_not_answer_as_one_is_one_line_before_the_deadline(
+    answer: bytes | None, message: str, tmp_path: Path
+) -> None:
+    path = _write(tmp_path / "one.yaml", "base: {strategy: scm}")
+    port, close = _serve(answer)
+    address = f"tcp://127.0.0.1:{port}"
+    if "http" in message:
+        address = f"http://127.0.0.1:{port}"
+    elif "junk" in message:
+        address = "junk"
+    cmd = [sys.executable, "-m", "controller.cli", "sweep", str(path), "--out", str(tmp_path / "o"),
+           "--scheduler", address, "--scheduler-timeout", "2"]  # fmt: skip
+    try:  # a subprocess: what the interpreter prints at exit (Client.__del__) is part of the answer
+        done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    finally:
+        close()
+    err = done.stderr.strip()
+    assert done.returncode == 2, err
+    assert f"cannot reach the Dask scheduler at {address}: " in err and message in err, err
+    assert "\n" not in err and len(err) < 300 and "Traceback" not in err
 
 
 def test_a_killed_sweep_resumes_with_only_the_missing_cases(
