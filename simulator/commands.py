@@ -447,12 +447,21 @@ def simulate(args: argparse.Namespace) -> int:
 
 def sweep(args: argparse.Namespace) -> int:
     import os
+    import sys
 
-    from simulator.sweep import SCHEDULER_TIMEOUT_S, load_sweep, run_dask, run_local, run_sweep
+    from simulator.sweep import (
+        SCHEDULER_TIMEOUT_S,
+        check_shared_inputs,
+        load_sweep,
+        run_dask,
+        run_local,
+        run_sweep,
+    )
 
     if args.scheduler is not None and args.workers is not None:
         raise UserError("--workers and --scheduler: give one (the cluster has its own workers)")
     plan = load_sweep(args.sweep_file)
+    check_shared_inputs(plan)
     if args.scheduler_timeout is not None and args.scheduler is None:
         raise UserError("--scheduler-timeout goes with --scheduler")
     if args.scheduler:
@@ -472,6 +481,13 @@ def sweep(args: argparse.Namespace) -> int:
         f"{done.total} cases: {done.skipped} already done, {done.ran} run on {where} in {done.wall_s:.1f} s, "
         f"{done.failed} failed; results in {out}/results.parquet and results.csv"
     )
+    if done.not_ok:  # recorded, the others ran: the exit code still says the sweep is not all there
+        print(
+            f"vrfb-ems sweep: {done.not_ok} of {done.total} cases failed (their error is in the error column "
+            f"of {out}/results.csv; --retry-failed reruns them)",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

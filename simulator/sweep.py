@@ -161,6 +161,7 @@ def parse_sweep(tree: Any, path: Path) -> Sweep:
         for key in FILE_KEYS & set(spec):
             if spec[key] is not None and not (key == "weather" and spec[key] == "oracle"):
                 spec[key] = str((folder / str(spec[key])).resolve())
+        _check_period(spec, f"{where}: case {i}")
         case = Case(i, {k: params.get(k, base.get(k)) for k in swept}, spec)
         if case.id in seen:
             raise SweepError(f"{where}: case {i} repeats case {seen[case.id]} (the same parameters)")
@@ -184,6 +185,8 @@ def _check_key(key: Any, value: Any, where: str) -> Any:
             raise SweepError(
                 f"{where}: {key} takes a single text or number, got a {kind}: {one_line(value, 60)}"
             )
+        if value is not None:
+            _check_input(key, value, where)
         return value
     parts = key.split(".")
     if parts[0] not in CONFIG_SECTIONS or len(parts) < 2:
@@ -205,6 +208,71 @@ def _check_key(key: Any, value: Any, where: str) -> Any:
 
 
 # --- one case ---------------------------------------------------------------------------------------
+
+
+CHOICES = {"pv_kind": ("power", "irradiance"), "response": ("lagged", "ideal"),
+           "ramp_definition": ("paper", "sliding-window", "interval-average")}  # fmt: skip
+POSITIVE = ("pv_nameplate_w", "annual_load_kwh")
+
+
+def _check_input(key: str, value: str | int | float, where: str) -> None:
+    """What `simulate` checks of its options, checked of a sweep's value, named by the sweep key."""
+    from config import Strategy
+    from controller.timeutil import parse_instant
+
+    if key == "strategy":
+        known = [s.value for s in Strategy]
+        if str(value) not in known:
+            raise SweepError(
+                f"{where}: strategy: unknown strategy {one_line(repr(value), 40)} (a case runs one of "
+                f"{', '.join(known)})"
+            )
+    elif key in ("start", "end"):
+        try:
+            parse_instant(str(value), key)
+        except ValueError as exc:
+            raise SweepError(f"{where}: {exc}") from None
+    elif key in CHOICES and value not in CHOICES[key]:
+        raise SweepError(
+            f"{where}: {key}: {one_line(repr(value), 40)} is not one of {', '.join(CHOICES[key])}"
+        )
+    elif key in POSITIVE and (isinstance(value, str) or not value > 0):
+        raise SweepError(f"{where}: {key}: {one_line(repr(value), 40)} is not a positive number")
+
+
+def _check_period(spec: Mapping[str, Any], where: str) -> None:
+    from controller.timeutil import parse_instant
+
+    if spec.get("start") is not None and spec.get("end") is not None:
+        start, end = parse_instant(str(spec["start"]), "start"), parse_instant(str(spec["end"]), "end")
+        if start >= end:
+            raise SweepError(f"{where}: start {spec['start']} is not before end {spec['end']}")
+
+
+def check_shared_inputs(sweep: Sweep) -> None:
+    """The inputs every case shares (the same configuration file, PV, load or weather file in all of
+    them), read far enough to know each can be used: SweepError naming the key, before anything runs.
+    A file that only some cases name is left to those cases (each fails on its own)."""
+    from config import ConfigError, load_config
+    from simulator.profiles import ProfileError
+    from simulator.profiles.csv_reader import read_layout
+    from simulator.profiles.weather import read_weather_file
+
+    where = str(sweep.path)
+    for key in ("config", "pv", "load", "weather"):
+        values = {c.spec.get(key) for c in sweep.cases}
+        if len(values) != 1 or None in values or "oracle" in values:
+            continue
+        value = str(next(iter(values)))
+        try:
+            if key == "config":
+                load_config(value)
+            elif key == "weather":
+                read_weather_file(value)
+            else:
+                read_layout(value)
+        except (ConfigError, ProfileError, OSError, ValueError) as exc:
+            raise SweepError(f"{where}: {key} (every case): {one_line(exc)}") from None
 
 
 def case_config(spec: Mapping[str, Any]) -> Any:
@@ -437,6 +505,7 @@ class SweepOutcome:
     failed: int
     files: dict[str, Path]
     wall_s: float
+    not_ok: int = 0  # the cases of the table without results (failed now or in an earlier run)
 
 
 def run_sweep(
@@ -472,7 +541,9 @@ def run_sweep(
     files = write_table(rows, out)
     if plots:
         files.update(plot_sweep(sweep, rows, out))
-    return SweepOutcome(len(sweep.cases), len(sweep.cases) - len(pending), len(pending), failed, files, wall)
+    not_ok = sum(r.get("status") != "ok" for r in rows)
+    skipped = len(sweep.cases) - len(pending)
+    return SweepOutcome(len(sweep.cases), skipped, len(pending), failed, files, wall, not_ok)
 
 
 def table_rows(sweep: Sweep, store: CaseStore) -> list[dict[str, Any]]:

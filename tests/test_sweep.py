@@ -128,8 +128,10 @@ def test_local_pool_and_dask_cluster_give_the_same_rows_and_record_the_failed_ca
     from distributed import LocalCluster
 
     path = _small_sweep(tmp_path)
-    assert main(["sweep", str(path), "--out", str(tmp_path / "local"), "--workers", "2"]) == 0
-    assert "6 cases: 0 already done, 6 run on 2 processes" in capsys.readouterr().out
+    assert main(["sweep", str(path), "--out", str(tmp_path / "local"), "--workers", "2"]) == 1  # one failed
+    got = capsys.readouterr()
+    assert "6 cases: 0 already done, 6 run on 2 processes" in got.out and ", 1 failed;" in got.out
+    assert "1 of 6 cases failed" in got.err
     local = _rows(tmp_path / "local")
     assert [r["status"] for r in local] == ["ok"] * 5 + ["failed"]
     assert "ProfileError" in str(local[5]["error"]) and "missing.csv" in str(local[5]["error"])
@@ -141,8 +143,54 @@ def test_local_pool_and_dask_cluster_give_the_same_rows_and_record_the_failed_ca
         rc = main(
             ["sweep", str(path), "--out", str(tmp_path / "dask"), "--scheduler", cluster.scheduler_address]
         )
-    assert rc == 0
+    assert rc == 1
     assert _rows(tmp_path / "dask") == local
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("base: {strategy: scm, start: yesterday}", "base: start: not an ISO 8601 time: 'yesterday'"),
+        ("base: {strategy: bogus}", "base: strategy: unknown strategy 'bogus'"),
+        ("grid: {strategy: [scm, 'scm,scm-rr']}", "grid: strategy: unknown strategy 'scm,scm-rr'"),
+        ("base: {config: nosuch.yaml}", "config (every case): "),
+        ("base: {pv: /etc/passwd}", "pv (every case): /etc/passwd: only one column"),
+        ("base: {weather: /etc/passwd}", "weather (every case): /etc/passwd: need the columns"),
+        (
+            "base: {start: '2018-01-05', end: '2018-01-03'}",
+            "case 0: start 2018-01-05 is not before end 2018-01-03",
+        ),
+        ("cases: [{pv_nameplate_w: 0}]", "cases[0]: pv_nameplate_w: 0 is not a positive number"),
+        ("cases: [{response: fast}]", "cases[0]: response: 'fast' is not one of lagged, ideal"),
+    ],
+)
+def test_a_base_that_no_case_can_run_is_refused_before_anything_runs(
+    text: str, message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = _write(tmp_path / "bad.yaml", text)
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out"), "--workers", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err and "--" not in err.split(": ", 1)[1], err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_sweep_whose_every_case_fails_exits_1_with_each_error_recorded(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = _write(tmp_path / "s.yaml", "base: {strategy: scm}\ngrid: {battery.soc_min: [0.8, 0.9]}")
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out"), "--workers", "2", "--no-plots"]) == 1
+    got = capsys.readouterr()
+    assert "2 cases: 0 already done, 2 run on 2 processes" in got.out and ", 2 failed;" in got.out
+    assert got.err.strip().endswith("--retry-failed reruns them)") and "2 of 2 cases failed" in got.err
+    import pyarrow.parquet as pq
+
+    rows = pq.read_table(tmp_path / "out" / "results.parquet").to_pylist()
+    assert [r["status"] for r in rows] == ["failed", "failed"]
+    assert all("soc_min" in str(r["error"]) for r in rows)
+    # resumed: nothing runs again, the failures are still counted
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out"), "--workers", "1", "--no-plots"]) == 1
+    got = capsys.readouterr()
+    assert "2 cases: 2 already done, 0 run" in got.out and "2 of 2 cases failed" in got.err
 
 
 def test_no_scheduler_there_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
