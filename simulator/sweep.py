@@ -261,6 +261,13 @@ def check_shared_inputs(sweep: Sweep) -> None:
     where = str(sweep.path)
     for key in ("config", "pv", "load", "weather"):
         values = {c.spec.get(key) for c in sweep.cases}
+        for name in sorted(str(v) for v in values - {None, "oracle"}):  # a named pipe would hang a reader
+            try:
+                kind = _file_kind(os.stat(name).st_mode)
+            except OSError:
+                continue  # missing: the cases that name it fail with their error (or below, if all do)
+            if kind != "a regular file":
+                raise SweepError(f"{where}: {key}: {name} is {kind}, not a regular file")
         if len(values) != 1 or None in values or "oracle" in values:
             continue
         value = str(next(iter(values)))

@@ -113,6 +113,18 @@ def test_a_sweep_file_that_is_not_a_regular_file_is_refused_at_once(
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("key", ["config", "pv"])
+def test_an_input_file_that_is_a_named_pipe_is_refused_before_any_case_opens_it(
+    key: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    os.mkfifo(tmp_path / "pipe")  # no writer: a case opening it would wait forever
+    path = _write(tmp_path / "s.yaml", f"cases: [{{strategy: scm}}, {{{key}: pipe}}]")
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out"), "--workers", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"{key}: {tmp_path / 'pipe'} is a named pipe, not a regular file" in err and "\n" not in err
+    assert not (tmp_path / "out").exists()
+
+
 def test_an_unquoted_yaml_date_of_start_and_end_is_taken_as_iso_text(tmp_path: Path) -> None:
     path = _write(
         tmp_path / "s.yaml", "base: {start: 2018-01-03}\ngrid: {end: [2018-01-04, 2018-01-04 12:00:00+01:00]}"
