@@ -18,11 +18,13 @@ plotted against each swept parameter (``sweep-<parameter>.png``).
 
 from __future__ import annotations
 
+import datetime as dt
 import hashlib
 import itertools
 import json
 import math
 import os
+import stat
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -74,11 +76,22 @@ def load_sweep(path: str | Path) -> Sweep:
     import yaml
 
     p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            data = fh.read(MAX_FILE_BYTES + 1)
+    try:  # non-blocking: opening a named pipe does not wait for a writer; only a regular file is read
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
     except OSError as exc:
         raise SweepError(f"{p}: cannot read the sweep file: {exc.strerror or exc}") from exc
+    try:
+        kind = _file_kind(os.fstat(fd).st_mode)
+        if kind != "a regular file":
+            raise SweepError(f"{p}: the sweep file is {kind}, not a regular file")
+        os.set_blocking(fd, True)
+        data = b""
+        while len(data) <= MAX_FILE_BYTES and (block := os.read(fd, MAX_FILE_BYTES + 1 - len(data))):
+            data += block
+    except OSError as exc:
+        raise SweepError(f"{p}: cannot read the sweep file: {exc.strerror or exc}") from exc
+    finally:
+        os.close(fd)
     if len(data) > MAX_FILE_BYTES:
         raise SweepError(f"{p}: the sweep file is larger than {MAX_FILE_BYTES} bytes")
     try:
@@ -88,6 +101,15 @@ def load_sweep(path: str | Path) -> Sweep:
     except (ValueError, RecursionError) as exc:
         raise SweepError(f"{p}: not valid YAML: {type(exc).__name__}") from exc
     return parse_sweep(tree, p)
+
+
+def _file_kind(mode: int) -> str:
+    for test, kind in ((stat.S_ISREG, "a regular file"), (stat.S_ISDIR, "a directory"),
+                       (stat.S_ISFIFO, "a named pipe"), (stat.S_ISSOCK, "a socket"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device")):  # fmt: skip
+        if test(mode):
+            return kind
+    return "a special file"
 
 
 def parse_sweep(tree: Any, path: Path) -> Sweep:
@@ -104,23 +126,23 @@ def parse_sweep(tree: Any, path: Path) -> Sweep:
     listed = tree.get("cases") or []
     if not isinstance(base, dict) or not isinstance(grid, dict) or not isinstance(listed, list):
         raise SweepError(f"{where}: base and grid are mappings, cases a list of mappings")
-    for key, value in base.items():
-        _check_key(key, value, f"{where}: base")
+    base = {key: _check_key(key, value, f"{where}: base") for key, value in base.items()}
     swept: list[str] = []
+    checked: dict[str, list[Any]] = {}
     for key, values in grid.items():
         _check_key(key, None, f"{where}: grid")
         if not isinstance(values, list) or not values:
             raise SweepError(f"{where}: grid: {key} needs a non-empty list of values")
-        for value in values:
-            _check_key(key, value, f"{where}: grid")
+        checked[key] = [_check_key(key, value, f"{where}: grid") for value in values]
         swept.append(str(key))
+    grid = checked
+    entries: list[dict[str, Any]] = []
     for i, entry in enumerate(listed):
         if not isinstance(entry, dict) or not entry:
             raise SweepError(f"{where}: cases[{i}] is not a non-empty mapping of parameters")
-        for key, value in entry.items():
-            _check_key(key, value, f"{where}: cases[{i}]")
-            if key not in swept:
-                swept.append(str(key))
+        entries.append({key: _check_key(key, value, f"{where}: cases[{i}]") for key, value in entry.items()})
+        swept += [str(key) for key in entry if key not in swept]
+    listed = entries
     combos: list[dict[str, Any]] = []
     if grid:
         keys = list(grid)
@@ -139,6 +161,7 @@ def parse_sweep(tree: Any, path: Path) -> Sweep:
         for key in FILE_KEYS & set(spec):
             if spec[key] is not None and not (key == "weather" and spec[key] == "oracle"):
                 spec[key] = str((folder / str(spec[key])).resolve())
+        _check_period(spec, f"{where}: case {i}")
         case = Case(i, {k: params.get(k, base.get(k)) for k in swept}, spec)
         if case.id in seen:
             raise SweepError(f"{where}: case {i} repeats case {seen[case.id]} (the same parameters)")
@@ -147,13 +170,24 @@ def parse_sweep(tree: Any, path: Path) -> Sweep:
     return Sweep(path, tuple(swept), tuple(cases))
 
 
-def _check_key(key: Any, value: Any, where: str) -> None:
+def _check_key(key: Any, value: Any, where: str) -> Any:
+    """`value` as the case runs it (a YAML date of start/end as ISO text); SweepError naming `where` and
+    `key` for a name that is not a parameter or a value that cannot be one."""
     if not isinstance(key, str):
         raise SweepError(f"{where}: parameter names are strings, got {key!r}")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise SweepError(f"{where}: {key}: {value!r} is not a finite number")
     if key in INPUT_KEYS:
+        if key in ("start", "end") and isinstance(value, dt.date):  # an unquoted YAML date or datetime
+            return value.isoformat()
         if (value is not None and not isinstance(value, str | int | float)) or isinstance(value, bool):
-            raise SweepError(f"{where}: {key} takes a single value, got {value!r}")
-        return
+            kind = type(value).__name__
+            raise SweepError(
+                f"{where}: {key} takes a single text or number, got a {kind}: {one_line(value, 60)}"
+            )
+        if value is not None:
+            _check_input(key, value, where)
+        return value
     parts = key.split(".")
     if parts[0] not in CONFIG_SECTIONS or len(parts) < 2:
         raise SweepError(
@@ -169,10 +203,83 @@ def _check_key(key: Any, value: Any, where: str) -> None:
             raise SweepError(f"{where}: {key!r} is not a field of the configuration ({part!r} unknown)")
         model = fields[part].annotation
     if isinstance(value, dict | list):
-        raise SweepError(f"{where}: {key} takes a single value, got {value!r}")
+        raise SweepError(f"{where}: {key} takes a single value, got {one_line(value, 60)}")
+    return value
 
 
 # --- one case ---------------------------------------------------------------------------------------
+
+
+CHOICES = {"pv_kind": ("power", "irradiance"), "response": ("lagged", "ideal"),
+           "ramp_definition": ("paper", "sliding-window", "interval-average")}  # fmt: skip
+POSITIVE = ("pv_nameplate_w", "annual_load_kwh")
+
+
+def _check_input(key: str, value: str | int | float, where: str) -> None:
+    """What `simulate` checks of its options, checked of a sweep's value, named by the sweep key."""
+    from config import Strategy
+    from controller.timeutil import parse_instant
+
+    if key == "strategy":
+        known = [s.value for s in Strategy]
+        if str(value) not in known:
+            raise SweepError(
+                f"{where}: strategy: unknown strategy {one_line(repr(value), 40)} (a case runs one of "
+                f"{', '.join(known)})"
+            )
+    elif key in ("start", "end"):
+        try:
+            parse_instant(str(value), key)
+        except ValueError as exc:
+            raise SweepError(f"{where}: {exc}") from None
+    elif key in CHOICES and value not in CHOICES[key]:
+        raise SweepError(
+            f"{where}: {key}: {one_line(repr(value), 40)} is not one of {', '.join(CHOICES[key])}"
+        )
+    elif key in POSITIVE and (isinstance(value, str) or not value > 0):
+        raise SweepError(f"{where}: {key}: {one_line(repr(value), 40)} is not a positive number")
+
+
+def _check_period(spec: Mapping[str, Any], where: str) -> None:
+    from controller.timeutil import parse_instant
+
+    if spec.get("start") is not None and spec.get("end") is not None:
+        start, end = parse_instant(str(spec["start"]), "start"), parse_instant(str(spec["end"]), "end")
+        if start >= end:
+            raise SweepError(f"{where}: start {spec['start']} is not before end {spec['end']}")
+
+
+def check_shared_inputs(sweep: Sweep) -> None:
+    """The inputs every case shares (the same configuration file, PV, load or weather file in all of
+    them), read far enough to know each can be used: SweepError naming the key, before anything runs.
+    A file that only some cases name is left to those cases (each fails on its own)."""
+    from config import ConfigError, load_config
+    from simulator.profiles import ProfileError
+    from simulator.profiles.csv_reader import read_layout
+    from simulator.profiles.weather import read_weather_file
+
+    where = str(sweep.path)
+    for key in ("config", "pv", "load", "weather"):
+        values = {c.spec.get(key) for c in sweep.cases}
+        for name in sorted(str(v) for v in values - {None, "oracle"}):  # a named pipe would hang a reader
+            try:
+                kind = _file_kind(os.stat(name).st_mode)
+            except OSError:
+                continue  # missing: the cases that name it fail with their error (or below, if all do)
+            if kind != "a regular file":
+                raise SweepError(f"{where}: {key}: {name} is {kind}, not a regular file")
+        if len(values) != 1 or None in values or "oracle" in values:
+            continue
+        value = str(next(iter(values)))
+        try:
+            if key == "config":
+                load_config(value)
+            elif key == "weather":
+                read_weather_file(value)
+            else:
+                read_layout(value)
+        except (ConfigError, ProfileError, OSError, ValueError) as exc:
+            raise SweepError(f"{where}: {key} (every case): {one_line(exc)}") from None
 
 
 def case_config(spec: Mapping[str, Any]) -> Any:
@@ -322,9 +429,14 @@ def run_local(workers: int) -> Runner:
     return run
 
 
-def run_dask(address: str) -> Runner:
+SCHEDULER_TIMEOUT_S = 30.0
+"""Default deadline for reaching the Dask scheduler and hearing it answer (``--scheduler-timeout``)."""
+
+
+def run_dask(address: str, timeout_s: float = SCHEDULER_TIMEOUT_S) -> Runner:
     """Cases on the Dask distributed cluster whose scheduler is at `address` (its workers need this
-    project installed, and the profile files at the same paths)."""
+    project installed, and the profile files at the same paths). Within `timeout_s` the scheduler must
+    accept the connection and answer as a Dask scheduler, else UserError naming the address (exit 2)."""
 
     def run(cases: Sequence[Case]) -> Iterator[tuple[Case, dict[str, Any]]]:
         import importlib
@@ -333,12 +445,22 @@ def run_dask(address: str) -> Runner:
             distributed: Any = importlib.import_module("distributed")  # untyped: used as Any
         except ImportError as exc:
             raise UserError("--scheduler needs Dask distributed: pip install 'vrfb-ems[sim]'") from exc
-        try:
-            client = distributed.Client(address, timeout=30, set_as_default=False)
-        except (OSError, TimeoutError, ValueError) as exc:
+        deadline = time.monotonic() + timeout_s
+        try:  # a Client of an address that does not answer would wait forever, and complain at exit
+            _probe_scheduler(distributed, address, timeout_s)
+            client = distributed.Client(
+                address, timeout=max(1.0, deadline - time.monotonic()), set_as_default=False
+            )
+        except Exception as exc:  # whatever the far end did
+            if isinstance(exc, TimeoutError) and not str(exc):
+                why = f"no answer within {timeout_s:g} s"
+            elif isinstance(exc, MemoryError):  # an HTTP answer read as Dask's frame header
+                why = "what it answered is not Dask's protocol"
+            else:
+                why = f"{type(exc).__name__}: {one_line(exc, 120)}"
             raise UserError(
-                f"--scheduler: cannot reach the Dask scheduler at {address}: {one_line(exc)}"
-            ) from exc
+                f"--scheduler: cannot reach the Dask scheduler at {one_line(address, 80)}: {why}"
+            ) from None
         try:
             with client.as_current():
                 futures = {client.submit(run_case, c.spec, key=f"vrfb-case-{c.id}", pure=False): c
@@ -349,6 +471,28 @@ def run_dask(address: str) -> Runner:
             client.close()
 
     return run
+
+
+def _probe_scheduler(distributed: Any, address: str, timeout_s: float) -> None:
+    """Connect to `address` and ask who it is, all within `timeout_s`, on a loop of our own; raises
+    whatever went wrong (TimeoutError for silence), ValueError when the answer is not a scheduler's."""
+    import asyncio
+
+    async def probe() -> None:
+        comm = await distributed.comm.connect(address, timeout=timeout_s)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            reply = await comm.read()
+        finally:
+            comm.abort()
+        if not isinstance(reply, dict) or reply.get("type") != "Scheduler":
+            kind = reply.get("type") if isinstance(reply, dict) else type(reply).__name__
+            raise ValueError(f"it answered, but not as a Dask scheduler ({one_line(kind, 40)})")
+
+    async def bounded() -> None:
+        await asyncio.wait_for(probe(), timeout_s)
+
+    asyncio.run(bounded())
 
 
 def _result(fut: Any) -> dict[str, Any]:
@@ -368,6 +512,7 @@ class SweepOutcome:
     failed: int
     files: dict[str, Path]
     wall_s: float
+    not_ok: int = 0  # the cases of the table without results (failed now or in an earlier run)
 
 
 def run_sweep(
@@ -403,7 +548,9 @@ def run_sweep(
     files = write_table(rows, out)
     if plots:
         files.update(plot_sweep(sweep, rows, out))
-    return SweepOutcome(len(sweep.cases), len(sweep.cases) - len(pending), len(pending), failed, files, wall)
+    not_ok = sum(r.get("status") != "ok" for r in rows)
+    skipped = len(sweep.cases) - len(pending)
+    return SweepOutcome(len(sweep.cases), skipped, len(pending), failed, files, wall, not_ok)
 
 
 def table_rows(sweep: Sweep, store: CaseStore) -> list[dict[str, Any]]:
