@@ -248,7 +248,7 @@ def forecast(args: argparse.Namespace) -> int:
 
 def kpi(args: argparse.Namespace) -> int:
     """The KPIs as one JSON line on stdout, the table on stderr."""
-    from controller.daemon.telemetry import TelemetryError, read_cycles, read_meta
+    from controller.daemon.telemetry import TelemetryError, check_telemetry, read_cycles
     from controller.telemetry_kpis import KPI_COLUMNS, format_kpis, telemetry_kpis
     from controller.timeutil import parse_instant
 
@@ -257,7 +257,7 @@ def kpi(args: argparse.Namespace) -> int:
     if start is not None and end is not None and not start < end:
         raise UserError(f"--from ({args.from_iso}) must be before --to ({args.to_iso})")
     with as_user_error(TelemetryError):
-        meta = read_meta(args.db)
+        meta = check_telemetry(args.db).meta
         data = read_cycles(args.db, start, end, columns=KPI_COLUMNS)
     if data["t_utc"].size == 0:
         window = (

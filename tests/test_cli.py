@@ -223,6 +223,126 @@ def test_kpi_refuses_a_value_of_another_type_in_one_line(
     assert "load_w" in one_line(err)
 
 
+@pytest.fixture(scope="module")
+def telemetry_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A good telemetry file of the daemon's writer with the meta of the default configuration, over 1 MB
+    (12000 rows at 2 s): the file the hostile ones below are made from."""
+    from config.schema import Config
+    from controller.daemon.telemetry import TelemetryWriter, config_meta
+    from tests.test_page import synthetic_day
+
+    db = tmp_path_factory.mktemp("telemetry") / "good.sqlite"
+    with TelemetryWriter(db, meta=config_meta(Config()), retention_days=None, batch_rows=5000) as writer:
+        for record in synthetic_day(12_000):
+            assert writer.append(record)
+        assert writer.flush(timeout_s=60.0)
+    assert db.stat().st_size > 1_004_096
+    return db
+
+
+def _overwrite(path: Path, offset: int, data: bytes) -> Path:
+    with open(path, "r+b") as f:
+        f.seek(offset)
+        f.write(data)
+    return path
+
+
+def _spoil_last_index_leaf(path: Path) -> Path:
+    """0xff over the t_utc index's last leaf page: what MAX(t_utc) reads (dbstat names the page)."""
+    import sqlite3
+
+    conn = sqlite3.connect(path)
+    try:
+        (size,) = conn.execute("PRAGMA page_size").fetchone()
+        (page,) = conn.execute(
+            "SELECT MAX(pageno) FROM dbstat WHERE name = 'cycles_t_utc' AND pagetype = 'leaf'"
+        ).fetchone()
+    finally:
+        conn.close()
+    return _overwrite(path, (page - 1) * size, b"\xff" * size)
+
+
+NULL_T_UTC = (  # a cycles table without the writer's NOT NULL, then NULL (what SQLite stores for a NaN)
+    "DROP VIEW cycles_iso",
+    "CREATE TABLE loose AS SELECT * FROM cycles",
+    "DROP TABLE cycles",
+    "ALTER TABLE loose RENAME TO cycles",
+    "UPDATE cycles SET t_utc = NULL WHERE id % 10 = 0",
+)
+HOSTILE_TELEMETRY: dict[str, tuple[Any, str]] = {  # how to spoil the good file, and what the line names
+    "infinite t_utc": (
+        lambda p: _db(p, "UPDATE cycles SET t_utc = 9e999 WHERE id = (SELECT MAX(id) FROM cycles)"),
+        "t_utc",
+    ),
+    "NaN t_utc every 10th row": (lambda p: _db(p, *NULL_T_UTC), "t_utc"),
+    "t_utc -1e20 and pv_w text": (
+        lambda p: _db(
+            p,
+            "UPDATE cycles SET pv_w = 'hello' WHERE id % 7 = 0",
+            "UPDATE cycles SET t_utc = -1e20 WHERE id = 5",
+        ),
+        "t_utc",
+    ),
+    "t_utc in 2300": (lambda p: _db(p, "UPDATE cycles SET t_utc = 10471132800 WHERE id = 3"), "t_utc"),
+    "meta garbage": (lambda p: _db(p, "UPDATE meta SET value = 'garbage{'"), "garbage{"),
+    "meta nameplate_w nan": (
+        lambda p: _db(p, "INSERT OR REPLACE INTO meta VALUES ('nameplate_w', 'nan')"),
+        "nameplate_w",
+    ),
+    "meta control_period_s 0": (
+        lambda p: _db(p, "INSERT OR REPLACE INTO meta VALUES ('control_period_s', '0')"),
+        "control_period_s",
+    ),
+    "meta timezone unknown": (
+        lambda p: _db(p, "INSERT OR REPLACE INTO meta VALUES ('timezone', 'Mars/Olympus')"),
+        "timezone",
+    ),
+    "4096 bytes of 0xff at 1000000": (lambda p: _overwrite(p, 1_000_000, b"\xff" * 4096), "malformed"),
+    "the t_utc index's last page spoilt": (_spoil_last_index_leaf, "malformed"),
+}
+
+
+@pytest.mark.parametrize("kind", list(HOSTILE_TELEMETRY))
+@pytest.mark.parametrize("command", ["kpi", "report"])
+def test_kpi_and_report_refuse_a_hostile_telemetry_file_in_one_line(
+    telemetry_db: Path, tmp_path: Path, command: str, kind: str
+) -> None:
+    """Both commands check the file with `check_telemetry` before reading: exit 2, one line naming what is
+    wrong. `report` used to loop without end over the days up to an infinite t_utc (a real process with a
+    timeout here, so the old code fails instead of hanging the run)."""
+    import shutil
+
+    make, named = HOSTILE_TELEMETRY[kind]
+    db = tmp_path / "t.sqlite"
+    shutil.copyfile(telemetry_db, db)
+    make(db)
+    args = ["kpi", "--db", str(db)]
+    if command == "report":
+        args = ["report", "--db", str(db), "--out", str(tmp_path / "out"), "--no-plots", "--export", "none"]
+    done = vrfb_ems(*args, timeout=300)
+    assert done.returncode == 2, done.stderr
+    line = one_line(done.stderr)
+    assert "internal error" not in line and named in line, line
+
+
+def test_kpi_and_report_refuse_a_file_with_only_a_text_t_utc(tmp_path: Path) -> None:
+    db = _db(tmp_path / "t.sqlite", "CREATE TABLE meta (key, value)", "CREATE TABLE cycles (id, t_utc)",
+             "INSERT INTO cycles VALUES (1, 'abc')")  # fmt: skip
+    for args in (["kpi", "--db", str(db)], ["report", "--db", str(db), "--out", str(tmp_path / "out")]):
+        done = vrfb_ems(*args)
+        assert done.returncode == 2, done.stderr
+        line = one_line(done.stderr)
+        assert "internal error" not in line and "t_utc" in line and "'abc'" in line, line
+
+
+def test_the_good_telemetry_file_is_reported(telemetry_db: Path, tmp_path: Path) -> None:
+    """The check refuses none of what the daemon's writer wrote."""
+    for args in (["kpi", "--db", str(telemetry_db)],
+                 ["report", "--db", str(telemetry_db), "--out", str(tmp_path / "out"), "--no-plots"]):  # fmt: skip
+        done = vrfb_ems(*args)
+        assert done.returncode == 0, done.stderr
+
+
 HOSTILE_DATA = {
     "latin-1": "time,P\n2018-01-01T00:00:00Z,1\n2018-01-01T00:00:02Z,\xe9\n".encode("latin-1"),
     "empty": b"",

@@ -25,7 +25,7 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from controller.daemon.telemetry import COLUMNS, read_cycles, read_meta
+from controller.daemon.telemetry import COLUMNS, check_telemetry, read_cycles, read_meta
 from controller.decision import Mode
 from controller.kpi import EnergyFlows, kpis
 from controller.ramps import RampCounts
@@ -102,26 +102,23 @@ class Window:
 
 
 def resolve_window(db: str | Path, day: dt.date | None, start: float | None, end: float | None) -> Window:
-    """The report's window: a local day of the site, --from/--to, or else the whole telemetry."""
-    import sqlite3
+    """The report's window: a local day of the site, --from/--to, or else the whole telemetry.
 
-    meta = read_meta(db)
+    The file is checked first (`check_telemetry`, as `vrfb-ems kpi` does): a t_utc that is not a time
+    between 1970 and 2200 or a meta entry that is not a number refuses it.
+    """
+    meta, first, last = check_telemetry(db)
     tz = meta.get("timezone") or "UTC"
     if day is not None:
         place = zone(tz)
         lo = local_instant(day, dt.time(0), place).timestamp()
         return Window(lo, local_instant(day + dt.timedelta(days=1), dt.time(0), place).timestamp(), tz)
     if start is None or end is None:
-        conn = sqlite3.connect(f"{Path(db).resolve().as_uri()}?mode=ro", uri=True)
-        try:
-            first, last = conn.execute("SELECT MIN(t_utc), MAX(t_utc) FROM cycles").fetchone()
-        finally:
-            conn.close()
-        if first is None:
+        if first is None or last is None:
             raise ReportError(f"{db}: no cycles")
         period = float(meta.get("control_period_s") or 2.0)
-        start = float(first) if start is None else start
-        end = float(last) + period if end is None else end
+        start = first if start is None else start
+        end = last + period if end is None else end
     if not start < end:
         raise ReportError("the window is empty: --from must be before --to")
     return Window(start, end, tz)

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import datetime as dt
+import math
 import sqlite3
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, Final, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -25,6 +26,73 @@ def _connect_readonly(db: str | Path) -> sqlite3.Connection:
     except sqlite3.Error as exc:
         raise TelemetryError(f"{path} is not a readable telemetry database: {exc}") from exc
     return conn
+
+
+T_MIN_UTC: Final = 0.0  # 1970-01-01T00:00Z: a t_utc outside [T_MIN_UTC, T_MAX_UTC) is not a cycle's time
+T_MAX_UTC: Final = 7_258_118_400.0  # 2200-01-01T00:00Z
+POSITIVE_META: Final = ("nameplate_w", "ramp_limit_pct_per_min", "control_period_s", "capacity_wh",
+                        "charge_power_max_w", "discharge_power_max_w")  # fmt: skip
+NON_NEGATIVE_META: Final = ("standby_w",)
+
+
+class Checked(NamedTuple):
+    """A telemetry file that `check_telemetry` accepted: its meta, and its first and last t_utc."""
+
+    meta: dict[str, str]
+    first: float | None
+    last: float | None
+
+
+def check_telemetry(db: str | Path) -> Checked:
+    """Read and check what `vrfb-ems kpi` and `vrfb-ems report` use before either computes anything.
+
+    The numeric ``meta`` entries the KPIs read must be finite numbers (> 0; ``standby_w`` >= 0), the
+    ``timezone`` a known zone, and every row's ``t_utc`` a number of seconds between 1970 and 2200. A file
+    that fails is refused whole with a `TelemetryError` of one line naming the entry or the count of bad
+    rows and the first of them: the daemon's writer never stores such values, so the file was written or
+    damaged by something else, and KPIs over the rest of it could not be trusted either.
+    """
+    path = Path(db)
+    conn = _connect_readonly(path)
+    try:
+        meta = read_meta(conn)
+        for key in (*POSITIVE_META, *NON_NEGATIVE_META):
+            if key not in meta:
+                continue
+            try:
+                value = float(meta[key])
+            except ValueError:
+                value = math.nan
+            if not (math.isfinite(value) and (value >= 0 if key in NON_NEGATIVE_META else value > 0)):
+                bound = ">= 0" if key in NON_NEGATIVE_META else "> 0"
+                raise TelemetryError(
+                    f"{path}: meta {key} must be a finite number {bound}, got {meta[key][:40]!r}"
+                )
+        if meta.get("timezone"):
+            import zoneinfo
+
+            try:
+                zoneinfo.ZoneInfo(meta["timezone"])
+            except (KeyError, ValueError, OSError):
+                raise TelemetryError(
+                    f"{path}: meta timezone {meta['timezone'][:40]!r} is not a known time zone"
+                ) from None
+        bad = "FROM cycles WHERE NOT (typeof(t_utc) IN ('integer', 'real') AND t_utc >= ? AND t_utc < ?)"
+        bounds = (T_MIN_UTC, T_MAX_UTC)
+        (n,) = conn.execute(f"SELECT COUNT(*) {bad}", bounds).fetchone()
+        if n:
+            first_bad = f"SELECT rowid, t_utc {bad} ORDER BY rowid LIMIT 1"
+            rowid, value = conn.execute(first_bad, bounds).fetchone()
+            raise TelemetryError(
+                f"{path}: {n} row(s) have a t_utc that is not a time between 1970 and 2200 "
+                f"(the first: id {rowid}, t_utc {'NULL' if value is None else repr(value)[:40]})"
+            )
+        first, last = conn.execute("SELECT MIN(t_utc), MAX(t_utc) FROM cycles").fetchone()
+    except sqlite3.Error as exc:
+        raise TelemetryError(f"cannot read telemetry: {exc}") from exc
+    finally:
+        conn.close()
+    return Checked(meta, None if first is None else float(first), None if last is None else float(last))
 
 
 def _as_text(v: object) -> str | None:
