@@ -25,7 +25,7 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from controller.daemon.telemetry import COLUMNS, check_telemetry, read_cycles, read_meta
+from controller.daemon.telemetry import COLUMNS, check_telemetry, next_cycle_time, read_cycles, read_meta
 from controller.decision import Mode
 from controller.kpi import EnergyFlows, kpis
 from controller.ramps import RampCounts
@@ -99,6 +99,14 @@ class Window:
             if lo < hi:
                 yield date, lo, hi
             date += dt.timedelta(days=1)
+
+    def local_day(self, t_utc: float) -> tuple[dt.date, float, float]:
+        """(local date, start, end) of the local day of the instant `t_utc`, clipped to the window."""
+        tz = zone(self.timezone)
+        date = dt.datetime.fromtimestamp(t_utc, dt.UTC).astimezone(tz).date()
+        lo = max(local_instant(date, dt.time(0), tz).timestamp(), self.start)
+        hi = min(local_instant(date + dt.timedelta(days=1), dt.time(0), tz).timestamp(), self.end)
+        return date, lo, hi
 
 
 def resolve_window(db: str | Path, day: dt.date | None, start: float | None, end: float | None) -> Window:
@@ -216,7 +224,10 @@ def _by_day(
     soc_first = soc_last = None
     rows = 0
     try:
-        for date, lo, hi in window.local_days():
+        t = window.start
+        while (at := next_cycle_time(db, t, window.end)) is not None:  # the days with rows, not every day
+            date, lo, hi = window.local_day(at)
+            t = hi
             data = read_cycles(db, lo, hi)
             if data["t_utc"].size == 0:
                 continue

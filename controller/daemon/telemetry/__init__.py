@@ -11,7 +11,7 @@ The KPIs of telemetry rows are `controller.telemetry_kpis`, beside `controller.k
 """
 
 from controller.daemon.telemetry.db import TelemetryError, database_path, delete_older_than, open_db
-from controller.daemon.telemetry.reader import check_telemetry, read_cycles, read_meta
+from controller.daemon.telemetry.reader import check_telemetry, next_cycle_time, read_cycles, read_meta
 from controller.daemon.telemetry.schema import COLUMNS, SCHEMA_VERSION, config_meta, row
 from controller.daemon.telemetry.writer import DEFAULT_MAX_QUEUE_ROWS, TelemetrySink, TelemetryWriter
 
@@ -26,6 +26,7 @@ __all__ = [
     "config_meta",
     "database_path",
     "delete_older_than",
+    "next_cycle_time",
     "open_db",
     "read_cycles",
     "read_meta",

@@ -95,6 +95,20 @@ def check_telemetry(db: str | Path) -> Checked:
     return Checked(meta, None if first is None else float(first), None if last is None else float(last))
 
 
+def next_cycle_time(db: str | Path, after: float, before: float) -> float | None:
+    """The first t_utc in [after, before), or None."""
+    conn = _connect_readonly(db)
+    try:
+        (t,) = conn.execute(
+            "SELECT MIN(t_utc) FROM cycles WHERE t_utc >= ? AND t_utc < ?", (after, before)
+        ).fetchone()
+    except sqlite3.Error as exc:
+        raise TelemetryError(f"cannot read telemetry: {exc}") from exc
+    finally:
+        conn.close()
+    return None if t is None else float(t)
+
+
 def _as_text(v: object) -> str | None:
     return v if v is None or isinstance(v, str) else str(v)
 
