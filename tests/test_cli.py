@@ -335,6 +335,16 @@ def test_kpi_and_report_refuse_a_file_with_only_a_text_t_utc(tmp_path: Path) -> 
         assert "internal error" not in line and "t_utc" in line and "'abc'" in line, line
 
 
+def test_report_refuses_an_out_that_is_a_regular_file_naming_out(telemetry_db: Path, tmp_path: Path) -> None:
+    out = tmp_path / "a-file"
+    out.write_text("keep me\n", encoding="utf-8")
+    done = vrfb_ems("report", "--db", str(telemetry_db), "--out", str(out), "--no-plots", "--export", "none")
+    assert done.returncode == 2, done.stderr
+    line = one_line(done.stderr)
+    assert "internal error" not in line and "--out" in line and str(out) in line, line
+    assert out.read_text(encoding="utf-8") == "keep me\n"
+
+
 def test_the_good_telemetry_file_is_reported(telemetry_db: Path, tmp_path: Path) -> None:
     """The check refuses none of what the daemon's writer wrote."""
     for args in (["kpi", "--db", str(telemetry_db)],

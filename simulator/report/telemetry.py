@@ -146,7 +146,10 @@ def write_telemetry_report(
     from simulator.report import format_kpi_table, plot_kpis, plot_ramps, plot_soc
 
     folder = Path(out)
-    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # a regular file of that name, no permission, ...
+        raise ReportError(f"--out {folder}: cannot make the folder: {exc.strerror or exc}") from None
     meta = read_meta(db)
     files: dict[str, Path] = {}
     if window.days <= full_resolution_days:
