@@ -25,7 +25,7 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from controller.daemon.telemetry import COLUMNS, read_cycles, read_meta
+from controller.daemon.telemetry import COLUMNS, check_telemetry, next_cycle_time, read_cycles, read_meta
 from controller.decision import Mode
 from controller.kpi import EnergyFlows, kpis
 from controller.ramps import RampCounts
@@ -100,28 +100,33 @@ class Window:
                 yield date, lo, hi
             date += dt.timedelta(days=1)
 
+    def local_day(self, t_utc: float) -> tuple[dt.date, float, float]:
+        """(local date, start, end) of the local day of the instant `t_utc`, clipped to the window."""
+        tz = zone(self.timezone)
+        date = dt.datetime.fromtimestamp(t_utc, dt.UTC).astimezone(tz).date()
+        lo = max(local_instant(date, dt.time(0), tz).timestamp(), self.start)
+        hi = min(local_instant(date + dt.timedelta(days=1), dt.time(0), tz).timestamp(), self.end)
+        return date, lo, hi
+
 
 def resolve_window(db: str | Path, day: dt.date | None, start: float | None, end: float | None) -> Window:
-    """The report's window: a local day of the site, --from/--to, or else the whole telemetry."""
-    import sqlite3
+    """The report's window: a local day of the site, --from/--to, or else the whole telemetry.
 
-    meta = read_meta(db)
+    The file is checked first (`check_telemetry`, as `vrfb-ems kpi` does): a t_utc that is not a time
+    between 1970 and 2200 or a meta entry that is not a number refuses it.
+    """
+    meta, first, last = check_telemetry(db)
     tz = meta.get("timezone") or "UTC"
     if day is not None:
         place = zone(tz)
         lo = local_instant(day, dt.time(0), place).timestamp()
         return Window(lo, local_instant(day + dt.timedelta(days=1), dt.time(0), place).timestamp(), tz)
     if start is None or end is None:
-        conn = sqlite3.connect(f"{Path(db).resolve().as_uri()}?mode=ro", uri=True)
-        try:
-            first, last = conn.execute("SELECT MIN(t_utc), MAX(t_utc) FROM cycles").fetchone()
-        finally:
-            conn.close()
-        if first is None:
+        if first is None or last is None:
             raise ReportError(f"{db}: no cycles")
         period = float(meta.get("control_period_s") or 2.0)
-        start = float(first) if start is None else start
-        end = float(last) + period if end is None else end
+        start = first if start is None else start
+        end = last + period if end is None else end
     if not start < end:
         raise ReportError("the window is empty: --from must be before --to")
     return Window(start, end, tz)
@@ -141,7 +146,10 @@ def write_telemetry_report(
     from simulator.report import format_kpi_table, plot_kpis, plot_ramps, plot_soc
 
     folder = Path(out)
-    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # a regular file of that name, no permission, ...
+        raise ReportError(f"--out {folder}: cannot make the folder: {exc.strerror or exc}") from None
     meta = read_meta(db)
     files: dict[str, Path] = {}
     if window.days <= full_resolution_days:
@@ -219,7 +227,10 @@ def _by_day(
     soc_first = soc_last = None
     rows = 0
     try:
-        for date, lo, hi in window.local_days():
+        t = window.start
+        while (at := next_cycle_time(db, t, window.end)) is not None:  # the days with rows, not every day
+            date, lo, hi = window.local_day(at)
+            t = hi
             data = read_cycles(db, lo, hi)
             if data["t_utc"].size == 0:
                 continue
