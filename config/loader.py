@@ -10,6 +10,8 @@ Validation lists every error of the file, not only the first.
 
 from __future__ import annotations
 
+import os
+import stat
 from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -85,6 +87,41 @@ def default_config_path() -> Path:
     return Path(str(resources.files("config") / DEFAULT_SITE))
 
 
+class NotRegularFile(OSError):
+    """`read_regular_file` was given a folder, a named pipe, a device or a socket (`kind` says which)."""
+
+    def __init__(self, kind: str) -> None:
+        super().__init__(f"{kind}, not a regular file")
+        self.kind = kind
+
+
+def file_kind(mode: int) -> str:
+    """What an `os.stat` mode is, in words: "a regular file", "a directory", "a named pipe", ..."""
+    for test, kind in ((stat.S_ISREG, "a regular file"), (stat.S_ISDIR, "a directory"),
+                       (stat.S_ISFIFO, "a named pipe"), (stat.S_ISSOCK, "a socket"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device")):  # fmt: skip
+        if test(mode):
+            return kind
+    return "a special file"
+
+
+def read_regular_file(path: str | Path, limit: int) -> bytes:
+    """At most `limit` bytes of a regular file; NotRegularFile for anything else, never waiting: a named
+    pipe is opened without blocking (a plain open would wait for a writer forever), then refused."""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    try:
+        kind = file_kind(os.fstat(fd).st_mode)
+        if kind != "a regular file":
+            raise NotRegularFile(kind)
+        os.set_blocking(fd, True)
+        data = b""
+        while len(data) < limit and (block := os.read(fd, limit - len(data))):
+            data += block
+        return data
+    finally:
+        os.close(fd)
+
+
 def load_config(path: str | Path | None = None) -> Config:
     """Load the site configuration; `None` loads the embedded defaults."""
     return load_model(Config, default_config_path() if path is None else Path(path))
@@ -94,8 +131,7 @@ def load_model(model: type[M], path: Path) -> M:
     """Read `path` (at most MAX_FILE_BYTES) and validate it against `model`; ConfigError on any fault."""
     name = str(path)
     try:
-        with path.open("rb") as fh:
-            data = fh.read(MAX_FILE_BYTES + 1)
+        data = read_regular_file(path, MAX_FILE_BYTES + 1)
     except OSError as exc:
         raise ConfigError(name, "", f"cannot read the file: {exc.strerror or exc}") from exc
     return parse_model(model, data, name)

@@ -24,13 +24,13 @@ import itertools
 import json
 import math
 import os
-import stat
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from config.loader import NotRegularFile, file_kind, read_regular_file
 from controller.errors import UserError, one_line
 
 INPUT_KEYS = ("strategy", "config", "pv", "pv_column", "pv_kind", "pv_nameplate_w", "load", "load_column",
@@ -76,22 +76,12 @@ def load_sweep(path: str | Path) -> Sweep:
     import yaml
 
     p = Path(path)
-    try:  # non-blocking: opening a named pipe does not wait for a writer; only a regular file is read
-        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
-    except OSError as exc:
-        raise SweepError(f"{p}: cannot read the sweep file: {exc.strerror or exc}") from exc
     try:
-        kind = _file_kind(os.fstat(fd).st_mode)
-        if kind != "a regular file":
-            raise SweepError(f"{p}: the sweep file is {kind}, not a regular file")
-        os.set_blocking(fd, True)
-        data = b""
-        while len(data) <= MAX_FILE_BYTES and (block := os.read(fd, MAX_FILE_BYTES + 1 - len(data))):
-            data += block
+        data = read_regular_file(p, MAX_FILE_BYTES + 1)
+    except NotRegularFile as exc:
+        raise SweepError(f"{p}: the sweep file is {exc.kind}, not a regular file") from None
     except OSError as exc:
         raise SweepError(f"{p}: cannot read the sweep file: {exc.strerror or exc}") from exc
-    finally:
-        os.close(fd)
     if len(data) > MAX_FILE_BYTES:
         raise SweepError(f"{p}: the sweep file is larger than {MAX_FILE_BYTES} bytes")
     try:
@@ -101,15 +91,6 @@ def load_sweep(path: str | Path) -> Sweep:
     except (ValueError, RecursionError) as exc:
         raise SweepError(f"{p}: not valid YAML: {type(exc).__name__}") from exc
     return parse_sweep(tree, p)
-
-
-def _file_kind(mode: int) -> str:
-    for test, kind in ((stat.S_ISREG, "a regular file"), (stat.S_ISDIR, "a directory"),
-                       (stat.S_ISFIFO, "a named pipe"), (stat.S_ISSOCK, "a socket"),
-                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device")):  # fmt: skip
-        if test(mode):
-            return kind
-    return "a special file"
 
 
 def parse_sweep(tree: Any, path: Path) -> Sweep:
@@ -263,7 +244,7 @@ def check_shared_inputs(sweep: Sweep) -> None:
         values = {c.spec.get(key) for c in sweep.cases}
         for name in sorted(str(v) for v in values - {None, "oracle"}):  # a named pipe would hang a reader
             try:
-                kind = _file_kind(os.stat(name).st_mode)
+                kind = file_kind(os.stat(name).st_mode)
             except OSError:
                 continue  # missing: the cases that name it fail with their error (or below, if all do)
             if kind != "a regular file":

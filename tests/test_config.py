@@ -542,3 +542,23 @@ def test_a_boolean_for_a_number_and_an_unknown_weather_type_are_refused(
     with pytest.raises(ConfigError) as exc:
         parse_model(Config, text)
     assert exc.value.field == field and words in exc.value.reason
+
+
+def test_a_named_pipe_or_a_folder_is_refused_as_a_configuration_without_waiting(tmp_path: Path) -> None:
+    # before: `check-config`, `simulate --config` and `run` opened a named pipe and waited for a writer
+    # forever; the daemon's watcher would have done so inside the control loop
+    pipe = tmp_path / "site.yaml"
+    os.mkfifo(pipe)
+    with pytest.raises(ConfigError) as exc:
+        load_config(pipe)
+    assert "a named pipe, not a regular file" in exc.value.reason
+    with pytest.raises(ConfigError) as exc:
+        load_config(tmp_path)
+    assert "a directory, not a regular file" in exc.value.reason
+    watched = tmp_path / "watched.yaml"
+    watched.write_text(default_config_path().read_text())
+    watcher = ConfigWatcher(watched, load_config(watched), settle_s=0.0)
+    watched.unlink()
+    os.mkfifo(watched)  # an operator's mistake in the file's place
+    outcome = watcher.reload()
+    assert outcome.error is not None and "a named pipe" in outcome.error.reason and not outcome.applied

@@ -28,7 +28,7 @@ import structlog
 from pydantic import BaseModel, ValidationError
 
 from config import Config, ConfigError, parse_model
-from config.loader import MAX_FILE_BYTES, short
+from config.loader import MAX_FILE_BYTES, read_regular_file, short
 from config.schema import RuleError
 
 log = structlog.get_logger("vrfb_ems.config")
@@ -134,9 +134,8 @@ class ConfigWatcher:
         """Read, validate and take the file now (no settling); refusals are logged, not raised."""
         sig = self._signature()
         name = str(self.path)
-        try:
-            with self.path.open("rb") as fh:
-                data = fh.read(MAX_FILE_BYTES + 1)
+        try:  # a named pipe put in the file's place is refused, not waited on by the control loop
+            data = read_regular_file(self.path, MAX_FILE_BYTES + 1)
         except OSError as exc:
             return self._refuse(ConfigError(name, "", f"cannot read the file: {exc.strerror or exc}"))
         if self._signature() != sig:  # written to while it was read: read it again once it settled
