@@ -545,8 +545,6 @@ def report(args: argparse.Namespace) -> int:
         raise UserError("--day and --to do not go together: give --day, or --from and --to")
     start = None if not args.from_iso else parse_instant(args.from_iso, "--from").timestamp()
     end = None if not args.to_iso else parse_instant(args.to_iso, "--to").timestamp()
-    if Path(args.out).exists() and not Path(args.out).is_dir():
-        raise UserError(f"--out {args.out}: exists and is not a folder")
     with as_user_error(TelemetryError, ReportError):
         window = resolve_window(args.db, args.day, start, end)
         files = write_telemetry_report(
