@@ -462,9 +462,13 @@ def test_a_user_who_can_write_neither_the_install_nor_a_home_can_still_simulate(
         folder.chmod(0o777)
         env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
         env.update(HOME="/nonexistent", TMPDIR=str(folder))
-        cmd = ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", sys.executable, "-m",
-               "controller.cli", "simulate", "--strategy", "scm", "--no-plots", "--timeseries", "none",
-               "--out", str(folder / "out")]  # fmt: skip
+        as_nobody = ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", sys.executable]
+        readable = subprocess.run([*as_nobody, "-c", "import controller.cli"], cwd=folder, env=env,
+                                  capture_output=True, text=True, timeout=120)  # fmt: skip
+        if readable.returncode != 0:  # e.g. a checkout in a folder of mode 700: nothing to test there
+            pytest.skip(f"the install cannot be read by nobody: {readable.stderr.strip()[-120:]}")
+        cmd = [*as_nobody, "-m", "controller.cli", "simulate", "--strategy", "scm", "--no-plots",
+               "--timeseries", "none", "--out", str(folder / "out")]  # fmt: skip
         done = subprocess.run(cmd, cwd=folder, env=env, capture_output=True, text=True, timeout=600)
         assert done.returncode == 0, done.stderr
         assert (folder / "out" / "kpis.json").is_file()
