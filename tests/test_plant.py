@@ -587,3 +587,36 @@ async def test_plant_command_reports_a_port_in_use(tmp_path: Path) -> None:
                 meters_port=busy.ports.meters, inverter_port=0, control_port=0,
             )  # fmt: skip
     assert err.value.exit_code == 1
+
+
+async def test_meters_behind_an_rtu_over_tcp_gateway_are_served_in_rtu_framing() -> None:
+    from pymodbus import FramerType
+
+    rtu = {"map": "circutor-cvm-1d", "transport": "rtu-over-tcp"}
+    config = Config.model_validate({"devices": {"pv_meter": rtu, "grid_meter": {**rtu, "device_id": 2}}})
+    async with Plant(
+        config, "stepped", profiles=flat_profiles(pv_w=2500.0), meters_port=0, inverter_port=0, control=False
+    ) as p:
+        p.tick()
+        reg = p.registers("pv-meter").register("active_power")
+        client = AsyncModbusTcpClient(
+            "127.0.0.1", port=p.ports.meters, framer=FramerType.RTU, timeout=1.0, retries=0
+        )
+        assert await client.connect()
+        try:
+            assert decode(await read_words(client, reg, 1), reg) == 2500.0
+        finally:
+            client.close()
+        tcp = await connect(p.ports.inverter)  # the inverter's own link stays Modbus TCP
+        try:
+            rr = await tcp.read_input_registers(20, count=1, device_id=1)
+            assert not rr.isError()
+        finally:
+            tcp.close()
+
+
+async def test_meters_of_one_gateway_in_two_framings_are_refused() -> None:
+    pv = {"map": "circutor-cvm-1d", "transport": "rtu-over-tcp"}
+    config = Config.model_validate({"devices": {"pv_meter": pv}})
+    with pytest.raises(PlantError, match="one framing"):
+        Plant(config, "stepped", profiles=flat_profiles(), meters_port=0, inverter_port=0, control=False)

@@ -1,18 +1,15 @@
 """Register images: the plant's own copy of each device's holding and input registers.
 
 The plant writes whole ticks into an image synchronously, on the event loop that also serves Modbus, so
-a request never sees half a tick. The Modbus server (pymodbus `SimDevice`) copies the requested range from
-the image at each access, and reports client writes back to the plant.
+a request never sees half a tick. The Modbus server (simulator/plant/server.py) reads the requested range
+from the image at each access, and passes client writes through the plant's write hooks.
 """
 
 from __future__ import annotations
 
 import enum
-from collections.abc import Callable, Coroutine, Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-
-from pymodbus.constants import ExcCodes
-from pymodbus.simulator import DataType, SimData, SimDevice
 
 
 class RegisterTable(enum.StrEnum):
@@ -20,9 +17,7 @@ class RegisterTable(enum.StrEnum):
     INPUT = "input"
 
 
-READ_HOLDING = 3
-READ_INPUT = 4
-_HOLDING_CODES = frozenset({3, 6, 16, 22, 23})
+ILLEGAL_ADDRESS = 0x02  # the Modbus exception code for a register a device does not have
 
 
 @dataclass(frozen=True)
@@ -54,25 +49,6 @@ class _TableImage:
     @property
     def end(self) -> int:
         return self.start + len(self.regs)
-
-    def sim_data(self) -> list[SimData]:
-        """Runs of equal access, covering the whole table (gaps read as 0 and refuse writes)."""
-        out: list[SimData] = []
-        i = 0
-        while i < len(self.regs):
-            j = i
-            while j < len(self.regs) and self.writable[j] == self.writable[i]:
-                j += 1
-            out.append(
-                SimData(
-                    address=self.start + i,
-                    values=[0] * (j - i),
-                    datatype=DataType.REGISTERS,
-                    readonly=not self.writable[i],
-                )
-            )
-            i = j
-        return out
 
 
 WriteHook = Callable[[RegisterTable, int, list[int]], int | None]
@@ -127,53 +103,29 @@ class RegisterImage:
 
     # -- the Modbus side -------------------------------------------------------------------------------
 
-    def sim_device(self, device_id: int) -> SimDevice:
-        """A pymodbus SimDevice whose every access is served from (and written into) this image."""
-        holding = self._tables.get(RegisterTable.HOLDING)
-        inputs = self._tables.get(RegisterTable.INPUT)
-        # SimDevice wants every one of its four tables non-empty: a never-valid register stands in for a
-        # table the device lacks, and 16 coils at the top of the address space for the bit tables.
-        absent = [SimData(address=0xFFFF, datatype=DataType.INVALID)]
-        bits = [SimData(address=0xFFF0, values=[False] * 16, datatype=DataType.BITS)]
-        return SimDevice(
-            id=device_id,
-            simdata=(
-                bits,
-                [SimData(address=0xFFF0, values=[False] * 16, datatype=DataType.BITS)],
-                holding.sim_data() if holding else absent,
-                inputs.sim_data() if inputs else list(absent),
-            ),
-            action=self._action(),
-        )
-
-    def _action(
-        self,
-    ) -> Callable[
-        [int, int, int, int, list[int], list[int] | list[bool] | None], Coroutine[None, None, ExcCodes | None]
-    ]:
-        async def action(
-            function_code: int,
-            start_address: int,
-            address: int,
-            count: int,
-            current: list[int],
-            set_values: list[int] | list[bool] | None,
-        ) -> ExcCodes | None:
-            table = RegisterTable.HOLDING if function_code in _HOLDING_CODES else RegisterTable.INPUT
-            t = self._tables.get(table)
-            if t is None or t.start != start_address:  # a stand-in table: the runtime refuses it anyway
-                return ExcCodes.ILLEGAL_ADDRESS
-            i = address - start_address
-            if set_values is not None:
-                values = [int(v) for v in set_values]
-                old = t.regs[i : i + len(values)]
-                t.regs[i : i + len(values)] = values
-                for hook in self._write_hooks:
-                    if (code := hook(table, address, values)) is not None:
-                        t.regs[i : i + len(values)] = old
-                        return ExcCodes(code)
-            n = max(count, len(set_values) if set_values is not None else 0)
-            current[i : i + n] = t.regs[i : i + n]
+    def client_read(self, table: RegisterTable, address: int, count: int) -> list[int] | None:
+        """What a Modbus client reads: the registers, None when the range is outside the table (the
+        server answers 0x02, illegal data address). Gaps between defined registers read as 0."""
+        t = self._tables.get(table)
+        if t is None or address < t.start or address + count > t.end:
             return None
+        i = address - t.start
+        return t.regs[i : i + count]
 
-        return action
+    def client_write(self, address: int, values: list[int]) -> int | None:
+        """A Modbus client's write to holding registers: None when accepted, else the exception code
+        (0x02 for a register that is not there or not writable; a hook's own code when the plant refuses
+        the value, the image then unchanged)."""
+        t = self._tables.get(RegisterTable.HOLDING)
+        if t is None or address < t.start or address + len(values) > t.end:
+            return ILLEGAL_ADDRESS
+        i = address - t.start
+        if not all(t.writable[i : i + len(values)]):
+            return ILLEGAL_ADDRESS
+        old = t.regs[i : i + len(values)]
+        t.regs[i : i + len(values)] = values
+        for hook in self._write_hooks:
+            if (code := hook(RegisterTable.HOLDING, address, values)) is not None:
+                t.regs[i : i + len(values)] = old
+                return code
+        return None

@@ -1,4 +1,4 @@
-"""The software plant: Modbus TCP servers for the PV meters, the grid meters and the battery inverters,
+"""The software plant: Modbus servers for the PV meters, the grid meters and the battery inverters,
 backed by the VRFB model and a replay of the PV and load profiles, with fault injection.
 
 It serves the devices of `config.devices`, one or several per role: every meter behind the meters'
@@ -68,7 +68,7 @@ from simulator.plant.inverter_commands import (
     SunSpecControls,
 )
 from simulator.plant.physics import GridShare, Physics, PhysicsError, ReplayedProfiles, Snapshot, UnitSpec
-from simulator.plant.server import PlantModbusServer
+from simulator.plant.server import Framing, PlantModbusServer
 from simulator.plant.truth import TruthLog, TruthLogError
 
 log = logging.getLogger(__name__)
@@ -92,14 +92,16 @@ class ServedDevice:
     port: int
     device_id: int
     map: str
+    framing: Framing = Framing.TCP
 
     def describe(self) -> str:
         where = f"{self.host}:{self.port}"
-        return f"{self.name:<10}  modbus-tcp {where}  device id {self.device_id}  map {self.map}"
+        kind = "modbus-tcp" if self.framing is Framing.TCP else "modbus-rtu-over-tcp"
+        return f"{self.name:<10}  {kind} {where}  device id {self.device_id}  map {self.map}"
 
     def to_json(self) -> dict[str, Any]:
         return {"name": self.name, "host": self.host, "port": self.port, "device_id": self.device_id,
-                "map": self.map}  # fmt: skip
+                "map": self.map, "framing": self.framing.value}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -241,6 +243,7 @@ class Plant:
             raise PlantError(str(exc)) from exc
         self._servers: list[PlantModbusServer] = []
         self._server_ports: list[int] = []  # the port each server is asked to bind (0: a free one)
+        self._server_framing: list[Framing] = []  # and the framing it speaks
         self._unit_controls: list[tuple[InverterControls, DeviceRegisters]] = []
         self._devices = self._build_devices()
         self._control: ControlServer | None = None
@@ -309,6 +312,11 @@ class Plant:
         gateway_ids: dict[int, str] = {}
         meters = [(m, "pv_meter", i) for i, m in enumerate(devs.meters("pv_meter"))]
         meters += [(m, "grid_meter", i) for i, m in enumerate(devs.meters("grid_meter"))]
+        framings = {str(m.name): _framing(m) for m, _, _ in meters}
+        if len(set(framings.values())) > 1:
+            listed = ", ".join(f"{n} {f.value}" for n, f in framings.items())
+            raise PlantError(f"the plant serves every meter on one gateway, in one framing; got {listed}")
+        self._server_framing = [next(iter(framings.values()))]
         pv_shares = self._pv_shares()
         for unit, role, index in meters:
             name = _served_name(str(unit.name))
@@ -331,6 +339,7 @@ class Plant:
                 first = len(self._server_ports) == 1
                 want = self._want_ports[1]
                 self._server_ports.append(want if first or want == 0 else inv.port)
+                self._server_framing.append(_framing(inv))
             server = links[link]
             other = ids.setdefault((server, inv.device_id), name)
             if other != name:
@@ -423,10 +432,11 @@ class Plant:
             for k, port in enumerate(self._server_ports):
                 devices = [d for d in self._devices.values() if d.server == k]
                 server = PlantModbusServer(
-                    [d.regs.image.sim_device(d.regs.device_id) for d in devices],
+                    {d.regs.device_id: d.regs.image for d in devices},
                     self.host,
                     port,
                     self._fault_lookup(devices),
+                    self._server_framing[k],
                 )
                 try:
                     await server.start()
@@ -517,7 +527,8 @@ class Plant:
 
     def served(self) -> list[ServedDevice]:
         ports = [s.port for s in self._servers] if self._servers else self._server_ports
-        return [ServedDevice(d.name, self.host, ports[d.server], d.regs.device_id, d.regs.map.device)
+        return [ServedDevice(d.name, self.host, ports[d.server], d.regs.device_id, d.regs.map.device,
+                             self._server_framing[d.server])
                 for d in self._devices.values()]  # fmt: skip
 
     def describe(self) -> list[str]:
@@ -761,6 +772,12 @@ def _link(endpoint: DeviceEndpoint) -> tuple[object, ...]:
     if endpoint.transport == "rtu":
         return ("rtu", endpoint.serial_port)
     return (endpoint.transport, endpoint.host.lower(), endpoint.port)
+
+
+def _framing(endpoint: DeviceEndpoint) -> Framing:
+    """The framing the plant serves an endpoint in: RTU for `rtu-over-tcp`, Modbus TCP otherwise (a serial
+    line, `rtu`, is served as Modbus TCP: the plant has no serial port)."""
+    return Framing.RTU if endpoint.transport == "rtu-over-tcp" else Framing.TCP
 
 
 def _served_name(name: str) -> str:
