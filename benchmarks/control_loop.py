@@ -1,6 +1,6 @@
 """Benchmark: the daemon's control loop against the software plant over Modbus TCP on loopback.
 
-The plant (`vrfb-ems plant --clock realtime`) and the daemon (`vrfb-ems run --clock system --max-cycles N`)
+The plant (`vrfb-ems plant --clock realtime`) and the daemon (`vrfb-ems run --clock realtime --max-cycles N`)
 run as separate processes, as in production, once at the 2 s period and once at 0.1 s. Prints one JSON
 line per period:
 
@@ -325,7 +325,7 @@ def run_period(
         with plant_process(plant_doc, out, plant_args, plant_log) as (plant, ports):
             doc = run_config(base, spec, ipma.base_url, ports)
             doc["setpoints"]["control_period_s"] = period_s
-            clock = ["--clock", "system"]
+            clock = ["--clock", "realtime"]
             run_start = None
             seeded = 0
             if with_page:

@@ -4,7 +4,7 @@ its size, what it imports, and the control loop run from it against the software
 1. a venv in a temporary folder, `pip install -c deploy/requirements.lock .` (the package index);
 2. its size (every file, as `du` counts them) and whether numba, llvmlite, pandas, pvlib, pyarrow,
    matplotlib or scipy is installed;
-3. `vrfb-ems run --clock system` from that venv against `vrfb-ems plant` (this environment) over Modbus
+3. `vrfb-ems run --clock realtime` from that venv against `vrfb-ems plant` (this environment) over Modbus
    TCP on loopback for `--cycles` cycles at `--period` s (benchmarks/control_loop.py's harness): its RSS
    at the end and its cycle figures.
 

@@ -25,11 +25,11 @@ def register(sub: Any) -> None:
     p.add_argument("--config", metavar="FILE", help="site configuration YAML (default: embedded defaults)")
     p.add_argument(
         "--clock",
-        type=cliargs.clock(ClockKind.SYSTEM, ClockKind.ACCELERATED, ClockKind.STEPPED),
-        default="system",
-        metavar="system|stepped|accelerated:N",
-        help="system: the system clock (production); stepped: the software plant sets the pace (POST /tick); "
-        "accelerated:N: N times real time from --start (default: system)",
+        type=cliargs.clock(ClockKind.REALTIME, ClockKind.ACCELERATED, ClockKind.STEPPED),
+        default="realtime",
+        metavar="realtime|stepped|accelerated:N",
+        help="realtime: the system clock (production; 'system' is taken too); stepped: the software plant sets the pace (POST /tick); "
+        "accelerated:N: N times real time from --start (default: realtime)",
     )
     p.add_argument(
         "--start",

@@ -212,14 +212,15 @@ def night_calendar(
 
 
 class ClockKind(enum.StrEnum):
-    SYSTEM = "system"  # the daemon on the machine's own clock (production)
-    REALTIME = "realtime"  # the plant: plant time = wall time elapsed since its start
+    REALTIME = "realtime"  # the wall clock: the daemon on the machine's own clock (production), the plant
+    # with plant time = wall time elapsed since its start
     ACCELERATED = "accelerated"  # N x wall time elapsed since a given instant
     STEPPED = "stepped"  # time moves only on a tick of the plant, one control period each
 
 
 ACCELERATION_MIN, ACCELERATION_MAX = 1e-3, 1e6  # beyond: time that stands still or overflows
-_ALIASES = {"plant-stepped": ClockKind.STEPPED}  # the daemon's earlier word for its stepped clock
+# the daemon's earlier words for its stepped and its wall clock (one name each in every command now)
+_ALIASES = {"plant-stepped": ClockKind.STEPPED, "system": ClockKind.REALTIME}
 
 
 class ClockSpecError(ValueError):
@@ -228,10 +229,10 @@ class ClockSpecError(ValueError):
 
 @dataclass(frozen=True)
 class ClockSpec:
-    """How time advances: ``system``, ``realtime``, ``accelerated:N`` or ``stepped``."""
+    """How time advances: ``realtime``, ``accelerated:N`` or ``stepped``."""
 
-    kind: ClockKind = ClockKind.SYSTEM
-    factor: float = 1.0  # seconds of time per wall second (accelerated); 1 for system and realtime
+    kind: ClockKind = ClockKind.REALTIME
+    factor: float = 1.0  # seconds of time per wall second (accelerated); 1 for realtime
 
     @classmethod
     def parse(cls, text: str | ClockSpec, allowed: Iterable[ClockKind] = tuple(ClockKind)) -> ClockSpec:

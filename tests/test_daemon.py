@@ -536,7 +536,7 @@ async def test_a_live_edit_of_the_decision_time_moves_the_daily_job_on_the_syste
                      control_port=0) as plant:  # fmt: skip
         doc = config_doc(plant, tmp_path / "data", ipma.base_url, strategy="scm-rr-wf")
         cfg = write_yaml(tmp_path / "site.yaml", doc)
-        async with daemon(cfg, tmp_path / "daemon.log", clock="system") as d:
+        async with daemon(cfg, tmp_path / "daemon.log", clock="realtime") as d:
             await wait_for("the daily job", lambda: bool(d.events("forecast.scheduled")), d)
             first = d.events("forecast.scheduled")[0]
             assert first["decision_time"] == "01:30"

@@ -90,13 +90,15 @@ def test_the_cores_night_index_is_the_vocabularys(t: float, decision: dt.time) -
 
 
 def test_clock_specs_one_vocabulary() -> None:
-    daemon = (tu.ClockKind.SYSTEM, tu.ClockKind.ACCELERATED, tu.ClockKind.STEPPED)
+    daemon = (tu.ClockKind.REALTIME, tu.ClockKind.ACCELERATED, tu.ClockKind.STEPPED)
     assert tu.ClockSpec.parse("stepped", daemon).stepped
     assert tu.ClockSpec.parse("plant-stepped", daemon).stepped  # the daemon's earlier word
     assert tu.ClockSpec.parse("accelerated:100", daemon).factor == 100.0
     assert str(tu.ClockSpec.parse(" Accelerated:2.5 ")) == "accelerated:2.5"
-    with pytest.raises(tu.ClockSpecError, match="not one of system, accelerated:N, stepped"):
-        tu.ClockSpec.parse("realtime", daemon)
+    assert tu.ClockSpec.parse("system", daemon).kind is tu.ClockKind.REALTIME  # its earlier word
+    assert str(tu.ClockSpec.parse("realtime", daemon)) == "realtime"
+    with pytest.raises(tu.ClockSpecError, match="not one of accelerated:N, stepped"):
+        tu.ClockSpec.parse("realtime", daemon[1:])
     for bad in ("accelerated", "accelerated:0", "accelerated:inf", "stepped:3", "fast"):
         with pytest.raises(tu.ClockSpecError):
             tu.ClockSpec.parse(bad)

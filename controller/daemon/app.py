@@ -12,7 +12,7 @@ telemetry, close everything, send STOPPING=1, exit 0. SIGHUP: re-read the config
 `--shadow` puts a `ShadowInverter` (controller/daemon/shadow.py) between the loop's last guard and the
 inverter: the same run, but no write ever reaches the device; telemetry marks its rows `shadow`.
 
-The clock is the system clock in production; `--clock stepped` lets the software plant set the pace
+The clock is the system clock in production (`--clock realtime`, as for the plant); `--clock stepped` lets the software plant set the pace
 (deterministic hardware-in-the-loop runs) and `--clock accelerated:N` runs time N times faster.
 """
 
@@ -57,14 +57,14 @@ STOP_DEADLINE_S = 25.0  # the process ends this long after a stop request at the
 STOP_TASKS_TIMEOUT_S = 2.0
 
 
-DAEMON_CLOCKS = (ClockKind.SYSTEM, ClockKind.ACCELERATED, ClockKind.STEPPED)
+DAEMON_CLOCKS = (ClockKind.REALTIME, ClockKind.ACCELERATED, ClockKind.STEPPED)
 
 
 @dataclass(frozen=True)
 class RunOptions:
     """How this run is driven: which clock, and when to stop on its own (tests, HIL, demo)."""
 
-    clock: str = "system"  # system | stepped (the plant's ticks) | accelerated:N
+    clock: str = "realtime"  # realtime (the system clock) | stepped (the plant's ticks) | accelerated:N
     origin_utc: float | None = None  # accelerated: the instant the clock starts at (default: now)
     max_cycles: int | None = None
     until_utc: float | None = None  # stop at the first cycle at or after this instant
@@ -72,8 +72,8 @@ class RunOptions:
 
 
 def parse_clock(spec: str) -> ClockSpec:
-    """The daemon's `--clock`: ``system``, ``stepped`` (the software plant's ticks; ``plant-stepped`` is
-    accepted too) or ``accelerated:N``."""
+    """The daemon's `--clock`: ``realtime`` (the system clock; ``system`` is accepted too), ``stepped``
+    (the software plant's ticks; ``plant-stepped`` is accepted too) or ``accelerated:N``."""
     try:
         return ClockSpec.parse(spec, DAEMON_CLOCKS)
     except ClockSpecError as exc:
@@ -493,7 +493,7 @@ class Daemon:
 
 def run_daemon(
     config_path: str | None,
-    clock: str = "system",
+    clock: str = "realtime",
     *,
     start: str | None = None,
     max_cycles: int | None = None,
