@@ -34,19 +34,44 @@ def version() -> str:
         return "unknown (not installed)"
 
 
+class _Version(argparse.Action):
+    """`--version`: the project's version, its key dependencies', and a warning line (on stderr) when an
+    installed version differs from the lock the environment was made from. Exit 0."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS, **kw: object) -> None:
+        what = "the versions of vrfb-ems and its key dependencies, against the lock"
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=what)
+
+    def __call__(self, parser: argparse.ArgumentParser, *args: object) -> None:
+        print_versions()
+        parser.exit(0)
+
+
+def print_versions() -> str | None:
+    """Print the versions; the drift warning (also printed), None when there is none."""
+    from controller import versions
+
+    found = versions.report()
+    print("\n".join(found.lines()), flush=True)
+    warning = found.warning()
+    if warning is not None:
+        print(warning, file=sys.stderr, flush=True)
+    return warning
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(
         prog="vrfb-ems",
         description="Energy management for PV + vanadium redox flow battery: SCM, ramp-rate control, "
         "forecast night charging.",
     )
-    parser.add_argument("--version", action="version", version=f"vrfb-ems {version()}")
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     commands.register(sub)
     for entry in sorted(metadata.entry_points(group=ENTRY_POINTS), key=lambda e: e.name):
         entry.load()(sub)
     for command in sub.choices.values():  # `vrfb-ems COMMAND --version` too
-        command.add_argument("--version", action="version", version=f"vrfb-ems {version()}")
+        command.add_argument("--version", action=_Version)
     return parser
 
 

@@ -28,8 +28,8 @@ def register(sub: Any) -> None:
         type=cliargs.clock(ClockKind.REALTIME, ClockKind.ACCELERATED, ClockKind.STEPPED),
         default="realtime",
         metavar="realtime|stepped|accelerated:N",
-        help="realtime: the system clock (production; 'system' is taken too); stepped: the software plant sets the pace (POST /tick); "
-        "accelerated:N: N times real time from --start (default: realtime)",
+        help="realtime: the system clock (production; 'system' is taken too); stepped: the software plant "
+        "sets the pace (POST /tick); accelerated:N: N times real time from --start (default: realtime)",
     )
     p.add_argument(
         "--start",
@@ -60,6 +60,13 @@ def register(sub: Any) -> None:
         help="never write to the inverter: the commands it would send are logged and in telemetry",
     )
     p.set_defaults(handler=run)
+
+    p = sub.add_parser(
+        "doctor",
+        help="the versions of vrfb-ems and its key dependencies; exit 1 when an installed version differs "
+        "from the lock this environment was made from",
+    )
+    p.set_defaults(handler=doctor)
 
     p = sub.add_parser("check-config", help="validate a configuration file without running")
     p.add_argument("file", metavar="FILE", help="the site configuration YAML to check")
@@ -314,3 +321,9 @@ def _first_error(exc: ValueError) -> str:
         first = errors()[0]
         return str(first.get("msg", exc))
     return str(exc)
+
+
+def doctor(args: argparse.Namespace) -> int:
+    from controller.cli import print_versions
+
+    return 0 if print_versions() is None else 1

@@ -224,6 +224,8 @@ build_env() {
     run "${pip[@]}" install --quiet "${PIP_FROM[@]}" --no-deps --requirement "$LOCK" || return 1
     run "${pip[@]}" install --quiet "${PIP_FROM[@]}" --no-deps --no-build-isolation "$SOURCE" || return 1
     run "${pip[@]}" check || return 1
+    # the lock it was made from, kept in it: `vrfb-ems doctor` compares what is installed with it
+    run install -m 0644 "$LOCK" "$NEW/vrfb-ems.lock" || return 1
     # every module the daemon loads, on the example configuration
     run "$NEW/bin/vrfb-ems" check-config "$SOURCE/config/site.yaml" || return 1
 }

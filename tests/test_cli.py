@@ -424,7 +424,7 @@ def test_every_option_of_every_command_says_what_it_does_its_default_and_its_val
             if not text.strip():
                 missing.append(f"{where}: no help")
                 continue
-            takes_value = action.option_strings and not isinstance(action, argparse._StoreTrueAction)
+            takes_value = action.option_strings and action.nargs != 0
             if takes_value and not action.required and "default" not in text:
                 missing.append(f"{where}: no default said")
             default = action.default
@@ -444,7 +444,9 @@ def test_version_answers_everywhere(command: str, capsys: pytest.CaptureFixture[
 
     assert main([command, "--version"]) == 0
     assert main(["--version"]) == 0
-    assert capsys.readouterr().out.splitlines() == [f"vrfb-ems {version()}"] * 2
+    lines = capsys.readouterr().out.splitlines()
+    first = [n for n, line in enumerate(lines) if line.startswith(f"vrfb-ems {version()} (Python ")]
+    assert len(first) == 2 and lines[first[0] : first[1]] == lines[first[1] :]  # the same report twice
 
 
 @pytest.mark.slow

@@ -67,7 +67,9 @@ def requirements(*extras: str) -> list[Requirement]:
     import tomllib
 
     data = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))
-    out = [Requirement(t) for t in [*data["project"]["dependencies"], *data["build-system"]["requires"], "pip"]]
+    out = [
+        Requirement(t) for t in [*data["project"]["dependencies"], *data["build-system"]["requires"], "pip"]
+    ]
     todo, seen = list(extras), set()
     while todo:
         extra = todo.pop()
@@ -127,7 +129,9 @@ def test_the_digest_follows_the_dependencies_and_not_their_layout(tmp_path: Path
     assert digest('"numpy>=2.1", "pydantic>=2.7"') != base  # a bound moved
     assert digest('"numpy>=2.0", "pydantic>=2.7"', build='"setuptools>=80"') != base
     assert digest('"numpy>=2.0", "pydantic>=2.7"', python=">=3.12") != base
-    assert digest('"numpy>=2.0", "pydantic>=2.7"', sim='"pandas", "pvlib"') != base  # the dev lock holds extras
+    assert (
+        digest('"numpy>=2.0", "pydantic>=2.7"', sim='"pandas", "pvlib"') != base
+    )  # the dev lock holds extras
     assert digest('"numpy>=2.0", "pydantic>=2.7"', sim='"pvlib",   "pandas"') == digest(
         '"numpy>=2.0", "pydantic>=2.7"', sim='"pandas", "pvlib"'
     )
@@ -141,7 +145,10 @@ def test_a_lock_that_cannot_be_used_is_refused_in_one_line(tmp_path: Path) -> No
         "stale": (good.replace(digest, "0" * 64), "is stale"),
         "no digest": (good.replace(f"# pyproject digest: sha256:{digest}", "#"), "has no digest line"),
         "bad line": (good + "numpy>=2\n", "line 27 is not name==version"),
-        "no pip": ("\n".join(x for x in good.splitlines() if not x.startswith("pip==")) + "\n", "pins no pip"),
+        "no pip": (
+            "\n".join(x for x in good.splitlines() if not x.startswith("pip==")) + "\n",
+            "pins no pip",
+        ),
         "missing": (None, "is missing"),
     }
     for name, (text, expected) in cases.items():
@@ -238,6 +245,7 @@ def test_a_dry_run_shows_the_locked_install_and_makes_nothing(tmp_path: Path) ->
     assert f"--no-deps --requirement {LOCK}" in out  # exactly the lock, nothing resolved
     assert f"--no-deps --no-build-isolation {REPO}" in out  # the package, with the locked setuptools
     assert "-m pip --disable-pip-version-check --no-input check" in out
+    assert f"install -m 0644 {LOCK} {prefix}/envs/" in out  # the lock kept in the environment (doctor)
     assert f"mv -Tf {prefix}/venv.new {prefix}/venv" in out
     assert f"with /opt/vrfb-ems replaced by {prefix}" in out  # the unit's ExecStart follows the prefix
     assert out.rstrip().endswith("dry run: nothing was changed")

@@ -12,8 +12,9 @@ telemetry, close everything, send STOPPING=1, exit 0. SIGHUP: re-read the config
 `--shadow` puts a `ShadowInverter` (controller/daemon/shadow.py) between the loop's last guard and the
 inverter: the same run, but no write ever reaches the device; telemetry marks its rows `shadow`.
 
-The clock is the system clock in production (`--clock realtime`, as for the plant); `--clock stepped` lets the software plant set the pace
-(deterministic hardware-in-the-loop runs) and `--clock accelerated:N` runs time N times faster.
+The clock is the system clock in production (`--clock realtime`, as for the plant); `--clock stepped`
+lets the software plant set the pace (deterministic hardware-in-the-loop runs) and `--clock accelerated:N`
+runs time N times faster.
 """
 
 from __future__ import annotations
