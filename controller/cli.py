@@ -43,20 +43,10 @@ class _Version(argparse.Action):
         super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=what)
 
     def __call__(self, parser: argparse.ArgumentParser, *args: object) -> None:
+        from controller.versions import print_versions
+
         print_versions()
         parser.exit(0)
-
-
-def print_versions() -> str | None:
-    """Print the versions; the drift warning (also printed), None when there is none."""
-    from controller import versions
-
-    found = versions.report()
-    print("\n".join(found.lines()), flush=True)
-    warning = found.warning()
-    if warning is not None:
-        print(warning, file=sys.stderr, flush=True)
-    return warning
 
 
 def build_parser() -> argparse.ArgumentParser:

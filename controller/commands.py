@@ -256,7 +256,7 @@ def forecast(args: argparse.Namespace) -> int:
 def kpi(args: argparse.Namespace) -> int:
     """The KPIs as one JSON line on stdout, the table on stderr."""
     from controller.daemon.telemetry import TelemetryError, check_telemetry, read_cycles
-    from controller.telemetry_kpis import KPI_COLUMNS, format_kpis, telemetry_kpis
+    from controller.telemetry_kpis import KPI_COLUMNS, format_kpis, no_usable_rows, telemetry_kpis
     from controller.timeutil import parse_instant
 
     start = None if not args.from_iso else parse_instant(args.from_iso, "--from").timestamp()
@@ -273,6 +273,9 @@ def kpi(args: argparse.Namespace) -> int:
         raise UserError(f"{args.db}: no cycles{window}")
     with as_user_error(ValueError):
         result = telemetry_kpis(data, meta)
+    empty = no_usable_rows(result, str(args.db))
+    if empty is not None:
+        raise UserError(empty)
     result["meta"]["db"] = str(args.db)
     print(format_kpis(result, str(args.db)), file=sys.stderr)
     print(json.dumps(result, allow_nan=False, ensure_ascii=False, separators=(",", ":")))
@@ -312,7 +315,28 @@ def status(args: argparse.Namespace) -> int:
         print(format_status(url, state))
     if shown is not None:
         print(json.dumps(shown.doc, indent=2, ensure_ascii=False))
+    other = _another_daemon(state.doc, args.config, asked_url=args.url is not None)
+    if other is not None:
+        print(f"vrfb-ems status: {other}", file=sys.stderr)
+        return 1
     return 0 if state.healthy else 1
+
+
+def _another_daemon(doc: dict[str, Any], config_path: str | None, *, asked_url: bool) -> str | None:
+    """Why the daemon that answered is not the one `--config` names (None when it is, or cannot be
+    told): its endpoint came from that file, but another instance holds the port."""
+    if asked_url or "pid" not in doc:
+        return None
+    from pathlib import Path
+
+    runs = doc.get("config_path")
+    given = None if config_path is None else str(Path(config_path).resolve())
+    if runs == given:
+        return None
+    return (
+        f"the daemon that answered (PID {doc.get('pid')}) runs {runs or 'the embedded defaults'}, "
+        f"not {given or 'the embedded defaults'}: another instance holds this endpoint"
+    )
 
 
 def _first_error(exc: ValueError) -> str:
@@ -324,6 +348,6 @@ def _first_error(exc: ValueError) -> str:
 
 
 def doctor(args: argparse.Namespace) -> int:
-    from controller.cli import print_versions
+    from controller.versions import print_versions
 
     return 0 if print_versions() is None else 1

@@ -122,6 +122,18 @@ def _available(data: Mapping[str, npt.NDArray[Any]], column: str, limit_w: float
     return np.where(np.isfinite(a), a, np.inf if limit_w is None else limit_w)
 
 
+def no_usable_rows(result: Mapping[str, Any], db: str) -> str | None:
+    """Why KPIs over `result` (`telemetry_kpis`) would say nothing: none of its rows has every measured
+    power the energies need. None when some row has."""
+    if int((result.get("energy_wh") or {}).get("steps") or 0) > 0:
+        return None
+    rows = int((result.get("meta") or {}).get("rows") or 0)
+    return (
+        f"{db}: none of the {rows} cycles in the window has the measured powers the KPIs need (PV, load, "
+        "grid and battery): the daemon was in fallback, or its devices did not answer"
+    )
+
+
 def telemetry_kpis(
     data: Mapping[str, npt.NDArray[Any]],
     meta: Mapping[str, str],

@@ -117,3 +117,13 @@ def _version(name: str) -> str | None:
         return metadata.version(name)
     except metadata.PackageNotFoundError:
         return None
+
+
+def print_versions() -> str | None:
+    """Print the report; the drift warning (printed on stderr too), None when there is none."""
+    found = report()
+    print("\n".join(found.lines()), flush=True)
+    warning = found.warning()
+    if warning is not None:
+        print(warning, file=sys.stderr, flush=True)
+    return warning

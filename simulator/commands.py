@@ -620,9 +620,24 @@ def hil(args: argparse.Namespace) -> int:
     spec = _hil_spec(args, live=False)
     with as_user_error(HilError, ConfigError):
         result = run_hil(spec)
-    print(format_result(result))
-    print(f"outputs in {spec.out}/: telemetry.sqlite, kpis.json, kpis-sim.json, hil_vs_sim.json")
-    return 0
+    if "stopped_early" not in result:
+        print(format_result(result))
+        print(f"outputs in {spec.out}/: telemetry.sqlite, kpis.json, kpis-sim.json, hil_vs_sim.json")
+    return _verdict("hil", result)
+
+
+def _verdict(command: str, result: dict[str, Any]) -> int:
+    """The run's verdict as its last line: PASS (exit 0), or FAIL and why, on stderr (exit 1)."""
+    import sys
+
+    from simulator.hil import format_verdict
+
+    line = format_verdict(result["verdict"])
+    if result["verdict"]["pass"]:
+        print(line, flush=True)
+        return 0
+    print(f"vrfb-ems {command}: {line}", file=sys.stderr, flush=True)
+    return 1
 
 
 def demo(args: argparse.Namespace) -> int:
@@ -639,9 +654,10 @@ def demo(args: argparse.Namespace) -> int:
     )
     with as_user_error(HilError, ConfigError):
         result = run_hil(spec)
-    kpis = json.loads((spec.out / "kpis.json").read_text(encoding="utf-8"))[spec.strategy.value]
-    print(format_kpis(kpis, str(spec.out / "telemetry.sqlite")))
-    print()
-    print(format_result(result))
-    print(f"outputs in {spec.out}/")
-    return 0
+    if "stopped_early" not in result:
+        kpis = json.loads((spec.out / "kpis.json").read_text(encoding="utf-8"))[spec.strategy.value]
+        print(format_kpis(kpis, str(spec.out / "telemetry.sqlite")))
+        print()
+        print(format_result(result))
+        print(f"outputs in {spec.out}/")
+    return _verdict("demo", result)

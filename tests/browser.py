@@ -41,6 +41,25 @@ class BrowserError(RuntimeError):
     """The browser died, did not answer in time, or a page script threw."""
 
 
+PROBE_TIMEOUT_S = 20.0
+
+
+def browser_unusable(binary: str | None) -> str | None:
+    """Why no test can drive `binary` (None when one can): not installed, or a binary that does not start
+    and answer the DevTools protocol within `PROBE_TIMEOUT_S` (a stub, a snap wrapper, a broken install)."""
+    if binary is None:
+        return (
+            "no headless Chromium here: apt-get install chromium-headless-shell (Debian), or set "
+            "VRFB_EMS_CHROMIUM to a Chromium binary"
+        )
+    try:
+        with Browser(binary) as browser:
+            browser.call("Browser.getVersion", session=False, timeout_s=PROBE_TIMEOUT_S)
+    except (BrowserError, OSError) as exc:
+        return f"{binary} does not answer as a headless Chromium within {PROBE_TIMEOUT_S:g} s: {exc}"[:300]
+    return None
+
+
 class Browser:
     """One headless browser with one page (a tab), driven over the DevTools protocol."""
 

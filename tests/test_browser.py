@@ -26,7 +26,7 @@ import pytest
 
 from config import Config
 from simulator.plant import Plant
-from tests.browser import Browser, BrowserError, find_chromium
+from tests.browser import Browser, BrowserError, browser_unusable, find_chromium
 from tests.ipma_server import IpmaServer
 from tests.ports import listening_socket
 from tests.test_daemon import config_doc, daemon, ipma_document, wait_for, write_yaml
@@ -40,11 +40,15 @@ START = dt.datetime(
 HOURS = 0.75
 
 CHROMIUM = find_chromium()
-needs_chromium = pytest.mark.skipif(
-    CHROMIUM is None,
-    reason="no headless Chromium here: apt-get install chromium-headless-shell (Debian), or set "
-    "VRFB_EMS_CHROMIUM to a Chromium binary",
-)
+
+
+@pytest.fixture(scope="module")
+def chromium() -> str:
+    """The browser, once it has started and answered (else the test is skipped, saying why)."""
+    why = browser_unusable(CHROMIUM)
+    if why is not None or CHROMIUM is None:
+        pytest.skip(why or "no browser")
+    return CHROMIUM
 
 
 @dataclass
@@ -145,8 +149,9 @@ def _browse(port: int, screenshot: Path) -> tuple[Seen, Seen]:
     return first, second
 
 
-@needs_chromium
-async def test_the_live_page_in_chromium_shows_the_plants_state_and_todays_curves(tmp_path: Path) -> None:
+async def test_the_live_page_in_chromium_shows_the_plants_state_and_todays_curves(
+    tmp_path: Path, chromium: str
+) -> None:
     shot = tmp_path / "live-page.png"
     first, second = await check_page(tmp_path, START, HOURS, shot)
     assert second.t_utc > first.t_utc, "the page updates by itself"

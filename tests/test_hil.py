@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -45,6 +46,7 @@ def test_stepped_half_hour_matches_the_simulation(tmp_path: Path) -> None:
     assert abs(result["crr_hil"] - result["crr_sim"]) <= 0.03
     assert result["faults"] == {}, "a steady, healthy plant shows no fault"
     assert result["energy_counters_max_rel_diff"] < 0.005, "the counters' kWh are the telemetry's"
+    assert result["fallback_cycles"] == 0 and result["verdict"] == {"pass": True, "problems": []}
 
     rows = read_cycles(out / "telemetry.sqlite")
     assert len(rows["t_utc"]) == 900
@@ -78,6 +80,8 @@ def test_hil_command_writes_the_run_folder(tmp_path: Path) -> None:
 
     assert proc.returncode == 0, proc.stderr
     assert "180 cycles, 180 telemetry rows, 0 overruns" in proc.stdout
+    assert proc.stdout.rstrip().splitlines()[-1] == "verdict: PASS"
+    assert "None" not in proc.stdout
     for name in ("telemetry.sqlite", "kpis.json", "hil_vs_sim.json"):
         assert (out / name).is_file(), name
     result = json.loads((out / "hil_vs_sim.json").read_text(encoding="utf-8"))
@@ -130,3 +134,64 @@ def test_a_night_charge_to_its_target_is_logged_and_the_energy_counters_match_th
     assert result["energy_counters_max_rel_diff"] < 0.005
     counters, telemetry = result["energy_counters_kwh"], result["energy_telemetry_kwh"]
     assert counters["battery_charge"] == pytest.approx(telemetry["battery_charge"], rel=0.005)
+
+
+def test_a_run_whose_device_never_answers_fails_in_one_line(tmp_path: Path) -> None:
+    """The inverter silent from the first cycle to the last: the daemon stays in fallback, the run exits 1
+    with its verdict (before: exit 0 and `mean abs error None pp`)."""
+    out = tmp_path / "silent"
+    proc = subprocess.run(
+        [sys.executable, "-m", "controller.cli", "hil", "--hours", "0.02", "--fault-at", "0:inverter:silent",
+         "--out", str(out)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert re.match(
+        r"vrfb-ems hil: verdict: FAIL: the daemon was out of fallback for only [0-4] of 36 cycles "
+        r"\(faults inverter",
+        lines[0],
+    ), lines[0]
+    assert "None" not in proc.stdout
+    assert json.loads((out / "hil_vs_sim.json").read_text(encoding="utf-8"))["verdict"]["pass"] is False
+
+
+def test_a_plant_faulted_for_the_whole_run_stops_it_early_with_a_failed_verdict(tmp_path: Path) -> None:
+    """Every device silent from before the daemon's first cycle (a fault nobody scheduled): the run stops
+    once the daemon has not left fallback for 30 s, rather than wait out a day of timeouts."""
+    import threading
+    import time
+    import urllib.request
+
+    out = tmp_path / "dead"
+    faulted = threading.Event()
+
+    def fault_everything() -> None:
+        ports = out / "plant-ports.json"
+        for _ in range(1200):
+            if ports.is_file():
+                try:
+                    control = json.loads(ports.read_text(encoding="utf-8"))["control"]
+                except (ValueError, KeyError):
+                    continue
+                body = json.dumps({"device": "all", "kind": "silent"}).encode()
+                request = urllib.request.Request(
+                    f"http://127.0.0.1:{control}/fault", data=body, method="POST"
+                )
+                with urllib.request.urlopen(request, timeout=10):
+                    faulted.set()
+                return
+            time.sleep(0.05)
+
+    injector = threading.Thread(target=fault_everything, daemon=True)
+    injector.start()
+    t0 = time.monotonic()
+    result = run_hil(HilSpec(None, "stepped", Strategy.SCM_RR_WF, START, 24.0, out))
+    injector.join(timeout=5)
+    assert faulted.is_set()
+    assert time.monotonic() - t0 < 180, "stopped early, not after 43,200 cycles of timeouts"
+    assert result["verdict"]["pass"] is False
+    (problem,) = result["verdict"]["problems"]
+    assert problem.startswith("stopped after ") and "has not left fallback for 3" in problem
+    assert "pv-meter" in problem or "inverter" in problem

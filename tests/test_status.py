@@ -55,11 +55,22 @@ async def test_status_prints_the_state_in_force_of_the_running_daemon(
             await wait_for("a healthy endpoint", lambda: healthz(port) == 200 and plant.state.tick >= 10, d)
             res = await asyncio.to_thread(run_status, "--config", str(cfg))
             raw = await asyncio.to_thread(run_status, "--config", str(cfg), "--json", "--show-config")
+            other = tmp_path / "other-site.yaml"  # another site's file, on the same endpoint
+            other.write_text(cfg.read_text(encoding="utf-8"), encoding="utf-8")
+            wrong = await asyncio.to_thread(run_status, "--config", str(other))
+            pid = d.proc.pid
             soc = plant.state.soc
             assert await d.stop() == 0, d.log_text()
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()
-    assert lines[0].startswith(f"vrfb-ems 0.1.0 at http://127.0.0.1:{port}: ok")
+    assert lines[0].startswith(
+        f"vrfb-ems 0.1.0 at http://127.0.0.1:{port} (PID {pid}, config {cfg.resolve()}): ok"
+    )
+    assert wrong.returncode == 1, "the daemon that answered runs another configuration"
+    assert wrong.stderr.strip() == (
+        f"vrfb-ems status: the daemon that answered (PID {pid}) runs {cfg.resolve()}, not {other.resolve()}: "
+        "another instance holds this endpoint"
+    )
     assert "mode scm" in res.stdout and "devices: pv-meter up, grid-meter up, inverter up" in res.stdout
     state = json.loads(raw.stdout.splitlines()[0])
     assert raw.returncode == 0 and state["health"]["status"] == "ok"

@@ -547,3 +547,21 @@ def test_kpi_cli_refuses_bad_input_with_one_line(tmp_path: Path) -> None:
         assert message in done.stderr
         assert done.stdout == ""
         assert "Traceback" not in done.stderr
+
+
+def test_kpi_on_telemetry_without_a_usable_row_fails_in_one_line(tmp_path: Path) -> None:
+    """A day of fallback (every measurement missing): before, every KPI n/a and exit 0."""
+    path = tmp_path / "t.sqlite"
+    with TelemetryWriter(path) as writer:
+        for k in range(30):
+            writer.append(row(k, pv_w=None, load_w=None, grid_w=None, battery_w=None, soc=None,
+                              mode="fallback", reason="missing-pv", faults=("pv-meter",)))  # fmt: skip
+    done = kpi_cli("--db", str(path))
+    assert done.returncode == 2 and done.stdout == ""
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "none of the 30 cycles in the window has the measured powers" in lines[0]
+    report = subprocess.run([sys.executable, "-m", "controller.cli", "report", "--db", str(path), "--out",
+                             str(tmp_path / "report")], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert report.returncode == 2, report.stdout
+    lines = report.stderr.strip().splitlines()
+    assert len(lines) == 1 and "none of the 30 cycles" in lines[0] and "Traceback" not in report.stderr

@@ -270,7 +270,8 @@ class Daemon:
         health = Health(max_age_for_period(cfg.setpoints.control_period_s))
         metrics.bind_health(health)
         forecast = ForecastService(cfg, data_dir=self.data_dir, clock=self.utc_now)
-        page = make_page(cfg, writer.path, forecast, metrics, health)  # the live page at / of the endpoint
+        # the live page at / of the endpoint
+        page = make_page(cfg, writer.path, forecast, metrics, health, config_path=self.config_path)
         self._closers.append(page.close)
         server = start_metrics_server(cfg.observability, metrics, health, page.routes, _activated_socket())
         if server is not None:

@@ -21,7 +21,9 @@ from simulator.hil.compare import (
     Simulated,
     counts_agree,
     format_result,
+    format_verdict,
     hil_vs_sim,
+    verdict,
 )
 from simulator.hil.processes import (
     START_TIMEOUT_S,
@@ -49,6 +51,7 @@ __all__ = [
     "counts_agree",
     "evaluate_run",
     "format_result",
+    "format_verdict",
     "free_port",
     "hil_vs_sim",
     "ipma_daily_document",
@@ -56,6 +59,7 @@ __all__ = [
     "run_config",
     "run_hil",
     "run_process",
+    "verdict",
     "wait_for_plant",
     "wait_for_ports",
 ]

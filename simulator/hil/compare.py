@@ -16,6 +16,93 @@ from config import Config, Strategy
 HIL_RAMP_DEFINITIONS = ("paper", "interval-average")  # per 2 s sample, and on 60 s interval averages
 AGREE_REL, AGREE_ABS = 0.15, 5  # two violation counts agree within 15 % or 5 counts, the larger
 
+# The verdict of a run: what a run that did its job stays within.
+FALLBACK_MAX_CYCLES = 5  # cycles in fallback (before any scheduled fault) a run may have ...
+FALLBACK_MAX_SHARE = 0.01  # ... or this share of its cycles, the larger
+SOC_MAE_MAX_PP = 0.3  # the daemon's SOC register against the simulated one (a run without faults)
+ROWS_MIN_SHARE = 0.99  # telemetry rows against the cycles the run should have made
+
+
+def fallback_allowed(cycles: int) -> int:
+    """The fallback cycles a run of `cycles` may have and still pass."""
+    return max(FALLBACK_MAX_CYCLES, int(FALLBACK_MAX_SHARE * cycles))
+
+
+def verdict(r: dict[str, Any]) -> dict[str, Any]:
+    """Whether a run did its job, and each reason it did not, from its comparison `r` (hil_vs_sim)."""
+    problems: list[str] = []
+    rows, expected = int(r.get("telemetry_rows") or 0), int(r.get("expected_cycles") or 0)
+    faults_scheduled = bool(r.get("faults_at"))
+    if rows == 0:
+        problems.append("the daemon recorded no telemetry")
+    elif rows < ROWS_MIN_SHARE * expected:
+        problems.append(f"{rows} telemetry rows of the {expected} cycles the run should have made")
+    judged, fallback = int(r.get("cycles_judged") or 0), int(r.get("fallback_cycles_judged") or 0)
+    working = rows - int(r.get("fallback_cycles") or 0)
+    if rows and working < FALLBACK_MAX_CYCLES:
+        problems.append(
+            f"the daemon was out of fallback for only {working} of {rows} cycles ({_faults_text(r)})"
+        )
+    elif fallback > fallback_allowed(judged):
+        share = 100.0 * fallback / max(judged, 1)
+        where = " before the first scheduled fault" if faults_scheduled else ""
+        problems.append(
+            f"the daemon was in fallback for {fallback} of {judged} cycles{where} ({share:.1f} %; at most "
+            f"{fallback_allowed(judged)} pass): {_faults_text(r)}"
+        )
+    mae, readings = r.get("soc_mae_pp"), int(r.get("soc_readings") or 0)
+    if rows and (mae is None or readings < FALLBACK_MAX_CYCLES):
+        problems.append(f"the daemon read the SOC in only {readings} of {rows} cycles: nothing to compare")
+    elif mae is not None and not faults_scheduled and float(mae) > SOC_MAE_MAX_PP:
+        problems.append(
+            f"SOC mean abs error {float(mae):.3f} pp against the simulation, over {SOC_MAE_MAX_PP} pp"
+        )
+    return {"pass": not problems, "problems": problems}
+
+
+def _faults_text(r: dict[str, Any]) -> str:
+    return faults_text(r.get("fallback_faults") or {})
+
+
+def faults_text(seen: dict[str, int]) -> str:
+    """The faults recorded in the fallback cycles, the most frequent first."""
+    if not seen:
+        return "no device fault recorded"
+    top = sorted(seen.items(), key=lambda kv: -kv[1])[:4]
+    return "faults " + ", ".join(f"{name} x{n}" for name, n in top)
+
+
+def format_verdict(v: dict[str, Any]) -> str:
+    """One line: PASS, or FAIL and every reason."""
+    return "verdict: PASS" if v["pass"] else "verdict: FAIL: " + "; ".join(v["problems"])
+
+
+def fallback_counts(tel: dict[str, np.ndarray], judged_until_utc: float | None) -> dict[str, Any]:
+    """Cycles in fallback, all and before `judged_until_utc` (the first scheduled fault; None: all of
+    them), and the faults recorded in those cycles."""
+    mode = tel.get("mode")
+    t = tel["t_utc"]
+    if mode is None:
+        return {
+            "fallback_cycles": 0,
+            "cycles_judged": len(t),
+            "fallback_cycles_judged": 0,
+            "fallback_faults": {},
+        }
+    fallback = mode == "fallback"
+    judged = np.ones(len(t), dtype=np.bool_) if judged_until_utc is None else t < judged_until_utc
+    seen: dict[str, int] = {}
+    for text in tel.get("faults", np.empty(0, dtype=object))[fallback]:
+        for name in str(text).split(","):
+            if name:
+                seen[name] = seen.get(name, 0) + 1
+    return {
+        "fallback_cycles": int(np.count_nonzero(fallback)),
+        "cycles_judged": int(np.count_nonzero(judged)),
+        "fallback_cycles_judged": int(np.count_nonzero(fallback & judged)),
+        "fallback_faults": seen,
+    }
+
 
 def counts_agree(a: int | None, b: int | None) -> bool | None:
     """Whether two violation counts agree within `AGREE_REL` or `AGREE_ABS`, whichever is larger."""
@@ -72,9 +159,16 @@ def resting_levels(cfg: Config, strategy: Strategy) -> list[float]:
     return levels
 
 
-def hil_vs_sim(run: RunRecord, sim: Simulated, rests: list[float], expected_cycles: int) -> dict[str, Any]:
+def hil_vs_sim(
+    run: RunRecord,
+    sim: Simulated,
+    rests: list[float],
+    expected_cycles: int,
+    judged_until_utc: float | None = None,
+) -> dict[str, Any]:
     """The comparison: the daemon's SOC (the register) against the simulated SOC as that register would
-    read it; the plant's true SOC against the simulated SOC itself; grid violations and CRR of both."""
+    read it; the plant's true SOC against the simulated SOC itself; grid violations and CRR of both; the
+    cycles in fallback (those before `judged_until_utc`, the first scheduled fault, are judged)."""
     tel = run.telemetry
     sim_soc = np.asarray(sim.soc)
     register = _register(sim_soc, sim.soc_resolution)
@@ -105,6 +199,7 @@ def hil_vs_sim(run: RunRecord, sim: Simulated, rests: list[float], expected_cycl
         "telemetry_rows_equal_cycles": rows == int(summary.get("cycles", -1)),
         "expected_cycles": expected_cycles,
         "overruns": int(summary.get("overruns", int(np.count_nonzero(tel.get("overrun", np.zeros(0)))))),
+        "soc_readings": int(at.size),
         "soc_mae_pp": _mae_pp(tel_soc, register[at]),
         "soc_mae_pp_off_limits": _mae_pp(tel_soc, register[at], ~parked[at]),
         "soc_max_abs_pp": _round(float(np.max(np.abs(tel_soc - register[at])) * 100.0)) if at.size else None,
@@ -125,6 +220,7 @@ def hil_vs_sim(run: RunRecord, sim: Simulated, rests: list[float], expected_cycl
         "ramps_hil": {d: hil_kpis[d].get("ramps") for d in HIL_RAMP_DEFINITIONS},
         "ramps_sim": {d: sim_kpis[d].get("ramps") for d in HIL_RAMP_DEFINITIONS},
         "faults": summary.get("faults", {}),
+        **fallback_counts(tel, judged_until_utc),
         **energy_counters_vs_telemetry(summary.get("energy_j"), hil_kpis["paper"].get("energy_wh") or {}),
     }
 
@@ -232,6 +328,11 @@ def _round(x: float) -> float:
     return round(x, 4) if math.isfinite(x) else x
 
 
+def _num(x: Any, unit: str = "", digits: int = 4) -> str:
+    """A figure for a human-readable line: "n/a" for a value there is none of (never "None")."""
+    return "n/a" if x is None else f"{round(float(x), digits):g}{unit}"
+
+
 def format_result(r: dict[str, Any]) -> str:
     def pct(x: Any) -> str:
         return "n/a" if x is None else f"{100.0 * float(x):.1f} %"
@@ -242,14 +343,16 @@ def format_result(r: dict[str, Any]) -> str:
             f"HIL {r['strategy']} ({r['clock']} clock) from {r['start']} for {r['hours']:g} h: "
             f"{r['cycles']} cycles, {r['telemetry_rows']} telemetry rows, {r['overruns']} overruns, "
             f"{r['wall_s']:.1f} s wall",
-            f"SOC vs simulation: mean abs error {r['soc_mae_pp']} pp (register vs register) "
-            f"(plant truth {r['soc_mae_pp_plant_truth']} pp; off the limits "
-            f"{r['soc_mae_pp_off_limits']} pp), "
-            f"max {r['soc_max_abs_pp']} pp; end SOC: plant {pct(r['soc_end_plant_truth'])} "
+            f"SOC vs simulation: mean abs error {_num(r['soc_mae_pp'], ' pp')} (register vs register) "
+            f"(plant truth {_num(r['soc_mae_pp_plant_truth'], ' pp')}; off the limits "
+            f"{_num(r['soc_mae_pp_off_limits'], ' pp')}), "
+            f"max {_num(r['soc_max_abs_pp'], ' pp')}; end SOC: plant {pct(r['soc_end_plant_truth'])} "
             f"(register {pct(r['soc_end_hil'])}), simulation {pct(r['soc_end_sim'])} "
             f"(register {pct(r['soc_end_sim_register'])})",
-            f"grid ramp violations, HIL vs simulation: per sample {hil['paper']} vs {sim['paper']}, "
-            f"60 s interval averages {hil['interval-average']} vs {sim['interval-average']}",
+            f"grid ramp violations, HIL vs simulation: per sample {_num(hil['paper'])} vs "
+            f"{_num(sim['paper'])}, 60 s interval averages {_num(hil['interval-average'])} vs "
+            f"{_num(sim['interval-average'])}",
+            f"fallback: {r.get('fallback_cycles', 0)} of {r['cycles']} cycles",
             f"CRR (raw-PV violations the grid did not see): HIL {pct(r['crr_hil'])}, "
             f"simulation {pct(r['crr_sim'])}",
             *_unit_lines(r),

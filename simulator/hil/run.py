@@ -26,6 +26,7 @@ from simulator.hil.compare import (
     resting_levels,
     simulated_site,
     unit_limits_report,
+    verdict,
 )
 from simulator.hil.processes import (
     HilError,
@@ -35,6 +36,7 @@ from simulator.hil.processes import (
     run_process,
     wait_for_plant,
 )
+from simulator.hil.watch import Progress, RunWatch
 from simulator.ipma_standin import IpmaServer, ipma_daily_document
 from simulator.plant.faults import FaultError, FaultKind, ScheduledFault, parse_device
 from simulator.plant.plant import PlantPorts
@@ -107,7 +109,9 @@ def check_faults_at(config: Config, faults_at: tuple[str, ...]) -> list[Schedule
     return out
 
 
-def _status_line(state: dict[str, Any], tz: dt.tzinfo) -> str:
+def _status_line(state: dict[str, Any], tz: dt.tzinfo, progress: Progress, done: float, wall_s: float) -> str:
+    """The plant's state, the daemon's mode and faults (its telemetry), the share of the run done and an
+    estimate of the wall time left."""
     t = dt.datetime.fromtimestamp(float(state.get("t_utc", 0.0)), tz=dt.UTC).astimezone(tz)
 
     def w(key: str) -> str:
@@ -116,10 +120,17 @@ def _status_line(state: dict[str, Any], tz: dt.tzinfo) -> str:
 
     soc = state.get("soc")
     soc_text = "n/a" if soc is None else f"{100.0 * float(soc):5.1f} %"
+    left = "" if done <= 0.01 else f", {_duration(wall_s * (1.0 - done) / done)} left"
     return (
         f"{t:%Y-%m-%d %H:%M} local  SOC {soc_text}  PV {w('pv_w')} W  load {w('load_w')} W  "
-        f"battery {w('battery_w')} W  grid {w('grid_w')} W"
+        f"battery {w('battery_w')} W  grid {w('grid_w')} W  mode {progress.mode or 'n/a'}  "
+        f"faults {progress.faults or 'none'}  {100.0 * done:3.0f} %{left}"
     )
+
+
+def _duration(s: float) -> str:
+    s = max(0.0, s)
+    return f"{s:.0f} s" if s < 90 else f"{s / 60:.0f} min" if s < 5400 else f"{s / 3600:.1f} h"
 
 
 def _clock_args(clock: str, start_iso: str) -> tuple[list[str], list[str]]:
@@ -176,7 +187,8 @@ def run_hil(spec: HilSpec) -> dict[str, Any]:
             daemon_cmd += (
                 ["--max-cycles", str(steps)] if spec.clock == "stepped" else ["--until", end.isoformat()]
             )
-            with run_process(daemon_cmd, spec.out / "daemon.log") as daemon:
+            watch = RunWatch(spec.out / "telemetry.sqlite", steps, first_fault_utc(base, spec))
+            with run_process(daemon_cmd, spec.out / "daemon.log") as daemon, contextlib.closing(watch):
                 if spec.live_status and spec.page_port:
                     print(f"live page: http://127.0.0.1:{spec.page_port}/ (while the run lasts)", flush=True)
                 last = 0.0
@@ -186,10 +198,23 @@ def run_hil(spec: HilSpec) -> dict[str, Any]:
                         raise HilError(
                             f"the plant died during the run (code {plant.returncode}); see plant.log"
                         )
-                    if spec.live_status and time.monotonic() - last >= 1.0:
-                        last = time.monotonic()
+                    if time.monotonic() - last < 1.0:
+                        continue
+                    last = time.monotonic()
+                    progress = watch.poll()
+                    hopeless = watch.hopeless()
+                    if hopeless is not None:
+                        if spec.live_status:
+                            _print_status("")
+                        return stopped_early(spec, steps, progress, hopeless, time.perf_counter() - wall0)
+                    if spec.live_status:
+                        t0 = spec.start.timestamp()
+                        done = 0.0 if progress.t_utc is None else (progress.t_utc - t0) / (steps * period)
                         with contextlib.suppress(OSError, ValueError):
-                            _print_status(_status_line(get_json(f"{control_url}/state"), tz))
+                            state = get_json(f"{control_url}/state")
+                            _print_status(
+                                _status_line(state, tz, progress, done, time.perf_counter() - wall0)
+                            )
                 if spec.live_status:
                     _print_status("")
                 if daemon.returncode != 0:
@@ -197,6 +222,25 @@ def run_hil(spec: HilSpec) -> dict[str, Any]:
                     raise HilError(f"the daemon exited with code {daemon.returncode}:\n{tail}")
         wall_s = time.perf_counter() - wall0
     return evaluate_run(cfg, spec, steps, wall_s)
+
+
+def stopped_early(spec: HilSpec, steps: int, progress: Progress, why: str, wall_s: float) -> dict[str, Any]:
+    """The result of a run stopped because it could no longer pass: its verdict, no comparison."""
+    result: dict[str, Any] = {
+        "strategy": spec.strategy.value,
+        "clock": spec.clock,
+        "start": spec.start.isoformat(),
+        "hours": spec.hours,
+        "stopped_early": why,
+        "telemetry_rows": progress.rows,
+        "expected_cycles": steps,
+        "fallback_cycles_judged": progress.fallback_judged,
+        "fallback_faults": progress.faults_seen,
+        "wall_s": round(wall_s, 2),
+        "verdict": {"pass": False, "problems": [f"stopped after {progress.rows} of {steps} cycles: {why}"]},
+    }
+    write_json(spec.out / "hil_vs_sim.json", result)
+    return result
 
 
 def _print_status(text: str) -> None:
@@ -258,7 +302,7 @@ def evaluate_run(cfg: Config, spec: HilSpec, steps: int, wall_s: float) -> dict[
         "hours": spec.hours,
         "period_s": period,
         "simulated_response": response.describe(),
-        **hil_vs_sim(run, simulated, resting_levels(cfg, spec.strategy), steps),
+        **hil_vs_sim(run, simulated, resting_levels(cfg, spec.strategy), steps, first_fault_utc(cfg, spec)),
         "wall_s": round(wall_s, 2),
     }
     if len(cfg.devices.inverters()) > 1 or spec.faults_at:
@@ -268,8 +312,15 @@ def evaluate_run(cfg: Config, spec: HilSpec, steps: int, wall_s: float) -> dict[
             "sim_limits_w": sim_limits,
             "units": unit_limits_report(truth, cfg, units_out),
         })  # fmt: skip
+    result["verdict"] = verdict(result)
     write_json(spec.out / "hil_vs_sim.json", result)
     return result
+
+
+def first_fault_utc(cfg: Config, spec: HilSpec) -> float | None:
+    """The instant of the run's first scheduled fault (not a `clear`); None without one."""
+    at = [f.at_s for f in check_faults_at(cfg, spec.faults_at) if f.kind is not FaultKind.CLEAR]
+    return spec.start.timestamp() + min(at) if at else None
 
 
 def write_json(path: Path, data: Any) -> None:

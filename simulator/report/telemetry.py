@@ -29,7 +29,7 @@ from controller.daemon.telemetry import COLUMNS, check_telemetry, next_cycle_tim
 from controller.decision import Mode
 from controller.kpi import EnergyFlows, kpis
 from controller.ramps import RampCounts
-from controller.telemetry_kpis import format_kpis, telemetry_kpis
+from controller.telemetry_kpis import format_kpis, no_usable_rows, telemetry_kpis
 from controller.timeutil import local_instant, zone
 from simulator.report.results import F64
 
@@ -157,6 +157,7 @@ def write_telemetry_report(
         if data["t_utc"].size == 0:
             raise ReportError(f"{db}: no cycles in the window")
         result = telemetry_kpis(data, meta)
+        _refuse_unusable(result, db)
         result["meta"]["db"] = str(db)
         results = {_name(result): TelemetryResult.from_rows(data, result)}
         if export != "none":
@@ -169,6 +170,7 @@ def write_telemetry_report(
             files["kpis_png"] = plot_kpis(results, folder / "kpis.png")
     else:
         result, daily, envelope = _by_day(db, window, meta, folder, export, files)
+        _refuse_unusable(result, db)
         results = {_name(result): envelope}
         files["daily_csv"] = _write_daily(folder / "daily.csv", daily)
         if plots:
@@ -179,6 +181,12 @@ def write_telemetry_report(
     files["table4"] = _text(folder / "table4.txt", format_kpi_table(results))
     files["kpis_json"] = _json(folder / "kpis.json", result)
     return files
+
+
+def _refuse_unusable(result: dict[str, Any], db: str | Path) -> None:
+    empty = no_usable_rows(result, str(db))
+    if empty is not None:
+        raise ReportError(empty)
 
 
 def _name(result: dict[str, Any]) -> str:

@@ -42,8 +42,8 @@ class Page:
 
 
 def make_page(config: Config, telemetry_db: str | Path, decisions: Decisions, metrics: Metrics,
-              health: Health) -> Page:  # fmt: skip
+              health: Health, config_path: str | None = None) -> Page:  # fmt: skip
     """The page of a daemon: the decision in force goes to the metrics' forecast gauges too."""
-    view = LiveView(config, decisions, on_forecast=metrics.set_forecast)
+    view = LiveView(config, decisions, on_forecast=metrics.set_forecast, config_path=config_path)
     curves = DayCurves(telemetry_db, config)
     return Page(view, curves, PageRoutes(view, curves, health))

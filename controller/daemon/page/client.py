@@ -106,8 +106,10 @@ def format_status(url: str, s: Status) -> str:
     tz = str(doc.get("timezone") or "UTC")
     health = doc.get("health") or {}
     age = health.get("last_cycle_age_s")
+    config = doc.get("config_path") or "embedded defaults"
+    who = f" (PID {doc['pid']}, config {config})" if "pid" in doc else ""
     lines = [
-        f"vrfb-ems {doc.get('version', '?')} at {url}: {health.get('status', 'unknown')}"
+        f"vrfb-ems {doc.get('version', '?')} at {url}{who}: {health.get('status', 'unknown')}"
         + ("" if age is None else f" (last cycle {age:g} s ago)")
         + f", up {_duration(float(doc.get('uptime_s') or 0.0))}, {doc.get('cycles', 0)} cycles, "
         f"{doc.get('overruns', 0)} overruns",

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+import os
 import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from importlib import metadata
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 from config.schema import Config
@@ -89,7 +91,14 @@ class LiveView:
         on_forecast: ForecastListener | None = None,
         devices: Iterable[str] = DEVICES,
         wall_clock: Callable[[], float] = time.time,
+        config_path: str | None = None,
     ) -> None:
+        # which daemon this is: `vrfb-ems status` names it, so it never reports another instance silently
+        self.identity = {
+            "pid": os.getpid(),
+            "config_path": None if config_path is None else str(Path(config_path).resolve()),
+            "data_dir": str(Path(config.daemon.data_dir).resolve()),
+        }
         self._decisions = decisions
         self._on_forecast = on_forecast
         self._wall_clock = wall_clock
@@ -152,6 +161,7 @@ class LiveView:
             night, decision, cfg, version = s.night, s.decision, s.config, s.config_version
         doc: dict[str, Any] = {
             "version": self.version,
+            **self.identity,
             "site": cfg.site.name,
             "timezone": cfg.site.timezone,
             "strategy": cfg.setpoints.strategy.value,
