@@ -650,6 +650,13 @@ class Daemon(_Strict):
         description="rewrite an unchanged setpoint this often, below the revert timeout [s]",
     )
     shutdown_power_w: float = Field(0.0, description="setpoint commanded on shutdown [W]")
+    shutdown_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        le=20,
+        description="how long a stop retries the shutdown setpoint until the inverter confirms it (within "
+        "systemd's TimeoutStopSec=30 and the daemon's own 25 s stop deadline) [s]",
+    )
     limits: Limits = Limits()
 
 

@@ -60,6 +60,7 @@ class InverterRegisters:
     soc: str
     power: str
     setpoint: str
+    revert: str | None = "setpoint_revert_s"  # a revert/watchdog timeout register, where the map has one
     status: str | None = None
     available_charge: str | None = None
     available_discharge: str | None = None
@@ -162,20 +163,26 @@ class RegisterInverter:
         registers: InverterRegisters,
         *,
         invert: bool = False,
+        revert_s: float | None = None,
         utc: Callable[[], dt.datetime] = _utc_now,
         monotonic: Callable[[], float] = time.monotonic,
     ) -> None:
         rmap = driver.register_map
         self.driver = driver
         self._r = registers
+        # A map with a revert (watchdog) register gets the timeout written with every setpoint write and
+        # keep-alive: the inverter falls back by itself when the controller stops. The Ingeteam map has
+        # none (no public document names one): its fallback is the site's own configuration.
+        self._revert = _optional(rmap, registers.revert) if revert_s is not None else None
+        self._revert_s = revert_s
         self._status = _optional(rmap, registers.status)
         self._charge = _optional(rmap, registers.available_charge)
         self._discharge = _optional(rmap, registers.available_discharge)
         self._details = [n for n in registers.details if n in rmap]
         self._sign = -1.0 if invert else 1.0
-        self._names = [
-            n for n in (registers.soc, registers.power, self._status, self._charge, self._discharge) if n
-        ]
+        r = registers
+        wanted = (r.soc, r.power, self._status, self._charge, self._discharge, r.setpoint)
+        self._names = [n for n in wanted if n]
         for name in (registers.soc, registers.power, registers.setpoint):
             rmap.get(name)  # DeviceMisconfigured now, not in the first cycle
         self._utc, self._monotonic = utc, monotonic
@@ -184,11 +191,13 @@ class RegisterInverter:
         return f"RegisterInverter({self.driver.name})"
 
     async def read_state(self) -> BatteryReading:
-        """SOC, battery power, status and available powers; InvalidValue when SOC or power is garbage."""
+        """SOC, battery power, status, available powers and the setpoint the device holds (read back, so
+        that a second writer is seen); InvalidValue when SOC or power is garbage."""
         v = await self.driver.read(self._names, required=[self._r.soc, self._r.power])
         soc, power = v[self._r.soc], v[self._r.power]
         assert soc is not None and power is not None  # required: garbage raised
         status = v.get(self._status) if self._status else None
+        held = v.get(self._r.setpoint)
         return BatteryReading(
             soc=_soc_fraction(self.driver, self._r.soc, soc),
             power_w=self._sign * power + 0.0,
@@ -197,10 +206,14 @@ class RegisterInverter:
             available_discharge_w=v.get(self._discharge) if self._discharge else None,
             t_monotonic_s=self._monotonic(),
             t_utc=self._utc(),
+            setpoint_w=None if held is None else self._sign * held + 0.0,
         )
 
     async def command_power(self, watts: float) -> None:
-        """Write the setpoint [W, + = discharge] when it changed or the keep-alive is due; read back."""
+        """Write the setpoint [W, + = discharge] when it changed or the keep-alive is due; read back. The
+        revert timeout first, where the map has its register."""
+        if self._revert is not None and self._revert_s is not None:
+            await self.driver.write_setpoint(self._revert, self._revert_s)
         await self.driver.write_setpoint(self._r.setpoint, self._sign * watts + 0.0)
 
     async def read_details(self) -> dict[str, float | None]:
@@ -249,7 +262,7 @@ class SunSpecInverter:
     async def read_state(self) -> BatteryReading:
         names = await self._present(
             "battery_soc", "storage_charge_state", "battery_power", "battery_state", "storage_charge_status",
-            "storage_max_charge_power",
+            "storage_max_charge_power", "storage_discharge_rate",
         )  # fmt: skip
         v = await self.driver.read(names)
         # SOC: model 802's SoC, else model 124's ChaState; the power: model 802's W when the device has it
@@ -271,6 +284,8 @@ class SunSpecInverter:
             status = v.get("storage_charge_status")
         if v.get("storage_max_charge_power"):
             self._w_max = v["storage_max_charge_power"]
+        rate = v.get("storage_discharge_rate")  # what the device holds, as the command's power
+        held = None if rate is None or not self._w_max else self._sign * rate / 100.0 * self._w_max + 0.0
         return BatteryReading(
             soc=soc,
             power_w=None if power is None else self._sign * power + 0.0,
@@ -279,6 +294,7 @@ class SunSpecInverter:
             available_discharge_w=None,
             t_monotonic_s=self._monotonic(),
             t_utc=self._utc(),
+            setpoint_w=held,
         )
 
     async def command_power(self, watts: float) -> None:
@@ -380,4 +396,4 @@ def make_inverter(
             f"map {rmap.device!r} has no battery-inverter role: missing registers {missing} "
             f"(known maps: {sorted(INVERTER_ROLES)} and sunspec)"
         )
-    return RegisterInverter(driver, roles, invert=endpoint.invert_power, monotonic=stamp)
+    return RegisterInverter(driver, roles, invert=endpoint.invert_power, revert_s=revert_s, monotonic=stamp)

@@ -345,6 +345,11 @@ class ModbusDriver:
         """Make the next write_setpoint go on the wire whatever its value."""
         self._written.clear()
 
+    def retry_now(self) -> None:
+        """Let the next request try the device at once, whatever the reconnect backoff says (the
+        shutdown setpoint: a stop must not wait out a backoff that outlasts its own deadline)."""
+        self._backoff.reset()
+
     async def read_raw(self, table: str, address: int, count: int) -> list[int]:
         """Raw register words (diagnostics; no decoding)."""
         async with self._session() as client:

@@ -48,6 +48,7 @@ class BatteryReading:
     available_discharge_w: float | None  # discharge power it can give now [W, >= 0]; None if not reported
     t_monotonic_s: float  # monotonic clock when the reading completed [s]
     t_utc: dt.datetime  # UTC wall-clock time of the reading (timezone-aware)
+    setpoint_w: float | None = None  # the setpoint the device holds now [W, + = discharge]; None if unread
 
 
 @runtime_checkable

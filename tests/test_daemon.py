@@ -695,23 +695,28 @@ async def test_sigterm_ends_the_daemon_in_time_while_its_forecast_worker_is_stuc
             if proc.returncode is None:
                 proc.kill()
                 await proc.wait()
-    assert code == 0, d.log_text()
-    assert d.events("daemon_stopped"), d.log_text()
+    assert code == 1, "no device answered: the shutdown setpoint was never confirmed\n" + d.log_text()
+    (unconfirmed,) = d.events("shutdown_setpoint_unconfirmed")
+    assert unconfirmed["confirmed"] is False and unconfirmed["attempts"] >= 3
+    assert d.events("daemon_stopped")[0]["shutdown_confirmed"] is False, d.log_text()
 
 
-async def test_a_start_that_fails_releases_the_data_folder(tmp_path: Path) -> None:
+async def test_a_start_that_fails_releases_the_data_folder_and_the_device(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from controller.daemon.app import Daemon, RunOptions
-    from controller.daemon.lock import DataDirLock
-    from controller.daemon.telemetry import TelemetryError
+    from controller.daemon.lock import DataDirLock, DeviceLock, written_devices
 
+    monkeypatch.setenv("VRFB_EMS_LOCK_DIRS", str(tmp_path / "locks"))
+    (tmp_path / "locks").mkdir()
     base = Config()
-    cfg = base.model_copy(update={
-        "daemon": base.daemon.model_copy(update={"data_dir": str(tmp_path / "data")}),
-        "telemetry": base.telemetry.model_copy(update={"database": "no/such/dir/t.sqlite"}),
-        "observability": base.observability.model_copy(update={"metrics_port": 0}),
-    })  # fmt: skip
-    (tmp_path / "data").mkdir()
-    (tmp_path / "data" / "no").write_text("a file where a folder is needed")
-    with pytest.raises(TelemetryError):  # the telemetry cannot be opened
-        await Daemon(cfg, config_path=None, options=RunOptions(max_cycles=1)).run()
+    with refused_port() as port:  # the plant's clock does not answer: the start fails
+        cfg = base.model_copy(update={
+            "daemon": base.daemon.model_copy(update={"data_dir": str(tmp_path / "data")}),
+            "plant": base.plant.model_copy(update={"control_port": port}),
+            "observability": base.observability.model_copy(update={"metrics_port": 0}),
+        })  # fmt: skip
+        with pytest.raises(OSError):
+            await Daemon(cfg, config_path=None, options=RunOptions(clock="stepped", max_cycles=1)).run()
     DataDirLock(tmp_path / "data").release()  # free again at once, in the same process
+    DeviceLock(written_devices(cfg)).release()

@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import time
 from collections.abc import AsyncIterator, Awaitable
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -574,6 +575,7 @@ async def test_ingeteam_inverter(pool: ConnectionPool) -> None:
         )  # fmt: skip
         await inv.command_power(-2700)
         assert device.value("active_power_setpoint") == -2700
+        assert (await inv.read_state()).setpoint_w == -2700, "the setpoint held, read back each reading"
         details = await inv.read_details()
         assert set(details) == {"battery_voltage", "battery_temperature", "soh", "battery_status"}
         flipped = make_inverter(server.endpoint("ingeteam-sun-storage", invert_power=True), pool=pool)
@@ -984,3 +986,32 @@ async def test_control_loop_runs_on_the_drivers(pool: ConnectionPool) -> None:
         for device in (pv_meter, grid_meter, inv):
             await device.close()
         assert len(pool) == 0
+
+
+INGETEAM_MAP = (
+    Path(__file__).resolve().parents[1] / "config" / "devices" / "ingeteam-sun-storage.yaml"
+).read_text(encoding="utf-8")
+
+
+async def test_a_map_with_a_revert_register_gets_the_timeout_with_every_setpoint(
+    pool: ConnectionPool, tmp_path: Any
+) -> None:
+    """The Ingeteam map has no revert register (no public document names one); a site whose EMS interface
+    has one adds `setpoint_revert_s`, and the driver writes the timeout before each setpoint write."""
+    text = INGETEAM_MAP + (
+        "  - {name: setpoint_revert_s, table: holding, address: 201, type: uint16, unit: s, access: rw}\n"
+    )
+    path = tmp_path / "site-ingeteam.yaml"
+    path.write_text(text, encoding="utf-8")
+    rmap = load_register_map(path)
+    device = FakeDevice(rmap)
+    device.set("soc", 50)
+    async with serving(device) as server:
+        inv = make_inverter(server.endpoint(str(path)), register_map=rmap, revert_s=10.0,
+                            setpoint_keepalive_s=4.0, pool=pool)  # fmt: skip
+        await inv.command_power(1500)
+        assert device.value("setpoint_revert_s") == 10 and device.value("active_power_setpoint") == 1500
+        written = [address for address, _ in device.writes]
+        assert written.index(201) < written.index(200), "the timeout before the setpoint"
+    plain = make_inverter(DeviceEndpoint(map="ingeteam-sun-storage"), revert_s=10.0, pool=pool)
+    assert isinstance(plain, RegisterInverter) and plain._revert is None, "the public map has none"

@@ -4,6 +4,7 @@ rule, whatever the decision core, the configuration in memory or the path of the
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 
 import pytest
@@ -11,6 +12,7 @@ from structlog.testing import capture_logs
 
 from config import Config
 from controller.daemon.guard import ClampRule, CommandLimits, GuardedInverter, clamp_command
+from drivers.protocols import BatteryReading
 from tests.fakes import FakeClock, FakeInverter
 from tests.test_loop import make_loop, run_cycles, still_fakes
 
@@ -115,3 +117,63 @@ async def test_a_write_that_hangs_is_still_cut_by_the_deadline() -> None:
     )
     await run_cycles(loop, 1)
     assert "inverter-write" in rec.records[0].faults
+
+
+class Held(FakeInverter):
+    """An inverter whose readings carry the setpoint it holds: the last command, or another writer's."""
+
+    held: float | None = None
+
+    async def read_state(self) -> BatteryReading:
+        return dataclasses.replace(await super().read_state(), setpoint_w=self.held)
+
+    async def command_power(self, watts: float) -> None:
+        await super().command_power(watts)
+        self.held = watts
+
+
+async def test_a_second_writer_is_seen_in_3_of_10_readings_and_then_nothing_is_written() -> None:
+    from drivers.errors import DriverError
+
+    clock = FakeClock()
+    inner = Held(clock)
+    guard = GuardedInverter(inner, LIMITS, soc_max_age_s=10.0, clock=clock.monotonic)
+    for k in range(12):  # the inverter holds what was written: nothing seen
+        await guard.command_power(100.0 + k)
+        await guard.read_state()
+    assert guard.foreign_writer is None
+    for _ in range(2):  # another writer twice (within 10 readings): not yet
+        await guard.command_power(200.0)
+        inner.held = 777.0
+        await guard.read_state()
+    await guard.command_power(200.0)
+    await guard.read_state()
+    assert guard.foreign_writer is None
+    await guard.command_power(200.0)
+    inner.held = 777.0
+    await guard.read_state()
+    assert (
+        guard.foreign_writer is not None and "777 W where this controller wrote 200 W" in guard.foreign_writer
+    )
+    writes = len(inner.commands)
+    with pytest.raises(DriverError, match="another writer"):
+        await guard.command_power(300.0)
+    assert len(inner.commands) == writes, "nothing written once another writer was seen"
+    await guard.command_power(0.0, shutdown=True)  # but the shutdown setpoint is
+    assert inner.commands[-1] == 0.0
+
+
+async def test_after_a_failed_write_the_setpoint_held_is_not_compared() -> None:
+    clock = FakeClock()
+    inner = Held(clock)
+    guard = GuardedInverter(inner, LIMITS, soc_max_age_s=10.0, clock=clock.monotonic)
+    await guard.command_power(500.0)
+    inner.fail = True
+    for _ in range(5):
+        with pytest.raises(Exception, match="timeout"):
+            await guard.command_power(600.0)
+    inner.fail = False
+    for _ in range(5):  # the inverter reverted by itself to 0 W meanwhile: not another writer
+        inner.held = 0.0
+        await guard.read_state()
+    assert guard.foreign_writer is None

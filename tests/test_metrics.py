@@ -441,3 +441,18 @@ def test_the_prometheus_scrape_example_targets_the_default_endpoint() -> None:
     default = Observability()
     assert job["metrics_path"] == "/metrics"
     assert job["static_configs"][0]["targets"] == [f"{default.metrics_host}:{default.metrics_port}"]
+
+
+def test_a_watched_part_that_fails_makes_the_health_degraded_and_names_it() -> None:
+    from controller.daemon.metrics import Health
+
+    failing: list[str | None] = ["OperationalError: database or disk is full"]
+    health = Health(10.0, clock=lambda: 100.0)
+    health.watch("telemetry", lambda: failing[0])
+    health.cycle_done(100.0)
+    code, body = health.report()
+    assert code == 503 and body["status"] == "degraded"
+    assert body["degraded"] == {"telemetry": "OperationalError: database or disk is full"}
+    failing[0] = None  # space came back
+    code, body = health.report()
+    assert code == 200 and body["status"] == "ok" and body["degraded"] == {}

@@ -55,11 +55,11 @@ async def test_status_prints_the_state_in_force_of_the_running_daemon(
             await wait_for("a healthy endpoint", lambda: healthz(port) == 200 and plant.state.tick >= 10, d)
             res = await asyncio.to_thread(run_status, "--config", str(cfg))
             raw = await asyncio.to_thread(run_status, "--config", str(cfg), "--json", "--show-config")
+            soc = plant.state.soc
             other = tmp_path / "other-site.yaml"  # another site's file, on the same endpoint
             other.write_text(cfg.read_text(encoding="utf-8"), encoding="utf-8")
             wrong = await asyncio.to_thread(run_status, "--config", str(other))
             pid = d.proc.pid
-            soc = plant.state.soc
             assert await d.stop() == 0, d.log_text()
     assert res.returncode == 0, res.stderr
     lines = res.stdout.splitlines()

@@ -269,8 +269,11 @@ def test_a_database_that_cannot_be_opened_fails_at_start(tmp_path: Path) -> None
     with pytest.raises(TelemetryError, match=r"dir\.sqlite"):
         TelemetryWriter(tmp_path / "dir.sqlite")
     (tmp_path / "junk.sqlite").write_bytes(b"not a database at all" * 100)
-    with pytest.raises(TelemetryError, match=r"junk\.sqlite"):
-        TelemetryWriter(tmp_path / "junk.sqlite")
+    with TelemetryWriter(tmp_path / "junk.sqlite") as writer:  # not ours to write: moved aside, a new one
+        writer.append(row(0))
+    (aside,) = tmp_path.glob("junk.sqlite.corrupt-*")
+    assert aside.read_bytes().startswith(b"not a database at all")
+    assert read_cycles(tmp_path / "junk.sqlite")["t_utc"].size == 1
 
 
 def test_a_non_finite_timestamp_is_refused_with_a_clear_error(

@@ -161,7 +161,7 @@ def run_commission(
     from controller.commissioning.analysis import Limits
     from controller.commissioning.procedure import Plan
     from controller.daemon.app import check_devices
-    from controller.daemon.lock import DataDirInUse, DataDirLock
+    from controller.daemon.lock import DataDirInUse, DataDirLock, DeviceInUse, DeviceLock, written_devices
 
     try:
         config = load_config(config_path)
@@ -184,12 +184,18 @@ def run_commission(
     limits = Limits(t90_max_s=float(t90_max_s), error_max_pct=float(error_max_pct))
 
     data_dir = Path(config.daemon.data_dir)
+    try:  # held to the end: no daemon starts meanwhile, whatever its data folder
+        devices = DeviceLock(written_devices(config), data_dir=data_dir)
+    except DeviceInUse as exc:
+        raise UserError(f"{exc} (systemctl stop vrfb-ems)", exit_code=1) from exc
     try:
         data_dir.mkdir(parents=True, exist_ok=True)
-        lock = DataDirLock(data_dir)  # held to the end: no daemon starts meanwhile
+        lock = DataDirLock(data_dir)
     except DataDirInUse as exc:
+        devices.release()
         raise UserError(f"{exc} (systemctl stop vrfb-ems)", exit_code=1) from exc
     except OSError as exc:
+        devices.release()
         raise UserError(
             f"cannot lock the data folder {data_dir}: {exc.strerror or exc}", exit_code=1
         ) from exc
@@ -198,6 +204,7 @@ def run_commission(
         return asyncio.run(_commission(config, unit, plan, limits))
     finally:
         lock.release()
+        devices.release()
 
 
 def _name(device: Any) -> str:

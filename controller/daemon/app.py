@@ -29,6 +29,7 @@ import signal
 import socket
 import sys
 import threading
+import time
 from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +42,7 @@ from controller.daemon.clock import AcceleratedClock, Clock, PlantSteppedClock, 
 from controller.daemon.config_watch import ConfigWatcher
 from controller.daemon.forecast import ForecastService
 from controller.daemon.live_config import LiveConfig
+from controller.daemon.loop import SHUTDOWN_WRITE_TIMEOUT_S as SHUTDOWN_WRITE_S
 from controller.daemon.loop import ControlLoop, Sink
 from controller.daemon.record import CycleRecord
 from controller.daemon.shadow import ShadowInverter
@@ -56,6 +58,7 @@ log = structlog.get_logger("vrfb_ems.daemon")
 SUMMARY_FILE = "run-summary.json"
 STOP_DEADLINE_S = 25.0  # the process ends this long after a stop request at the latest (TimeoutStopSec=30)
 STOP_TASKS_TIMEOUT_S = 2.0
+SHUTDOWN_RETRY_FIRST_S, SHUTDOWN_RETRY_MAX_S = 0.25, 2.0  # the backoff between attempts
 
 
 DAEMON_CLOCKS = (ClockKind.REALTIME, ClockKind.ACCELERATED, ClockKind.STEPPED)
@@ -228,6 +231,8 @@ class Daemon:
             return await self._run()
         finally:
             await self._close_all()
+            if self._stop_timer is not None:  # the stop is done: its deadline no longer applies
+                self._stop_timer.cancel()
 
     async def _close_all(self) -> None:
         while self._closers:
@@ -239,7 +244,7 @@ class Daemon:
 
     async def _run(self) -> int:
         from controller.daemon.events import EventLog
-        from controller.daemon.lock import DataDirLock
+        from controller.daemon.lock import DeviceLock, written_devices
         from controller.daemon.metrics import (
             Health,
             Metrics,
@@ -252,22 +257,25 @@ class Daemon:
         from controller.daemon.telemetry import TelemetrySink, TelemetryWriter
 
         cfg = self.config
-        self.data_dir.mkdir(parents=True, exist_ok=True)
-        lock = DataDirLock(self.data_dir)  # before anything that commands or records: one controller
-        self._closers.append(lock.release)
+        # Before anything that commands or records: one controller per device, and per data folder.
+        if not self.options.shadow:  # a shadow run writes nothing: it may watch beside the controller
+            devices = DeviceLock(written_devices(cfg), data_dir=self.data_dir)
+            self._closers.append(devices.release)
+        self._lock_data_dir()
         notifier = Notifier()
         self._closers.append(notifier.close)
         if isinstance(self.clock, PlantSteppedClock):
             await self.clock.start()
             self._closers.append(self.clock.close)
 
-        writer = TelemetryWriter.from_config(cfg)
+        writer = TelemetryWriter.from_config(cfg, must_open=False)  # control never waits for its telemetry
         writer.set_strategy(cfg.setpoints.strategy.value)
         self._closers.append(writer.close)
         metrics = Metrics(period_s=cfg.setpoints.control_period_s)
         metrics.set_strategy(cfg.setpoints.strategy.value)
         metrics.bind_telemetry(writer)
         health = Health(max_age_for_period(cfg.setpoints.control_period_s))
+        health.watch("telemetry", lambda: writer.failure)
         metrics.bind_health(health)
         forecast = ForecastService(cfg, data_dir=self.data_dir, clock=self.utc_now)
         # the live page at / of the endpoint
@@ -366,7 +374,7 @@ class Daemon:
             if scheduler is not None:
                 scheduler.shutdown(wait=False)
             await self._cancel_background()
-            await self._shutdown(loop)
+            confirmed = await self._shutdown(loop)
             if isinstance(inverter, ShadowInverter):
                 log.info("shadow_summary", writes_withheld=inverter.withheld, keepalives=inverter.keepalives)
             with contextlib.suppress(Exception):  # the day so far, a night charge cut short
@@ -378,8 +386,29 @@ class Daemon:
                 with contextlib.suppress(Exception):
                     await device.close()
             await self._close_all()  # the data folder's lock last
-            log.info("daemon_stopped", cycles=loop.stats.cycles, overruns=loop.stats.overruns)
-        return 0
+            log.info("daemon_stopped", cycles=loop.stats.cycles, overruns=loop.stats.overruns,
+                     shutdown_confirmed=confirmed)  # fmt: skip
+        return 0 if confirmed else 1
+
+    def _lock_data_dir(self) -> None:
+        """The data folder's lock; a folder that cannot be made or written (a full or read-only disk) does
+        not stop the control of the battery: the daemon runs on, its telemetry degraded (the device
+        locks still keep it the only controller)."""
+        from controller.daemon.lock import DataDirInUse, DataDirLock
+
+        try:
+            self.data_dir.mkdir(parents=True, exist_ok=True)
+            lock = DataDirLock(self.data_dir)
+        except DataDirInUse:
+            raise
+        except OSError as exc:
+            error = f"{type(exc).__name__}: {exc}"
+            log.error("data_dir_unavailable", data_dir=str(self.data_dir), error=error,
+                      detail="control goes on; telemetry and the forecast's file are degraded")  # fmt: skip
+            return
+        if not lock.pid_written:
+            log.warning("data_dir_lock_without_pid", data_dir=str(self.data_dir), detail="the disk is full")
+        self._closers.append(lock.release)
 
     def _devices(self) -> tuple[Any, Any, Any]:
         # Request timeouts are per endpoint (devices.*.timeout_s). The keep-alive and the reconnect backoff
@@ -469,17 +498,41 @@ class Daemon:
         log.info("reload_requested", signal="SIGHUP")
         watcher.request_reload()
 
-    async def _shutdown(self, loop: ControlLoop) -> None:
+    async def _shutdown(self, loop: ControlLoop) -> bool:
+        """Command the shutdown setpoint until the inverter confirms it (the write read back), retrying
+        with backoff for `daemon.shutdown_timeout_s` of wall time; whether it was confirmed."""
         watts = self.config.daemon.shutdown_power_w
         event = "shutdown_setpoint_withheld" if self.options.shadow else "shutdown_setpoint_written"
-        try:
-            clamp = await loop.command_shutdown(watts)
-            if clamp.bit:
-                log.warning(event, power_w=clamp.written_w, clamped=clamp.describe())
+        deadline = time.monotonic() + self.config.daemon.shutdown_timeout_s
+        delay, attempts, error = SHUTDOWN_RETRY_FIRST_S, 0, ""
+        while True:
+            attempts += 1
+            left = deadline - time.monotonic()
+            try:
+                clamp = await loop.command_shutdown(watts, timeout_s=max(min(SHUTDOWN_WRITE_S, left), 0.1))
+            except Exception as exc:  # the device does not answer (yet): again, until the budget is spent
+                error = f"{type(exc).__name__}: {exc}"
             else:
-                log.info(event, power_w=clamp.written_w)
-        except Exception as exc:  # the inverter reverts to 0 W on its own after its timeout
-            log.error("shutdown_setpoint_failed", power_w=watts, error=f"{type(exc).__name__}: {exc}")
+                fields: dict[str, Any] = {"power_w": clamp.written_w, "confirmed": True, "attempts": attempts}
+                if clamp.bit:
+                    log.warning(event, clamped=clamp.describe(), **fields)
+                else:
+                    log.info(event, **fields)
+                return True
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            await asyncio.sleep(min(delay, left))
+            delay = min(2.0 * delay, SHUTDOWN_RETRY_MAX_S)
+        log.error(
+            "shutdown_setpoint_unconfirmed",
+            power_w=watts,
+            confirmed=False,
+            attempts=attempts,
+            error=error,
+            detail="the inverter was not told; it falls back by its own revert timeout, if it has one",
+        )
+        return False
 
     def _write_summary(self, loop: ControlLoop, energy_j: dict[str, float]) -> None:
         summary = {

@@ -14,20 +14,44 @@ The rule (`clamp_command`, pure):
   `daemon.stale_after_s`; without one only the power limits apply;
 - a discharge is cut to `battery.discharge_power_max_w`, a charge to `battery.charge_power_max_w`.
 
-The guard does not log: the loop reports a clamp as the fault `inverter:clamped` (logged once when it
-starts and once when it clears, counted on /metrics), the shutdown as `shutdown_setpoint_written` with
-the requested and the written value.
+The guard also watches for a second writer: each reading carries the setpoint the inverter holds, and
+after a write that went through it must hold what was written. When it holds something else
+(`FOREIGN_SEEN` of the last `FOREIGN_OF` readings, beyond `foreign_tolerance_w`: a writer slower than
+the control period is caught too), somebody else commands the inverter:
+`foreign_writer` says so, latched for the rest of the run, and the guard refuses every further command
+(`ForeignWriter`) but the shutdown setpoint: two controllers fighting over one battery is the one thing
+worse than none.
+
+The guard does not log: the loop reports a clamp as the fault `inverter:clamped` and a second writer as
+`inverter:foreign-writer` (each logged once when it starts and once when it clears, counted on
+/metrics), the shutdown as `shutdown_setpoint_written` with the requested and the written value.
 """
 
 from __future__ import annotations
 
+import collections
 import enum
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 from config.schema import Battery
+from drivers.errors import DriverError
 from drivers.protocols import BatteryInverter, BatteryReading
+
+FOREIGN_SEEN, FOREIGN_OF = 3, 10  # readings of the last FOREIGN_OF that show another setpoint than written
+FOREIGN_TOLERANCE_MIN_W = 5.0  # beyond the register's resolution ...
+FOREIGN_TOLERANCE_SHARE = 0.01  # ... or this share of the larger power limit (a SunSpec rate's step)
+
+
+class ForeignWriter(DriverError):
+    """Another writer commands this inverter: this controller stopped commanding it."""
+
+
+def foreign_tolerance_w(limits: CommandLimits) -> float:
+    return max(
+        FOREIGN_TOLERANCE_MIN_W, FOREIGN_TOLERANCE_SHARE * max(limits.charge_max_w, limits.discharge_max_w)
+    )
 
 
 class ClampRule(enum.StrEnum):
@@ -111,6 +135,9 @@ class GuardedInverter:
         self._clock = clock
         self._reading: BatteryReading | None = None
         self.last: Clamp | None = None
+        self._held: float | None = None  # what the inverter holds after our last write that went through
+        self._seen: collections.deque[bool] = collections.deque(maxlen=FOREIGN_OF)  # True: a mismatch
+        self.foreign_writer: str | None = None  # why another writer is taken to command it; latched
 
     def __repr__(self) -> str:
         return f"GuardedInverter({self.inner!r})"
@@ -126,10 +153,28 @@ class GuardedInverter:
     async def read_state(self) -> BatteryReading:
         reading = await self.inner.read_state()
         self._reading = reading
+        self._watch(reading.setpoint_w)
         return reading
 
-    async def command_power(self, watts: float) -> None:
+    def _watch(self, held: float | None) -> None:
+        want = self._held
+        if held is None or want is None or self.foreign_writer is not None:
+            return
+        self._seen.append(abs(held - want) > foreign_tolerance_w(self.limits))
+        if self._seen[-1] and sum(self._seen) >= FOREIGN_SEEN:
+            self.foreign_writer = (
+                f"the inverter holds a setpoint of {held:g} W where this controller wrote {want:g} W "
+                f"({sum(self._seen)} of its last {len(self._seen)} readings): another writer commands it"
+            )
+
+    async def command_power(self, watts: float, *, shutdown: bool = False) -> None:
+        """Write `watts` within the limits; `ForeignWriter` (nothing written) once another writer was seen,
+        unless this is the `shutdown` setpoint."""
+        if self.foreign_writer is not None and not shutdown:
+            raise ForeignWriter(self.foreign_writer)
         soc = self.soc
         written, rule = clamp_command(watts, soc, self.limits)
         self.last = Clamp(watts, written, rule, soc)
+        self._held = None  # not known while the write is under way, nor after one that failed
         await self.inner.command_power(written)
+        self._held = written

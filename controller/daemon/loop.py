@@ -123,6 +123,7 @@ class ControlLoop:
         self.state = CoreState.fresh(config.setpoints.moving_average_samples)
         self.last_command_w: float = 0.0
         self._clock_failing = False
+        self._foreign_logged = False
         self._grid_ramps = RampWatch()
 
     # --- configuration ---------------------------------------------------------------------------
@@ -234,16 +235,28 @@ class ControlLoop:
         measured = Measurements(pv_w, load_w, soc, p_ch, p_dis, battery_w)
         decision = decide(measured, self.state, self.sp, t_local, cloudy)
         self.state = decision.state
-        await self._guard("inverter-write", self.inverter.command_power(decision.command_w), deadline, faults)
-        clamp = self.inverter.last
-        command = decision.command_w if clamp is None else clamp.written_w  # what the inverter was told
+        command: float | None
+        if self.inverter.foreign_writer is None:
+            await self._guard(
+                "inverter-write", self.inverter.command_power(decision.command_w), deadline, faults
+            )
+            clamp = self.inverter.last
+            command = decision.command_w if clamp is None else clamp.written_w  # what the inverter was told
+        else:  # another writer commands the inverter: this controller stays out of its way
+            clamp, command = None, None
+            faults["inverter:foreign-writer"] = self.inverter.foreign_writer
+            if not self._foreign_logged:
+                self._foreign_logged = True
+                log.error("foreign_writer", device="inverter", detail=self.inverter.foreign_writer,
+                          action="stopped commanding the inverter until the daemon restarts")  # fmt: skip
         if clamp is not None and clamp.bit:
             faults["inverter:clamped"] = clamp.describe()
         unit_cmd_w = None
         for group in self._groups():  # each unit's faults by its own name (inverter-2, inverter-2:frozen)
             faults.update(group.unit_faults())
             unit_cmd_w = group.unit_summary() or unit_cmd_w
-        self.last_command_w = command
+        if command is not None:  # not commanding (a second writer): the readings' checks keep the last one
+            self.last_command_w = command
         self._faults.update(faults)
         for name in faults:
             self.stats.faults[name] = self.stats.faults.get(name, 0) + 1
@@ -286,9 +299,11 @@ class ControlLoop:
         return record
 
     async def command_shutdown(self, watts: float, timeout_s: float = SHUTDOWN_WRITE_TIMEOUT_S) -> Clamp:
-        """Write the shutdown setpoint through the guard; raises what the write raises (or TimeoutError)."""
+        """Write the shutdown setpoint through the guard, trying the device now whatever its reconnect
+        backoff; raises what the write raises (or TimeoutError)."""
+        _retry_now(self.inverter.inner)
         async with asyncio.timeout(timeout_s):
-            await self.inverter.command_power(watts)
+            await self.inverter.command_power(watts, shutdown=True)
         assert self.inverter.last is not None
         return self.inverter.last
 
@@ -301,3 +316,16 @@ class ControlLoop:
         except Exception as exc:  # translated device errors, and anything a driver let through
             faults[name] = f"{type(exc).__name__}: {exc}"
         return None
+
+
+def _retry_now(device: object) -> None:
+    """Clear the reconnect backoff of every driver inside `device` (a driver, an inverter on one, a shadow
+    or a guard around one, a group of units)."""
+    retry = getattr(getattr(device, "driver", None), "retry_now", None)
+    if callable(retry):
+        retry()
+    inner = getattr(device, "inner", None)
+    if inner is not None:
+        _retry_now(inner)
+    for unit in getattr(device, "units", ()):
+        _retry_now(getattr(unit, "guard", None))

@@ -14,6 +14,7 @@ driver's `write_setpoint` does; the counts are logged at stop (`shadow_summary`)
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import structlog
@@ -39,7 +40,9 @@ class ShadowInverter:
         return f"ShadowInverter({self.inner!r})"
 
     async def read_state(self) -> BatteryReading:
-        return await self.inner.read_state()
+        """The inverter's reading, without the setpoint it holds: nothing this run sent is in it, so the
+        guard must not take it for a second writer's."""
+        return dataclasses.replace(await self.inner.read_state(), setpoint_w=None)
 
     async def command_power(self, watts: float) -> None:
         """Record the command; never write it."""

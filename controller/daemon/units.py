@@ -269,12 +269,15 @@ class InverterGroup:
             soc = None if reading is None else reading.soc
             if reading is not None and (soc is None or not 0.0 <= soc <= 1.0):
                 faults[f"{u.name}:soc"] = f"no valid SOC ({soc!r})"
+            if u.guard.foreign_writer is not None:  # another writer commands it: out, and never written
+                faults[f"{u.name}:foreign-writer"] = u.guard.foreign_writer
             u.in_service = (
                 u.power_w is not None
                 and soc is not None
                 and 0.0 <= soc <= 1.0
                 and not u.write_failed
                 and u.name not in faults
+                and u.guard.foreign_writer is None
             )
         serving = [u for u in self.units if u.in_service]
         out = [u.name for u in self.units if not u.in_service]
@@ -345,7 +348,7 @@ class InverterGroup:
         for u, share in zip(self.units, shares, strict=True):
             if u.in_service:
                 calls.append((u, share))
-            elif u.answered:
+            elif u.answered and u.guard.foreign_writer is None:
                 calls.append((u, 0.0))
             else:
                 u.summary = "out"

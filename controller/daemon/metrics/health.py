@@ -44,6 +44,23 @@ class Health:
         self._cycles = 0
         self._faults: tuple[str, ...] = ()
         self._faulty_since: float | None = None
+        self._probes: dict[str, Callable[[], str | None]] = {}
+
+    def watch(self, part: str, probe: Callable[[], str | None]) -> None:
+        """A part the control does not depend on but the operator must hear of (telemetry): `probe`
+        returns why it fails now, or None. A failing part makes the health ``degraded``."""
+        self._probes[part] = probe
+
+    def degraded_parts(self) -> dict[str, str]:
+        out = {}
+        for part, probe in self._probes.items():
+            try:
+                why = probe()
+            except Exception as exc:  # a probe must never break /healthz
+                why = f"{type(exc).__name__}: {exc}"
+            if why:
+                out[part] = why
+        return out
 
     @classmethod
     def for_period(cls, period_s: float, clock: Callable[[], float] = time.monotonic) -> Health:
@@ -74,16 +91,18 @@ class Health:
         """HTTP status and JSON body of /healthz.
 
         ``status``: ``ok`` (200); ``starting`` (no cycle yet), ``stale`` (the loop stopped completing
-        cycles) or ``degraded`` (faulty devices for longer than `max_age_s`), all 503.
+        cycles) or ``degraded`` (faulty devices for longer than `max_age_s`, or a watched part failing:
+        ``degraded`` names them, e.g. ``{"telemetry": "..."}``), all 503.
         """
         t = self._clock() if now is None else now
         age = self.last_cycle_age_s(t)
         faulty_s = None if self._faulty_since is None else max(t - self._faulty_since, 0.0)
+        parts = self.degraded_parts()
         if age is None:
             status, code = "starting", HTTPStatus.SERVICE_UNAVAILABLE
         elif age > self.max_age_s:
             status, code = "stale", HTTPStatus.SERVICE_UNAVAILABLE
-        elif faulty_s is not None and faulty_s > self.max_age_s:
+        elif (faulty_s is not None and faulty_s > self.max_age_s) or parts:
             status, code = "degraded", HTTPStatus.SERVICE_UNAVAILABLE
         else:
             status, code = "ok", HTTPStatus.OK
@@ -94,5 +113,6 @@ class Health:
             "cycles": self._cycles,
             "faults": list(self._faults),
             "faulty_for_s": None if faulty_s is None else round(faulty_s, 3),
+            "degraded": parts,
         }
         return int(code), body

@@ -151,4 +151,6 @@ def format_status(url: str, s: Status) -> str:
     lines.append("devices: " + (", ".join(shown) or "none"))
     if health.get("faults"):
         lines.append("faults of the last cycle: " + ", ".join(health["faults"]))
+    for part, why in (health.get("degraded") or {}).items():
+        lines.append(f"degraded: {part}: {why}")
     return "\n".join(lines)

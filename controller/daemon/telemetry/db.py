@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sqlite3
 import time
 from collections.abc import Mapping
@@ -21,6 +22,28 @@ class TelemetryError(UserError, RuntimeError):
 
     def __init__(self, message: object) -> None:
         super().__init__(message, exit_code=2)
+
+
+class TelemetryCorrupt(TelemetryError):
+    """The file is not an SQLite database, or its image is malformed: nothing can be written to it."""
+
+
+_CORRUPT = ("file is not a database", "malformed", "not a database")
+
+
+def move_aside(path: Path) -> Path:
+    """Rename an unusable database (and its -wal and -shm files) to ``<name>.corrupt-<UTC time>``, so that
+    a new one can start and nothing of the old is lost; the new name. TelemetryError when it cannot."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    aside = path.with_name(f"{path.name}.corrupt-{stamp}")
+    try:
+        for suffix in ("", "-wal", "-shm"):
+            part = Path(f"{path}{suffix}")
+            if part.exists():
+                os.replace(part, Path(f"{aside}{suffix}"))
+    except OSError as exc:
+        raise TelemetryError(f"cannot move the unusable telemetry database {path} aside: {exc}") from exc
+    return aside
 
 
 def database_path(config: Config, data_dir: str | Path | None = None) -> Path:
@@ -72,7 +95,8 @@ def open_db(
             raise
     except sqlite3.Error as exc:
         conn.close()
-        raise TelemetryError(f"cannot open the telemetry database {path}: {exc}") from exc
+        kind = TelemetryCorrupt if any(m in str(exc).lower() for m in _CORRUPT) else TelemetryError
+        raise kind(f"cannot open the telemetry database {path}: {exc}") from exc
     except BaseException:
         conn.close()
         raise

@@ -24,7 +24,14 @@ from typing import TYPE_CHECKING, Any, Final
 import structlog
 
 from controller.daemon.record import CycleRecord
-from controller.daemon.telemetry.db import TelemetryError, database_path, delete_older_than, open_db
+from controller.daemon.telemetry.db import (
+    TelemetryCorrupt,
+    TelemetryError,
+    database_path,
+    delete_older_than,
+    move_aside,
+    open_db,
+)
 from controller.daemon.telemetry.schema import INSERT, Row, config_meta, row
 from controller.timeutil import iso_utc
 
@@ -46,7 +53,13 @@ class TelemetryWriter:
     ----------
     path : str or Path
         The SQLite file; its folder is created. Opened (and the schema created) in the constructor, so a
-        path that cannot work fails at start, raising `TelemetryError`.
+        path that cannot work fails at start, raising `TelemetryError` (unless `must_open` is False). A
+        file that is not an SQLite database, or is malformed, is moved aside (`move_aside`, logged) and a
+        new one started.
+    must_open : bool
+        False: a database that cannot be opened at start (a full or read-only disk) does not raise; the
+        writer starts failing, keeps the rows in memory and retries as after a failed write (the
+        daemon: control never waits for its telemetry).
     meta : mapping of str to str, optional
         ``meta`` entries (site, strategy, nameplate_w, ...; see `config_meta`).
     retention_days : float or None
@@ -89,6 +102,7 @@ class TelemetryWriter:
         retry_max_s: float = 10.0,
         wall_clock: Callable[[], float] = time.time,
         logger: Any = None,
+        must_open: bool = True,
     ) -> None:
         if max_queue_rows < 1 or batch_rows < 1 or retention_chunk_rows < 1:
             raise ValueError("max_queue_rows, batch_rows and retention_chunk_rows must be >= 1")
@@ -97,9 +111,15 @@ class TelemetryWriter:
         self.path = Path(path)
         self._meta = dict(meta or {})
         self._busy_timeout_s = busy_timeout_s
-        self._conn: sqlite3.Connection | None = open_db(
-            self.path, busy_timeout_s=busy_timeout_s, meta=self._meta
-        )
+        self._log = log if logger is None else logger
+        self._conn: sqlite3.Connection | None = None
+        start_error: TelemetryError | None = None
+        try:
+            self._conn = self._open()
+        except TelemetryError as exc:
+            if must_open:
+                raise
+            start_error = exc
         self._retention_s = None if retention_days is None else retention_days * 86400.0
         self._flush_interval_s = flush_interval_s
         self._batch_rows = batch_rows
@@ -109,7 +129,6 @@ class TelemetryWriter:
         self._retry_initial_s = retry_initial_s
         self._retry_max_s = retry_max_s
         self._wall_clock = wall_clock
-        self._log = log if logger is None else logger
         strategy = self._meta.get("strategy")
         self._strategy: str | None = sys.intern(strategy) if strategy else None
 
@@ -142,6 +161,9 @@ class TelemetryWriter:
         self._pass_deleted = 0
         self._dropped_seen = 0
         self._in_overflow = False
+        self.failure: str | None = None  # why writes fail, while they do
+        if start_error is not None:
+            self._failed(start_error, now)
 
         self._thread = threading.Thread(target=self._run, name="telemetry-writer", daemon=True)
         self._thread.start()
@@ -353,8 +375,17 @@ class TelemetryWriter:
 
     def _connection(self) -> sqlite3.Connection:
         if self._conn is None:
-            self._conn = open_db(self.path, busy_timeout_s=self._busy_timeout_s, meta=self._meta)
+            self._conn = self._open()
         return self._conn
+
+    def _open(self) -> sqlite3.Connection:
+        try:
+            return open_db(self.path, busy_timeout_s=self._busy_timeout_s, meta=self._meta)
+        except TelemetryCorrupt as exc:
+            aside = move_aside(self.path)
+            self._log.error("telemetry database unusable; moved aside and started anew", db=str(self.path),
+                            moved_to=str(aside), error=str(exc))  # fmt: skip
+            return open_db(self.path, busy_timeout_s=self._busy_timeout_s, meta=self._meta)
 
     def _insert(self, batch: Sequence[Row], meta: Mapping[str, str]) -> None:
         conn = self._connection()
@@ -400,6 +431,7 @@ class TelemetryWriter:
             with contextlib.suppress(sqlite3.Error):
                 self._conn.close()
             self._conn = None
+        self.failure = f"{type(exc).__name__}: {exc}"
         if self._failing_since is None:
             self._failing_since = now
             self._retry_delay_s = self._retry_initial_s
@@ -423,6 +455,7 @@ class TelemetryWriter:
             queued_rows=self.queue_length,
         )
         self._failing_since = None
+        self.failure = None
 
     def _log_overflow(self) -> None:
         dropped = self._dropped

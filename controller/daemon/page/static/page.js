@@ -80,7 +80,9 @@ function showNow(s) {
   const health = s.health ? s.health.status : "unknown";
   const badge = $("health");
   badge.dataset.status = health;
-  badge.textContent = health;
+  const parts = s.health && s.health.degraded ? Object.keys(s.health.degraded) : [];
+  badge.textContent = parts.length ? health + ": " + parts.join(", ") : health;
+  badge.title = parts.map((p) => p + ": " + s.health.degraded[p]).join("\n");
   const c = s.cycle;
   const soc = $("soc");
   if (c) {
