@@ -134,6 +134,7 @@ async def test_a_foreign_writer_is_seen_within_10_s_and_the_daemon_stops_command
                     await writer
                 client.close()
             assert await d.stop() == 0, d.log_text()
+    print(f"foreign writer seen {seen[0]:.1f} s after its first write")
     assert seen[0] < 10.0, f"seen after {seen[0]:.1f} s"
     assert held == 1234.0, "nothing of this daemon's reached the inverter since"
     (event,) = d.events("foreign_writer")
