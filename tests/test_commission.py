@@ -147,22 +147,32 @@ async def wait_until(what: str, predicate: Callable[[], bool], proc: asyncio.sub
             await asyncio.sleep(0.02)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-async def test_a_stop_signal_during_the_charge_step_reverts_to_zero(
-    tmp_path: Path, plant: Plant, sig: signal.Signals
-) -> None:
+@pytest.mark.parametrize(
+    ("sig", "step_w", "hold", "expected_code", "expected_line"),
+    [
+        # Ctrl-C: as every command, "interrupted" and 130 (before: 1 and "stopped by SIGINT ...")
+        (signal.SIGINT, -1000.0, "charge", 130, "vrfb-ems commission: interrupted"),
+        (signal.SIGINT, 1000.0, "discharge", 130, "vrfb-ems commission: interrupted"),
+        (signal.SIGTERM, -1000.0, "charge", 1, "vrfb-ems commission: stopped by SIGTERM during the charge "
+                                               "hold: no verdict"),
+    ],
+)  # fmt: skip
+async def test_a_stop_signal_mid_step_reverts_to_zero(
+    tmp_path: Path, plant: Plant, sig: signal.Signals, step_w: float, hold: str, expected_code: int,
+    expected_line: str,
+) -> None:  # fmt: skip
     cfg = write_site(tmp_path / "site.yaml", site_doc(plant, tmp_path / "data"))
     proc = await start_command("commission", "battery-inverter", "--config", str(cfg), "--step", "1000",
                                "--hold", "2")  # fmt: skip
     async with killed_on_exit(proc):
-        await wait_until("the charge step", lambda: plant.state.setpoint_w == -1000.0, proc)
+        await wait_until(f"the {hold} step", lambda: plant.state.setpoint_w == step_w, proc)
         proc.send_signal(sig)
         code, out, err = await finish(proc)
-    assert code == 1
+    assert code == expected_code, out + err
     assert plant.state.setpoint_w == 0.0 and not plant.state.reverted  # commanded, not the plant's timeout
+    assert f"{hold:<9} {step_w:+6.0f} W" in out and "verdict" not in out
     assert "0 W commanded: the inverter is back at 0 W" in out
-    line = one_line(err)
-    assert line == f"vrfb-ems commission: stopped by {sig.name} during the charge hold: no verdict"
+    assert one_line(err) == expected_line
 
 
 async def test_a_meter_that_goes_silent_mid_run_ends_it_at_zero_with_one_line(

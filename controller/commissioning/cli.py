@@ -1,9 +1,11 @@
 """`vrfb-ems probe` and `vrfb-ems commission`: the values the command line parsed in, exit code out.
 
 Exit codes as every command: 0 done (probe: every register read and decoded; commission: every check
-passed); 2 bad input (the configuration, the device name, a command-line value), one line; 1 otherwise
-(a device that cannot be reached, a register that failed, a check that failed, a run stopped by a
-signal or an error, the daemon running), with one line on stderr saying which (a `UserError`).
+passed); 2 bad input (the configuration, the device name, a command-line value), one line; 130 after
+Ctrl-C (SIGINT), once the inverter is back at 0 W ("interrupted", the command line's own line); 1
+otherwise (a device that cannot be reached, a register that failed, a check that failed, a run stopped
+by SIGTERM or an error, an inverter that did not take 0 W at the end, the daemon running), with one line
+on stderr saying which (a `UserError`).
 """
 
 from __future__ import annotations
@@ -196,8 +198,16 @@ def run_commission(
     _quiet_logging()
     try:
         return asyncio.run(_commission(config, unit, plan, limits))
+    except _Interrupted:
+        # Ctrl-C, the inverter back at 0 W: what the command line answers every Ctrl-C with
+        # ("interrupted", exit 130), raised outside the event loop
+        raise KeyboardInterrupt from None
     finally:
         lock.release()
+
+
+class _Interrupted(Exception):
+    """SIGINT stopped the run and 0 W was commanded."""
 
 
 def _name(device: Any) -> str:
@@ -280,6 +290,10 @@ async def _commission(config: Config, unit: Target, plan: Plan, limits: Limits) 
     if out.stopped:
         why = stopped_by[0] if stopped_by else "a stop request"
         where = f"during the {out.segments[-1].name} hold" if out.segments else "before the first step"
+        if out.revert_error is not None:  # a Ctrl-C too: 130 would say the run ended as it should
+            raise UserError(f"stopped by {why} {where}: the inverter did not take 0 W", exit_code=1)
+        if why == signal.SIGINT.name:
+            raise _Interrupted
         raise UserError(f"stopped by {why} {where}: no verdict", exit_code=1)
     if out.error is not None:
         raise UserError(out.error, exit_code=1)
