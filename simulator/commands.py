@@ -160,8 +160,10 @@ def register(sub: Any) -> None:
         help="window end, excluded, ISO 8601 (default: after the last row)",
     )
     p.add_argument(
-        "--out", metavar="DIR", required=True, type=cliargs.folder, help="output folder (required)"
-    )
+        "--out", metavar="DIR", required=True, type=cliargs.folder,
+        help="output folder (required): new, empty, or holding no file a report writes, unless --force",
+    )  # fmt: skip
+    p.add_argument("--force", action="store_true", help="replace the report an existing --out holds")
     p.add_argument(
         "--export",
         choices=["parquet", "csv", "none"],
@@ -539,13 +541,14 @@ def ramps(args: argparse.Namespace) -> int:
 
 def report(args: argparse.Namespace) -> int:
     from controller.daemon.telemetry import TelemetryError
-    from simulator.report.telemetry import ReportError, resolve_window, write_telemetry_report
+    from simulator.report.telemetry import ReportError, check_out, resolve_window, write_telemetry_report
 
     if args.day is not None and args.to_iso is not None:
         raise UserError("--day and --to do not go together: give --day, or --from and --to")
     start = None if not args.from_iso else parse_instant(args.from_iso, "--from").timestamp()
     end = None if not args.to_iso else parse_instant(args.to_iso, "--to").timestamp()
     with as_user_error(TelemetryError, ReportError):
+        check_out(args.out, force=args.force)  # before the telemetry is read
         window = resolve_window(args.db, args.day, start, end)
         files = write_telemetry_report(
             args.db,
@@ -554,6 +557,7 @@ def report(args: argparse.Namespace) -> int:
             export=args.export,
             plots=not args.no_plots,
             full_resolution_days=args.daily_after,
+            force=args.force,
         )
     shown = ", ".join(sorted(path.name for path in files.values()))
     how = "daily aggregates" if window.days > args.daily_after else "every row"

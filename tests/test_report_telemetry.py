@@ -107,3 +107,40 @@ def test_report_on_a_daemon_only_install_names_the_extra(day_db: Path, tmp_path:
     assert res.returncode == 2
     [line] = res.stderr.strip().splitlines()
     assert line.startswith("vrfb-ems report: needs the simulation stack") and line.endswith("'vrfb-ems[sim]'")
+
+
+def test_an_out_that_holds_a_previous_report_is_refused_unless_force(day_db: Path, tmp_path: Path) -> None:
+    """Before: a second report into the same --out overwrote the first without a word (exit 0)."""
+    out = tmp_path / "day"
+    args = ("report", "--db", str(day_db), "--day", "2018-01-02", "--no-plots", "--out", str(out))
+    first = cli(*args, "--export", "csv")
+    assert first.returncode == 0, first.stderr
+    (out / "kpi_table.txt").write_text("the operator's annotated copy\n", encoding="utf-8")
+    (out / "notes.txt").write_text("not the report's\n", encoding="utf-8")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    again = cli(*args)
+    assert again.returncode == 2, again.stderr
+    [line] = again.stderr.strip().splitlines()
+    assert line.startswith(f"vrfb-ems report: --out {out} holds a previous report (kpi_table.txt, "), line
+    assert line.endswith("give a new or empty folder, or --force to replace it") and "Traceback" not in line
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before, "nothing was touched"
+
+    forced = cli(*args, "--force")
+    assert forced.returncode == 0, forced.stderr
+    assert (out / "kpi_table.txt").read_text(encoding="utf-8").startswith("telemetry ")  # the new report's
+    assert (out / "rows.parquet").is_file()
+    assert not (out / "rows.csv").exists(), "the previous report's rows are not left beside the new ones"
+    assert (out / "notes.txt").read_text(encoding="utf-8") == "not the report's\n"
+
+
+def test_an_empty_folder_or_one_of_other_files_is_used_as_it_is(day_db: Path, tmp_path: Path) -> None:
+    empty, other = tmp_path / "empty", tmp_path / "other"
+    empty.mkdir()
+    other.mkdir()
+    (other / "telemetry-notes.txt").write_text("kept\n", encoding="utf-8")
+    for out in (empty, other):
+        res = cli("report", "--db", str(day_db), "--no-plots", "--export", "none", "--out", str(out))
+        assert res.returncode == 0, res.stderr
+        assert (out / "kpis.json").is_file() and res.stderr == ""
+    assert (other / "telemetry-notes.txt").read_text(encoding="utf-8") == "kept\n"

@@ -10,6 +10,11 @@ day): each day's KPIs go to ``daily.csv`` and ``daily.png``, the SOC is drawn as
 period's KPIs add up the days' energy flows and ramp counts (ramps are counted within each day, so a ramp
 across midnight is not counted; `vrfb-ems kpi` over the whole period may count a few more). The rows go
 to ``rows.parquet`` or ``rows.csv``, a day at a time.
+
+A report never overwrites silently: an --out that already holds a file a report writes (a previous
+report, a HIL run's kpis.json) is refused unless `force`, and then those files are removed before the
+new report is written (no file of the old one is left beside it). A new or empty folder, or one whose
+other files a report does not write, is used as it is.
 """
 
 from __future__ import annotations
@@ -38,6 +43,8 @@ MODE_CODES: Final = {m.label: int(m.value) for m in Mode}
 EXPORTS: Final = ("parquet", "csv", "none")
 _DAILY_KPIS: Final = ("SCR", "SSR", "GRF", "BCR", "EG", "FGU", "TGU", "FBU", "TBU", "CRR", "CRR_commanded")
 _ENERGIES: Final = ("E_pv", "E_load", "E_from_grid", "E_to_grid", "E_to_battery", "E_from_battery")
+REPORT_FILES: Final = ("kpi_table.txt", "table4.txt", "kpis.json", "soc.png", "ramps.png", "kpis.png",
+                       "daily.csv", "daily.png", "rows.parquet", "rows.csv")  # fmt: skip
 
 
 class ReportError(ValueError):
@@ -140,12 +147,15 @@ def write_telemetry_report(
     export: str = "parquet",
     plots: bool = True,
     full_resolution_days: float = FULL_RESOLUTION_DAYS,
+    force: bool = False,
 ) -> dict[str, Path]:
     """Write the report of `window` into `out`: kpi_table.txt (as `vrfb-ems kpi` prints it), kpis.json,
-    table4.txt (the simulator's table with the paper's columns), the plots and the rows."""
+    table4.txt (the simulator's table with the paper's columns), the plots and the rows. An `out` that
+    holds a report's files already is refused (`check_out`), unless `force`: then they are replaced."""
     from simulator.report import format_kpi_table, plot_kpis, plot_ramps, plot_soc
 
     folder = Path(out)
+    previous = check_out(folder, force=force)
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:  # a regular file of that name, no permission, ...
@@ -158,6 +168,7 @@ def write_telemetry_report(
             raise ReportError(f"{db}: no cycles in the window")
         result = telemetry_kpis(data, meta)
         _refuse_unusable(result, db)
+        _remove(folder, previous)  # --force, and there is a report to write: the old one goes
         result["meta"]["db"] = str(db)
         results = {_name(result): TelemetryResult.from_rows(data, result)}
         if export != "none":
@@ -169,6 +180,7 @@ def write_telemetry_report(
                                             limit_pct_per_min=limit)  # fmt: skip
             files["kpis_png"] = plot_kpis(results, folder / "kpis.png")
     else:
+        _remove(folder, previous)
         result, daily, envelope = _by_day(db, window, meta, folder, export, files)
         _refuse_unusable(result, db)
         results = {_name(result): envelope}
@@ -181,6 +193,30 @@ def write_telemetry_report(
     files["table4"] = _text(folder / "table4.txt", format_kpi_table(results))
     files["kpis_json"] = _json(folder / "kpis.json", result)
     return files
+
+
+def check_out(out: str | Path, *, force: bool) -> list[str]:
+    """The report's files `out` holds already (none for a new or empty folder); ReportError (naming
+    --out) when there are some and not `force`."""
+    import os
+
+    folder = Path(out)
+    found = [name for name in REPORT_FILES if os.path.lexists(folder / name)] if folder.is_dir() else []
+    if found and not force:
+        shown = ", ".join(found[:3]) + (f" and {len(found) - 3} more" if len(found) > 3 else "")
+        raise ReportError(
+            f"--out {folder} holds a previous report ({shown}): give a new or empty folder, "
+            "or --force to replace it"
+        )
+    return found
+
+
+def _remove(folder: Path, names: list[str]) -> None:
+    for name in names:
+        try:
+            (folder / name).unlink(missing_ok=True)
+        except OSError as exc:  # a folder of that name, no permission
+            raise ReportError(f"--out {folder}: cannot replace {name}: {exc.strerror or exc}") from None
 
 
 def _refuse_unusable(result: dict[str, Any], db: str | Path) -> None:
