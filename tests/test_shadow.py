@@ -142,6 +142,8 @@ async def test_a_shadow_run_of_100_cycles_leaves_the_plant_setpoint_untouched(tm
     assert len(data["t_utc"]) == CYCLES and data["shadow"].all()
     commands = data["battery_cmd_w"]
     assert (abs(commands[5:] - -2000.0) < 5.0).all(), commands  # what it would have sent: the surplus
+    # the battery idle at its standby draw under a would-be -2 kW: not frozen, since nothing was sent
+    assert not any(data["faults"]), sorted(set(data["faults"]))
 
     assert events(out, "daemon_started")[0]["shadow"] is True
     assert len(events(out, "shadow_mode")) == 1

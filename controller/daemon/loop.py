@@ -30,6 +30,7 @@ from controller.daemon.clock import Clock
 from controller.daemon.guard import Clamp, CommandLimits, GuardedInverter
 from controller.daemon.readings import ReadingValidator
 from controller.daemon.record import CycleRecord
+from controller.daemon.shadow import ShadowInverter
 from controller.daemon.units import UnitReport
 from controller.decision import (
     CoreState,
@@ -122,6 +123,7 @@ class ControlLoop:
         self._decision_s = seconds_of_day(config.setpoints.night_charge.decision_time)
         self.state = CoreState.fresh(config.setpoints.moving_average_samples)
         self.last_command_w: float = 0.0
+        self._shadow = isinstance(inverter, ShadowInverter)  # `run --shadow`: nothing is ever written
         self._clock_failing = False
         self._grid_ramps = RampWatch()
 
@@ -222,8 +224,9 @@ class ControlLoop:
             self._guard("grid-meter", self.grid_meter.read_power(), deadline, faults),
             self._guard("inverter", self.inverter.read_state(), deadline, faults),
         )
+        sent = None if self._shadow else self.last_command_w  # shadow: no command reached the inverter
         pv_w, grid_w, battery_w, soc, p_ch, p_dis = self._readings.validate(
-            pv_r, grid_r, bat_r, started, self.last_command_w, faults
+            pv_r, grid_r, bat_r, started, sent, faults
         )
         load_w = None
         if pv_w is not None and grid_w is not None and battery_w is not None:

@@ -14,7 +14,9 @@ from typing import Any, NamedTuple
 from config.schema import Config
 from drivers.protocols import BatteryReading, MeterReading
 
-FROZEN_MIN_ABS_W = 50.0  # readings closer to zero than this are never called frozen
+FROZEN_MIN_ABS_W = 50.0  # meter readings closer to zero than this are never called frozen
+FROZEN_COMMAND_W = 50.0  # an inverter ignores its command when it moved this far and the power did not
+FROZEN_RETRY_MAX_S = 600.0  # the longest hold before a frozen inverter near its fallback is judged afresh
 COUNTER_STEP_WH = 2.0  # a meter's energy counter must have moved by this at the power it reports
 
 
@@ -33,8 +35,14 @@ class Validated(NamedTuple):
 class _Freeze:
     key: tuple[float | None, ...] | None = None  # what must move: the power, and a meter's counters
     since: float = 0.0
-    command_w: float = 0.0  # the command when the key last moved
+    command_w: float = 0.0  # an inverter's command when the key last moved
+    moved_at: float | None = None  # when a command that far from it was sent, the key unchanged since
+    seen: float = 0.0  # the previous check
+    command_in_force_w: float = 0.0
     frozen: bool = False
+    held_until: float = 0.0  # an inverter frozen near its fallback: judged afresh from then on
+    hold_s: float = 0.0
+    retrying: bool = False  # judged afresh, the key unchanged since it was frozen
 
 
 @dataclass
@@ -49,7 +57,7 @@ class ReadingValidator:
 
     def __init__(self, config: Config) -> None:
         self.config = config
-        self.last_command_w = 0.0
+        self.last_command_w: float | None = 0.0
         self._freeze: dict[str, _Freeze] = {}
         self._grid_check = _GridCheck()
 
@@ -63,12 +71,13 @@ class ReadingValidator:
         grid_r: MeterReading | None,
         bat_r: BatteryReading | None,
         now: float,
-        last_command_w: float,
+        last_command_w: float | None,
         faults: dict[str, str],
     ) -> Validated:
         """The cycle's values, each None where its device failed, is implausible or frozen; `faults`
         receives why (``name`` and ``name:detail`` entries). `last_command_w`: the battery command in
-        force while these were read (an inverter is frozen when its power ignores it)."""
+        force while these were read (an inverter is frozen when its power ignores it); None when none
+        was sent (`run --shadow`): then the inverter's power is not judged against one."""
         self.last_command_w = last_command_w
         lim = self.config.daemon.limits
         bat = self.config.battery
@@ -142,34 +151,69 @@ class ReadingValidator:
     ) -> bool:
         """A device that answers but whose values stopped moving (a gateway serving a stale cache).
 
-        A steady reading is not enough: a meter is frozen when its power and its energy counters have not
+        A steady reading is not enough. A meter is frozen when its power and its energy counters have not
         moved for longer than `stale_after_s` and than the time its counters take to advance 2 Wh at that
-        power; an inverter (no counter) when its power has not moved although the command moved by more
-        than `FROZEN_MIN_ABS_W` meanwhile and is that far from the power. Readings near zero are never
-        called frozen.
+        power, and stays so until they move; meter readings near zero are never called frozen (a PV
+        meter at night). An inverter has no counter: it is frozen when it ignores its command
+        (`_inverter_frozen`), whatever its power, the standby draw near 0 W included.
         """
         fr = self._freeze.setdefault(name, _Freeze())
         if isinstance(reading, MeterReading):
             key: tuple[float | None, ...] = (value, reading.energy_import_wh, reading.energy_export_wh)
-        else:
-            key = (value,)
-        if key != fr.key or abs(value) < FROZEN_MIN_ABS_W:
-            fr.key, fr.since, fr.command_w, fr.frozen = key, now, self.last_command_w, False
-            return False
-        age = now - fr.since
-        stale = self.config.daemon.stale_after_s
-        if isinstance(reading, MeterReading):
+            if key != fr.key or abs(value) < FROZEN_MIN_ABS_W:
+                fr.key, fr.since, fr.frozen = key, now, False
+                return False
             has_counter = reading.energy_import_wh is not None or reading.energy_export_wh is not None
+            stale = self.config.daemon.stale_after_s
             window = max(stale, COUNTER_STEP_WH * 3600.0 / abs(value)) if has_counter else stale
-            frozen = age > window
-        else:  # commanded elsewhere since the value froze, and not where the command is now
-            moved = abs(self.last_command_w - fr.command_w) > FROZEN_MIN_ABS_W
-            ignored = abs(self.last_command_w - value) > FROZEN_MIN_ABS_W
-            frozen = age > stale and moved and ignored
-        frozen = fr.frozen = frozen or fr.frozen  # frozen until the value moves again
+            frozen = fr.frozen = now - fr.since > window or fr.frozen  # until the values move again
+            detail = ""
+        else:
+            frozen = self._inverter_frozen(fr, reading, value, now)
+            detail = f" under a command of {fr.command_in_force_w:+.0f} W"
         if frozen:
-            faults[f"{name}:frozen"] = f"{value!r} unchanged for {age:.0f} s"
+            faults[f"{name}:frozen"] = f"{value!r} unchanged for {now - fr.since:.0f} s{detail}"
         return frozen
+
+    def _inverter_frozen(self, fr: _Freeze, reading: BatteryReading | None, value: float, now: float) -> bool:
+        """Whether an inverter's power ignores its command (docs/architecture.md, "What the loop trusts").
+
+        Frozen: the power has not changed at all (the same value, to its last digit) since a command
+        `FROZEN_COMMAND_W` away from the one it last moved under was sent, more than `stale_after_s`
+        ago, and it is still that far from the command in force. A command counts as far as the
+        inverter's reported available power lets it follow; with no command sent (`run --shadow`)
+        nothing is judged. A reading held at the standby draw while the command rises from 0 W is so
+        caught `stale_after_s` after the command passed 50 W (4 cycles at the defaults), whatever its
+        level; a healthy inverter answers each such command within its lag, and one idle at its standby
+        draw under a command within 50 W of it shows no ignored command.
+
+        Frozen until the power moves again. A frozen reading the fallback command would put a live
+        inverter at (the standby draw under 0 W) cannot move, so there the fault is lifted after a hold
+        (`stale_after_s`, doubled at each relapse up to `FROZEN_RETRY_MAX_S`) and the inverter is judged
+        afresh: a live one answers the next command, a frozen one is caught again at the first read
+        under a command that far from it (one cycle of the command the stale reading drove).
+        """
+        command = _followable(self.last_command_w, reading)
+        previous, fr.seen = fr.seen, now
+        fr.command_in_force_w = command or 0.0
+        stale = self.config.daemon.stale_after_s
+        if command is None or (value,) != fr.key:
+            fr.key, fr.since, fr.command_w, fr.moved_at = (value,), now, command or 0.0, None
+            fr.frozen = fr.retrying = False
+            return False
+        ignored = abs(command - value) > FROZEN_COMMAND_W
+        if fr.frozen:
+            if ignored or now < fr.held_until:
+                return True
+            fr.frozen, fr.retrying, fr.command_w, fr.moved_at = False, True, command, None  # judged afresh
+        if fr.moved_at is None and abs(command - fr.command_w) > FROZEN_COMMAND_W:
+            fr.moved_at = previous  # that command was sent after the previous read
+        window = 0.0 if fr.retrying else stale  # judged afresh: the reading had its chance already
+        if fr.moved_at is None or now - fr.moved_at <= window or not ignored:
+            return False
+        fr.hold_s = min(2.0 * fr.hold_s, FROZEN_RETRY_MAX_S) if fr.retrying else stale
+        fr.frozen, fr.held_until = True, now + fr.hold_s
+        return True
 
     def _grid_answers(
         self, reading: MeterReading | None, grid_w: float, battery_w: float, faults: dict[str, str]
@@ -204,6 +248,19 @@ def _get(reading: Any, attr: str) -> float | None:
         return None
     value = getattr(reading, attr, None)
     return None if value is None else float(value)
+
+
+def _followable(command_w: float | None, reading: BatteryReading | None) -> float | None:
+    """The command [W] as far as the inverter's reported available power lets it follow (None: none)."""
+    if command_w is None:
+        return None
+    discharge = _nonneg(_get(reading, "available_discharge_w"))
+    charge = _nonneg(_get(reading, "available_charge_w"))
+    if discharge is not None:
+        command_w = min(command_w, discharge)
+    if charge is not None:
+        command_w = max(command_w, -charge)
+    return command_w
 
 
 def _nonneg(value: float | None) -> float | None:
