@@ -160,10 +160,9 @@ def register(sub: Any) -> None:
         help="window end, excluded, ISO 8601 (default: after the last row)",
     )
     p.add_argument(
-        "--out", metavar="DIR", required=True, type=cliargs.folder,
-        help="output folder (required): new, empty, or holding no file a report writes, unless --force",
-    )  # fmt: skip
-    p.add_argument("--force", action="store_true", help="replace the report an existing --out holds")
+        "--out", metavar="DIR", required=True, type=cliargs.folder, help="output folder (required)"
+    )
+    p.add_argument("--force", action="store_true", help="replace a report already in --out (default: refuse)")
     p.add_argument(
         "--export",
         choices=["parquet", "csv", "none"],
