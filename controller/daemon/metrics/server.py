@@ -5,7 +5,8 @@ Read-only: GET and HEAD, anything else is 405. Bounded: at most `MAX_CLIENTS` re
 closed at once), a client that stalls is dropped after `_Handler.timeout`. Guarded: with a token
 configured every request needs it (``Authorization: Bearer <token>``, or ``?token=`` for a browser); without
 one (loopback only, `config.schema.Observability`) the ``Host`` header must name this machine, so a web
-page elsewhere cannot read the endpoint through a DNS name rebound to 127.0.0.1.
+page elsewhere cannot read the endpoint through a DNS name rebound to 127.0.0.1. Quiet: a client that goes
+away mid-request or mid-reply is one debug line, never a traceback.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import gzip
 import hmac
 import json
 import socket
+import sys
 import threading
 from collections.abc import Iterable
 from http import HTTPStatus
@@ -112,11 +114,28 @@ class _Server(ThreadingHTTPServer):
         with self._active_lock:
             self._active -= 1
 
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        """One line, never a traceback: a client gone is a debug line, anything else an error line."""
+        exc = sys.exc_info()[1]
+        client = _client(client_address)
+        if isinstance(exc, ConnectionError | TimeoutError):
+            log.debug("http_peer_gone", client=client, error=type(exc).__name__, during="connection")
+        else:
+            log.error("http_request_failed", client=client, error=f"{type(exc).__name__}: {exc}")
+
 
 class _Handler(BaseHTTPRequestHandler):
     server: _Server
     timeout = 10.0  # a client that stalls cannot hold a thread
     server_version = "vrfb-ems"
+
+    def handle(self) -> None:
+        try:
+            super().handle()
+        except (ConnectionError, TimeoutError) as exc:  # the client went away, or stopped reading
+            during = "reply" if hasattr(self, "headers") else "request"
+            log.debug("http_peer_gone", client=_client(self.client_address), error=type(exc).__name__,
+                      during=during)  # fmt: skip
 
     def do_GET(self) -> None:
         self._respond(head=False)
@@ -132,7 +151,11 @@ class _Handler(BaseHTTPRequestHandler):
     do_POST = do_PUT = do_DELETE = do_PATCH = do_OPTIONS = _refuse_method
 
     def _respond(self, *, head: bool) -> None:
-        url = urlsplit(self.path)
+        try:
+            url = urlsplit(self.path)
+        except ValueError:  # an unclosed IPv6 bracket in an absolute URL
+            self._send(HTTPStatus.BAD_REQUEST, b"bad request target\n", _TEXT, head)
+            return
         path = url.path
         refusal = self._refusal(url.query)
         if refusal is not None:
@@ -224,6 +247,10 @@ class _Handler(BaseHTTPRequestHandler):
 
 
 _TEXT = "text/plain; charset=utf-8"
+
+
+def _client(address: Any) -> str:
+    return str(address[0]) if isinstance(address, tuple) and address else str(address)
 
 
 class _Answer:
