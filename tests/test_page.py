@@ -6,8 +6,6 @@ from __future__ import annotations
 import datetime as dt
 import http.client
 import json
-import socket
-import time
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
@@ -20,7 +18,6 @@ import pytest
 from config import Config
 from controller.daemon.forecast import ForecastDecision
 from controller.daemon.metrics import Health, Metrics, MetricsServer, MetricsSink
-from controller.daemon.metrics.server import MAX_CLIENTS
 from controller.daemon.page import MAX_POINTS, DayCurves, LiveView, make_page
 from controller.daemon.record import CycleRecord
 from controller.daemon.telemetry import TelemetryWriter
@@ -257,26 +254,3 @@ def test_a_token_guards_every_path_when_set(day_db: tuple[Path, list[CycleRecord
         assert get(f"{server.url}/?token={TOKEN}")[0] == 200
         assert get_json(f"{server.url}/api/now", {"Authorization": f"Bearer {TOKEN}"})[1]["cycle"] is None
     page.close()
-
-
-def test_clients_beyond_the_limit_are_closed_at_once_and_served_again_after(
-    page_server: tuple[MetricsServer, Metrics],
-) -> None:
-    server, _ = page_server
-    host, port = server.address
-    idle = [socket.create_connection((host, port), timeout=10) for _ in range(MAX_CLIENTS)]
-    try:
-        deadline = time.monotonic() + 10.0
-        refused = False
-        while not refused and time.monotonic() < deadline:  # the server takes the idle ones in turn
-            with socket.create_connection((host, port), timeout=10) as extra:
-                extra.sendall(b"GET /healthz HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n")
-                refused = extra.recv(100) == b""
-        assert refused, "no thread for a client beyond the limit"
-    finally:
-        for s in idle:
-            s.close()
-    deadline = time.monotonic() + 10.0
-    while get(f"{server.url}/healthz")[0] != 200:
-        assert time.monotonic() < deadline
-        time.sleep(0.05)

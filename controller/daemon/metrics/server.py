@@ -1,19 +1,23 @@
 """The daemon's HTTP endpoint: /metrics, /healthz and the live page's paths, served by a threading HTTP
 server that only reads (I/O, threads).
 
-Read-only: GET and HEAD, anything else is 405. Bounded: at most `MAX_CLIENTS` requests at once (more are
-closed at once), a client that stalls is dropped after `_Handler.timeout`. Guarded: with a token
-configured every request needs it (``Authorization: Bearer <token>``, or ``?token=`` for a browser); without
-one (loopback only, `config.schema.Observability`) the ``Host`` header must name this machine, so a web
-page elsewhere cannot read the endpoint through a DNS name rebound to 127.0.0.1. Quiet: a client that goes
-away mid-request or mid-reply is one debug line, never a traceback.
+Read-only: GET and HEAD, anything else is 405. Bounded (`intake`): a request line and headers complete
+within `HEAD_DEADLINE_S` of the connection, or it is closed; at most `MAX_PENDING` connections still
+sending theirs (a new one drops the oldest) and, apart from them, at most `MAX_CLIENTS` requests answered at
+once (more are closed at once), so clients that never finish a request cannot keep a complete one out.
+Guarded: with a token configured every request needs it (``Authorization: Bearer <token>``, or ``?token=``
+for a browser), checked before anything else of the request is looked at; without one (loopback only,
+`config.schema.Observability`) the ``Host`` header must name this machine, so a web page elsewhere cannot
+read the endpoint through a DNS name rebound to 127.0.0.1. Quiet: a client that goes away mid-request or
+mid-reply is one debug line, never a traceback.
 """
 
 from __future__ import annotations
 
 import errno
 import gzip
-import hmac
+import http.client
+import io
 import json
 import socket
 import sys
@@ -22,13 +26,24 @@ from collections.abc import Iterable
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import TYPE_CHECKING, Any, Protocol
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import urlsplit
 
 import structlog
 from prometheus_client.exposition import gzip_accepted
 
 from config.schema import is_loopback
 from controller.daemon.metrics.health import Health
+from controller.daemon.metrics.intake import (
+    HEAD_DEADLINE_S,
+    TOKEN_NEEDED,
+    Head,
+    Slots,
+    Verdict,
+    bearer_matches,
+    query_has_token,
+    read_head,
+    send_quietly,
+)
 from controller.daemon.metrics.registry import Metrics
 
 if TYPE_CHECKING:
@@ -36,7 +51,6 @@ if TYPE_CHECKING:
 
 log = structlog.get_logger("vrfb_ems.metrics")
 
-MAX_CLIENTS = 16  # requests served at once; a browser tab polls one at a time
 GZIP_MIN_BYTES = 1024
 LOCAL_HOSTS = frozenset({"127.0.0.1", "localhost", "::1"})
 
@@ -61,6 +75,7 @@ class Routes(Protocol):
 class _Server(ThreadingHTTPServer):
     daemon_threads = True
     allow_reuse_address = True
+    request_queue_size = 64  # the kernel's accept queue: a burst of connections is accepted in its order
 
     def __init__(
         self,
@@ -77,8 +92,7 @@ class _Server(ThreadingHTTPServer):
         self.routes = routes
         self.token = None if token is None else token.encode()
         self.hosts = frozenset(h.lower() for h in hosts)
-        self._active = 0
-        self._active_lock = threading.Lock()
+        self.slots = Slots()
         if sock is not None:  # already bound and listening (socket activation)
             self.address_family = sock.family
             super().__init__(address, _Handler, bind_and_activate=False)
@@ -91,28 +105,25 @@ class _Server(ThreadingHTTPServer):
         super().__init__(address, _Handler)
 
     def process_request(self, request: Any, client_address: Any) -> None:
-        with self._active_lock:
-            busy = self._active >= MAX_CLIENTS
-            if not busy:
-                self._active += 1
-        if busy:  # bounded: no thread for a client beyond the limit
-            self.shutdown_request(request)
-            return
+        self.slots.arrive(request)  # may drop the oldest connection still sending its request
         try:
             super().process_request(request, client_address)
         except BaseException:
-            self._done()
+            self.slots.leave(request)
             raise
 
     def process_request_thread(self, request: Any, client_address: Any) -> None:
         try:
-            super().process_request_thread(request, client_address)
+            self.finish_request(request, client_address)
+        except Exception:
+            self.handle_error(request, client_address)
         finally:
-            self._done()
+            self.slots.leave(request)  # before the socket is closed (`Slots`)
+            self.shutdown_request(request)
 
-    def _done(self) -> None:
-        with self._active_lock:
-            self._active -= 1
+    def shutdown_request(self, request: Any) -> None:
+        _drain(request)  # what the client sent beyond what was read: closing on it would reset the reply
+        super().shutdown_request(request)
 
     def handle_error(self, request: Any, client_address: Any) -> None:
         """One line, never a traceback: a client gone is a debug line, anything else an error line."""
@@ -123,19 +134,55 @@ class _Server(ThreadingHTTPServer):
         else:
             log.error("http_request_failed", client=client, error=f"{type(exc).__name__}: {exc}")
 
+    def server_close(self) -> None:
+        self.slots.drop_pending()  # their threads end now instead of at their deadline
+        super().server_close()
+
 
 class _Handler(BaseHTTPRequestHandler):
     server: _Server
-    timeout = 10.0  # a client that stalls cannot hold a thread
+    timeout = 10.0  # each write of a reply to a client that stops reading
     server_version = "vrfb-ems"
 
+    def setup(self) -> None:
+        super().setup()
+        self.rfile.close()  # the request is taken in by `read_head`, under its deadline, not through a file
+        self.rfile = io.BytesIO()
+
     def handle(self) -> None:
+        client, slots = _client(self.client_address), self.server.slots
+        deadline = slots.deadline(self.request)
+        if deadline is None:  # dropped for a newer connection before this thread ran
+            head = Head(Verdict.GONE, error="dropped")
+        else:
+            head = read_head(self.connection, deadline, self.server.token)
+        if head.verdict is Verdict.GONE:
+            log.debug("http_peer_gone", client=client, error=head.error, during="request")
+            return
+        if head.verdict is Verdict.TIMEOUT:
+            log.debug("http_request_incomplete", client=client, deadline_s=HEAD_DEADLINE_S)
+            send_quietly(self.connection, _TIMEOUT_REPLY)
+            return
+        if not slots.serve(self.request):  # MAX_CLIENTS answered already: closed at once
+            log.debug("http_busy", client=client, answering=slots.max_serving)
+            return
+        self.connection.settimeout(self.timeout)
         try:
-            super().handle()
-        except (ConnectionError, TimeoutError) as exc:  # the client went away, or stopped reading
-            during = "reply" if hasattr(self, "headers") else "request"
-            log.debug("http_peer_gone", client=_client(self.client_address), error=type(exc).__name__,
-                      during=during)  # fmt: skip
+            if head.verdict is Verdict.REFUSED:
+                self._refuse_early(head)
+            else:
+                self.rfile = io.BytesIO(head.data)
+                self.handle_one_request()  # parses the head read and calls do_GET, do_HEAD, ...
+        except (ConnectionError, TimeoutError) as exc:  # the client went away, or stopped reading, mid-reply
+            log.debug("http_peer_gone", client=client, error=type(exc).__name__, during="reply")
+
+    def _refuse_early(self, head: Head) -> None:
+        """The answer to a request refused before its head was read in full (no token, too large)."""
+        self.command, self.path = head.method or "GET", head.target
+        self.request_version, self.requestline = "HTTP/1.0", f"{head.method} {head.target}"
+        self.headers = http.client.HTTPMessage()
+        challenge = "Bearer" if head.status == HTTPStatus.UNAUTHORIZED else None
+        self._send(head.status, head.text.encode(), _TEXT, head.method == "HEAD", www_authenticate=challenge)
 
     def do_GET(self) -> None:
         self._respond(head=False)
@@ -191,14 +238,10 @@ class _Handler(BaseHTTPRequestHandler):
     def _refusal(self, query: str) -> tuple[int, str] | None:
         """Why this request is refused (status, text), or None."""
         token = self.server.token
-        if token is not None:
-            given = self.headers.get("Authorization", "")
-            offered = given[7:].strip() if given[:7].lower() == "bearer " else ""
-            if not offered:
-                offered = (parse_qs(query).get("token") or [""])[0]
-            if not hmac.compare_digest(offered.encode(), token):
-                return HTTPStatus.UNAUTHORIZED, "a token is needed: Authorization: Bearer <token>\n"
-            return None
+        if token is not None:  # `read_head` let this request through with its token; checked again here
+            if bearer_matches(self.headers.get("Authorization", ""), token) or query_has_token(query, token):
+                return None
+            return HTTPStatus.UNAUTHORIZED, TOKEN_NEEDED
         host = _host_name(self.headers.get("Host", ""))
         if host not in self.server.hosts:
             return HTTPStatus.MISDIRECTED_REQUEST, "unknown Host: use the address the daemon is bound to\n"
@@ -247,10 +290,25 @@ class _Handler(BaseHTTPRequestHandler):
 
 
 _TEXT = "text/plain; charset=utf-8"
+_TIMEOUT_TEXT = f"the request line and headers were not complete within {HEAD_DEADLINE_S} s\n".encode()
+_TIMEOUT_REPLY = (
+    f"HTTP/1.0 408 Request Timeout\r\nContent-Type: {_TEXT}\r\nContent-Length: {len(_TIMEOUT_TEXT)}\r\n"
+    "Connection: close\r\n\r\n"
+).encode() + _TIMEOUT_TEXT
 
 
 def _client(address: Any) -> str:
     return str(address[0]) if isinstance(address, tuple) and address else str(address)
+
+
+def _drain(sock: socket.socket, limit: int = 64 * 1024) -> None:
+    """Read and discard what has arrived already, without waiting."""
+    try:
+        sock.settimeout(0.0)
+        while limit > 0 and (data := sock.recv(min(limit, 16 * 1024))):
+            limit -= len(data)
+    except OSError:  # nothing more now (BlockingIOError), or the client is gone
+        pass
 
 
 class _Answer:
