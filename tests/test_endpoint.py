@@ -1,8 +1,9 @@
 """The HTTP endpoint at its edges, over real sockets on loopback: clients that trickle their request, that
-never finish it, that lack the token, that go away mid-reply."""
+never finish it, that lack the token, that go away mid-reply; and the same against a real daemon."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import select
 import socket
@@ -11,6 +12,7 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -18,6 +20,9 @@ from structlog.testing import capture_logs
 
 from controller.daemon.metrics import Health, Metrics, MetricsServer
 from controller.daemon.metrics.intake import MAX_CLIENTS, MAX_PENDING, UNAUTHENTICATED_BYTES
+from tests.ipma_server import IpmaServer
+from tests.ports import listening_socket
+from tests.test_daemon import config_doc, daemon, sunny_plant, wait_for, write_yaml
 
 TOKEN = "a-token-long-enough-0123"
 WAIT_S = 30.0  # generous: a loaded 2-core machine; nothing here asserts on speed
@@ -360,3 +365,50 @@ def test_an_error_in_a_handler_is_one_log_line_not_a_traceback(capfd: pytest.Cap
     [failed] = [e for e in logs if e["event"] == "http_request_failed"]
     assert failed["log_level"] == "error" and "AttributeError" in failed["error"]
     assert "Traceback" not in capfd.readouterr().err
+
+
+# --- against a real daemon --------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+async def test_a_running_daemon_answers_healthz_under_the_trickle_and_logs_no_traceback(
+    tmp_path: Path, ipma_server: IpmaServer
+) -> None:
+    async with sunny_plant() as plant, contextlib.AsyncExitStack() as stack:
+        listen = stack.enter_context(listening_socket())
+        address = ("127.0.0.1", listen.getsockname()[1])
+        doc = config_doc(plant, tmp_path / "data", ipma_server.base_url)
+        doc["observability"].update(metrics_port=address[1], token=TOKEN)
+        cfg = write_yaml(tmp_path / "site.yaml", doc)
+        async with daemon(cfg, tmp_path / "daemon.log", listen=listen) as d:
+            await wait_for("the endpoint", lambda: healthz(address, TOKEN, 2.0) in (200, 503), d)
+
+            def trickled() -> tuple[int, bool, list[list[bytes]]]:
+                with Trickle(address, header_lines(), 5.0) as trickle:
+                    trickle.wait_started(TRICKLERS)
+                    answered = healthz(address, TOKEN)
+                    running = trickle.running()
+                    deadline = time.monotonic() + WAIT_S
+                    while not trickle.every_one_closed() and time.monotonic() < deadline:
+                        time.sleep(0.05)
+                return answered, running, trickle.closed
+
+            answered, running, closed = await asyncio.to_thread(trickled)
+            assert answered in (200, 503) and running, "answered while 20 clients trickled"
+            assert all(closed), "every trickling connection was closed at the deadline"
+            wrong = f"GET /healthz HTTP/1.1\r\nAuthorization: Bearer wrong-{TOKEN}\r\n".encode()
+            refused = await asyncio.to_thread(exchange, address, wrong)
+            assert status_of(refused) == 401, "answered at the token's line, before the headers end"
+
+            def vanish() -> None:
+                for i in range(40):
+                    s = socket.create_connection(address, timeout=WAIT_S)
+                    path = b"/api/today" if i % 2 else b"/metrics"
+                    s.sendall(b"GET " + path + f" HTTP/1.0\r\nAuthorization: Bearer {TOKEN}\r\n\r\n".encode())
+                    reset(s)
+
+            await asyncio.to_thread(vanish)
+            assert await asyncio.to_thread(healthz, address, TOKEN) in (200, 503)
+            assert await d.stop() == 0, d.log_text()
+    log = (tmp_path / "daemon.log").read_text(encoding="utf-8", errors="replace")
+    assert "Traceback" not in log and "Exception occurred" not in log, log[-4000:]
