@@ -321,7 +321,7 @@ def test_bad_request_lines_and_oversized_heads_are_answered_not_raised() -> None
 def test_a_client_that_goes_away_mid_request_or_mid_reply_leaves_no_traceback(
     capfd: pytest.CaptureFixture[str],
 ) -> None:
-    with endpoint() as (server, routes), capture_logs() as logs:
+    with capture_logs() as logs, endpoint() as (server, routes):  # every log line of the server captured
         waiting = [socket.create_connection(server.address, timeout=WAIT_S) for _ in range(5)]
         for s in waiting:
             s.sendall(b"GET /held HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n")
@@ -353,8 +353,8 @@ def test_an_error_in_a_handler_is_one_log_line_not_a_traceback(capfd: pytest.Cap
             return None
 
     with (
-        MetricsServer(Metrics(), Health(), "127.0.0.1", 0, routes=Broken()) as server,
         capture_logs() as logs,
+        MetricsServer(Metrics(), Health(), "127.0.0.1", 0, routes=Broken()) as server,
     ):
         exchange(server.address, b"GET /broken HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n")
         deadline = time.monotonic() + WAIT_S
