@@ -381,7 +381,7 @@ class Daemon:
                 events.close()
             with contextlib.suppress(Exception):  # the last step's energy
                 metrics.finish_energy()
-            self._write_summary(loop, metrics.energy_totals_j())
+            self._write_summary(loop, metrics.energy_totals_j(), confirmed)
             for device in (pv_meter, grid_meter, inverter):
                 with contextlib.suppress(Exception):
                     await device.close()
@@ -534,8 +534,9 @@ class Daemon:
         )
         return False
 
-    def _write_summary(self, loop: ControlLoop, energy_j: dict[str, float]) -> None:
+    def _write_summary(self, loop: ControlLoop, energy_j: dict[str, float], shutdown_confirmed: bool) -> None:
         summary = {
+            "shutdown_confirmed": shutdown_confirmed,
             "cycles": loop.stats.cycles,
             "overruns": loop.stats.overruns,
             "faults": loop.stats.faults,

@@ -50,6 +50,8 @@ def verdict(r: dict[str, Any]) -> dict[str, Any]:
             f"the daemon was in fallback for {fallback} of {judged} cycles{where} ({share:.1f} %; at most "
             f"{fallback_allowed(judged)} pass): {_faults_text(r)}"
         )
+    if r.get("shutdown_confirmed") is False:
+        problems.append("the daemon's stop could not confirm 0 W at the inverter")
     mae, readings = r.get("soc_mae_pp"), int(r.get("soc_readings") or 0)
     if rows and (mae is None or readings < FALLBACK_MAX_CYCLES):
         problems.append(f"the daemon read the SOC in only {readings} of {rows} cycles: nothing to compare")
@@ -220,6 +222,7 @@ def hil_vs_sim(
         "ramps_hil": {d: hil_kpis[d].get("ramps") for d in HIL_RAMP_DEFINITIONS},
         "ramps_sim": {d: sim_kpis[d].get("ramps") for d in HIL_RAMP_DEFINITIONS},
         "faults": summary.get("faults", {}),
+        "shutdown_confirmed": summary.get("shutdown_confirmed"),
         **fallback_counts(tel, judged_until_utc),
         **energy_counters_vs_telemetry(summary.get("energy_j"), hil_kpis["paper"].get("energy_wh") or {}),
     }

@@ -217,11 +217,21 @@ def run_hil(spec: HilSpec) -> dict[str, Any]:
                             )
                 if spec.live_status:
                     _print_status("")
-                if daemon.returncode != 0:
+                if daemon.returncode != 0 and not _stopped_unconfirmed(spec.out, daemon.returncode):
                     tail = (spec.out / "daemon.log").read_text(encoding="utf-8", errors="replace")[-3000:]
                     raise HilError(f"the daemon exited with code {daemon.returncode}:\n{tail}")
         wall_s = time.perf_counter() - wall0
     return evaluate_run(cfg, spec, steps, wall_s)
+
+
+def _stopped_unconfirmed(out: Path, code: int) -> bool:
+    """The daemon ran to its end, but its stop could not confirm 0 W (exit 1, said in its summary): a
+    finding of the run, for its verdict, not a failure to run it."""
+    try:
+        summary = json.loads((out / "daemon-data" / "run-summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return code == 1 and isinstance(summary, dict) and summary.get("shutdown_confirmed") is False
 
 
 def stopped_early(spec: HilSpec, steps: int, progress: Progress, why: str, wall_s: float) -> dict[str, Any]:
