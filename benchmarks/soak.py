@@ -74,6 +74,7 @@ import yaml
 
 from config import Config
 from simulator.hil import cli_command, ipma_daily_document
+from simulator.ipma_standin import latest_issue
 from simulator.plant.control_http import ControlClient, ControlError
 from simulator.plant.truth import read_truth
 from simulator.profiles import demo_weather_path, read_weather_file
@@ -177,8 +178,7 @@ class ForecastStandIn:
     BEHAVIOURS = ("good", "good", "good", "http-500", "not-json", "nested", "trickle", "hang", "reset",
                   "schema")  # fmt: skip
 
-    def __init__(self, document: dict[str, Any], rng: random.Random) -> None:
-        good = json.dumps(document).encode()
+    def __init__(self, document: Callable[[], dict[str, Any]], rng: random.Random) -> None:
         stand_in = self
         self.requests = 0
         self.misbehaved = 0
@@ -200,6 +200,7 @@ class ForecastStandIn:
                     if how == "reset":
                         self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\0\0\0\0\0\0\0")
                         return
+                    good = json.dumps(document()).encode()  # the issue of the soak's present
                     body = {"good": good, "http-500": b"oops", "not-json": b"<html>busy</html>",
                             "nested": b"[" * 100_000 + b"]" * 100_000, "trickle": good,
                             "schema": b'{"owner": "IPMA", "data": 7}'}[how]  # fmt: skip
@@ -359,7 +360,11 @@ class Soak:
     def run(self) -> dict[str, Any]:
         weather = read_weather_file(demo_weather_path())
         site = Config().site
-        document = ipma_daily_document(weather, 1070500, site.latitude_deg, site.longitude_deg)
+
+        def document() -> dict[str, Any]:  # what IPMA would have issued last at the soak's time
+            issued = latest_issue((START + dt.timedelta(seconds=self.sim_s())).timestamp(), site.tz)
+            return ipma_daily_document(weather, 1070500, site.latitude_deg, site.longitude_deg, issued)
+
         events = schedule(self.days, self.rng)
         with ForecastStandIn(document, random.Random(self.seed + 1)) as ipma:
             self.wall0 = time.monotonic()

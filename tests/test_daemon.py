@@ -38,10 +38,11 @@ START_PV_S = 1000.0  # ramp profile at 2 W/s: 2000 W of PV at the start, load 10
 # --- harness ----------------------------------------------------------------------------------------------
 
 
-def ipma_document() -> dict[str, Any]:
+def ipma_document(issued: dt.datetime | None = None) -> dict[str, Any]:
+    """The demo week as IPMA's daily forecast; `issued` (local wall time): the issue of that time."""
     site = Config().site
     return ipma_daily_document(read_weather_file(demo_weather_path()), 1070500, site.latitude_deg,
-                               site.longitude_deg)  # fmt: skip
+                               site.longitude_deg, issued)  # fmt: skip
 
 
 @pytest.fixture
@@ -438,6 +439,7 @@ async def test_a_restart_during_the_night_charge_resumes_from_the_persisted_deci
 ) -> None:
     data = tmp_path / "data"
     night = dt.datetime(2018, 1, 3, 1, 40, tzinfo=dt.UTC)  # Lisbon is on UTC in January; 2018-01-03 cloudy
+    ipma.daily(ipma_document(dt.datetime(2018, 1, 2, 19, 31, 2)))  # the issue of the evening before
     async with Plant(Config(), "stepped", start=night, initial_soc=0.3, meters_port=0, inverter_port=0,
                      control_port=0) as plant:  # fmt: skip
         cfg = write_yaml(tmp_path / "site.yaml", config_doc(plant, data, ipma.base_url, "scm-rr-wf"))

@@ -5,7 +5,8 @@ loopback, compared with the offline simulation of the same window and strategy.
 
 1. a run folder with a configuration derived from the site's: the daemon's data in the folder and the
    IPMA base URL pointed at a loopback stand-in (`simulator.ipma_standin`) that serves the demo week's
-   weather types as IPMA daily forecasts;
+   weather types as IPMA daily forecasts, each request getting the issue IPMA would have published last
+   at the plant's time (so every night's forecast is fresh, as the daemon requires);
 2. the plant process (`vrfb-ems plant`) on ports it binds itself and reports in a file, writing its true
    state every step (`plant-truth.csv`), then the daemon process (`vrfb-ems run`) on those ports, on the
    plant's stepped clock (deterministic: one control period per cycle) or a real-time or accelerated one

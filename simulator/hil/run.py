@@ -37,7 +37,7 @@ from simulator.hil.processes import (
     wait_for_plant,
 )
 from simulator.hil.watch import Progress, RunWatch
-from simulator.ipma_standin import IpmaServer, ipma_daily_document
+from simulator.ipma_standin import IpmaServer
 from simulator.plant.faults import FaultError, FaultKind, ScheduledFault, parse_device
 from simulator.plant.plant import PlantPorts
 
@@ -166,9 +166,7 @@ def run_hil(spec: HilSpec) -> dict[str, Any]:
 
     weather = read_weather_file(demo_weather_path())
     site = base.site
-    document = ipma_daily_document(weather, base.forecast.location_id, site.latitude_deg, site.longitude_deg)
     with IpmaServer() as ipma:
-        ipma.daily(document, location_id=base.forecast.location_id)
         plant_clock, daemon_clock = _clock_args(spec.clock, start_iso)
         truth = spec.out / "plant-truth.csv"
         plant_args = [*plant_clock, "--start", start_iso, "--truth", str(truth)]
@@ -183,6 +181,11 @@ def run_hil(spec: HilSpec) -> dict[str, Any]:
             cfg = load_config(cfg_path)
             control_url = f"http://127.0.0.1:{cfg.plant.control_port}"
             wait_for_plant(plant, control_url, spec.out / "plant.log")
+            # IPMA as it was at the plant's time: each night's decision gets the previous evening's issue
+            ipma.daily_as_issued(
+                weather, lambda: float(get_json(f"{control_url}/state")["t_utc"]), tz,
+                location_id=base.forecast.location_id, lat=site.latitude_deg, lon=site.longitude_deg,
+            )  # fmt: skip
             daemon_cmd = cli_command("run", "--config", str(cfg_path), *daemon_clock)
             daemon_cmd += (
                 ["--max-cycles", str(steps)] if spec.clock == "stepped" else ["--until", end.isoformat()]
