@@ -97,7 +97,8 @@ def test_fetch_daily_tolerates_extra_and_missing_optional_fields(ipma_server: Ip
         (Reply(body=b""), ForecastErrorKind.NOT_JSON, "not JSON"),
         (Reply.json(fixture_json("daily-schema-mismatch.json")), ForecastErrorKind.SCHEMA, "forecastDate"),
         (Reply.json([fixture_json(CLOUDY)]), ForecastErrorKind.SCHEMA, "top level is list"),
-        (Reply.json({"owner": "IPMA"}), ForecastErrorKind.SCHEMA, "[and 3 more]"),
+        # dataUpdate is not among them: a missing one is the stale rule's business (test_forecast_stale.py)
+        (Reply.json({"owner": "IPMA"}), ForecastErrorKind.SCHEMA, "[and 2 more]"),
         (Reply.json({**fixture_json(CLOUDY), "globalIdLocal": 1010500}), ForecastErrorKind.SCHEMA, "1010500"),
         (Reply.json(fixture_json("daily-empty.json")), ForecastErrorKind.EMPTY, "no days"),
     ],

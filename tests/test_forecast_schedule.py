@@ -522,8 +522,9 @@ async def test_start_forecast_schedule_configures_and_runs_the_job(
 
 
 def forecast_from(first: dt.date) -> dict[str, Any]:
-    """The cloudy fixture with its five days moved to start at `first` (its second day is type 4)."""
+    """The cloudy fixture moved to start at `first` (its second day is type 4), issued that evening."""
     doc = fixture_json(CLOUDY)
+    doc["dataUpdate"] = f"{first.isoformat()}T19:31:02"
     for i, day in enumerate(doc["data"]):
         day["forecastDate"] = (first + dt.timedelta(days=i)).isoformat()
     return doc

@@ -11,10 +11,12 @@ One concern a module:
 - `decision`: `decide_night` (pure): the decision for one night from a forecast or an error, the setpoints and
   the fallback policy; it takes the entry whose ``forecastDate`` is the local date prepared for, never
   "the first entry"; ``idWeatherType`` -99 and 0 mean "no information";
+- `freshness`: the stale-data rule (pure): a forecast issued more than ``forecast.max_age_h`` before the
+  night's decision time, or with no readable issue time, is a ``stale`` error, so the fallback decides;
 - `store`: the decisions file, written atomically, so a daemon restarted during the night resumes an
   armed charge;
 - `service`: `ForecastService` (async): retries with exponential backoff until the charge start,
-  decides, logs one event, persists; answers the control loop's ``cloudy_for(date)``;
+  refuses stale answers, decides, logs one event, persists; answers the control loop's ``cloudy_for(date)``;
 - `schedule`: the daily job at the decision time, on a trigger that is right across both daylight-saving
   changes (APScheduler's own cron trigger fires twice or late).
 

@@ -14,6 +14,7 @@ class ForecastErrorKind(enum.StrEnum):
     NOT_JSON = "not-json"
     SCHEMA = "schema"
     EMPTY = "empty"
+    STALE = "stale"  # issued too long before the night, or no readable issue time (`freshness`)
     INTERNAL = "internal"
 
 

@@ -54,7 +54,12 @@ class IpmaDaily(BaseModel):
     country: str
     data: list[IpmaDay]
     global_id_local: int = Field(alias="globalIdLocal")
-    data_update: str = Field(alias="dataUpdate", description="when IPMA issued it, local time ISO 8601")
+    data_update: str | None = Field(
+        None,
+        alias="dataUpdate",
+        description="when IPMA issued it, local time ISO 8601; None when missing (then it is refused as "
+        "stale: its age is unknown)",
+    )
 
     def day(self, date: dt.date) -> IpmaDay | None:
         """The entry whose forecastDate is `date`, if any."""
@@ -102,7 +107,7 @@ def parse_daily(
         )
     if not daily.data:
         raise ForecastError(
-            ForecastErrorKind.EMPTY, f"the forecast of {short(daily.data_update, 40)} has no days"
+            ForecastErrorKind.EMPTY, f"the forecast of {short(str(daily.data_update), 40)} has no days"
         )
     return daily
 

@@ -21,6 +21,7 @@ from controller.daemon.forecast.decision import (
     iso_or_none,
 )
 from controller.daemon.forecast.errors import ForecastError, ForecastErrorKind, short
+from controller.daemon.forecast.freshness import age_reference, fresh_when_fetched, stale_age_h, stale_error
 from controller.daemon.forecast.ipma import IpmaDaily
 from controller.daemon.forecast.nights import NightWindow, coming_night_date, night_window
 from controller.daemon.forecast.store import (
@@ -164,14 +165,18 @@ class ForecastService:
 
     async def _decide_with_retries(self, date: dt.date) -> tuple[ForecastDecision, int]:
         fc = self._forecast
-        deadline = self.window(date).start
-        fallback = FallbackState(fc.fallback, tuple(self._recent))  # what was had before this run
+        window = self.window(date)
+        deadline = window.start
+        # what was had before this run, and was fresh when it was fetched
+        fallback = FallbackState(fc.fallback, fresh_when_fetched(tuple(self._recent), fc.max_age_h, self._tz))
         attempt = 0
         while True:
             attempt += 1
             source = await self._fetch()
             now = self.now()
             if isinstance(source, IpmaDaily):
+                source = self._screen(source, date, window, now)
+            if isinstance(source, IpmaDaily):  # a stale answer is never kept for the last-good fallback
                 self._remember(GoodForecast(now, source))
             decision = decide_night(source, date, self._setpoints, fallback, fetched_at=now)
             if not decision.fallback_used or attempt > fc.retries:
@@ -206,6 +211,26 @@ class ForecastService:
             log.exception("forecast.fetch_crashed")
             return ForecastError(ForecastErrorKind.INTERNAL, f"{type(exc).__name__}: {short(str(exc))}")
 
+    def _screen(
+        self, daily: IpmaDaily, date: dt.date, window: NightWindow, fetched_at: dt.datetime
+    ) -> IpmaDaily | ForecastError:
+        """`daily`, or the `stale` error that refuses it (logged as ``forecast.stale``)."""
+        max_age_h = self._forecast.max_age_h
+        reference, at = age_reference(window.decision, fetched_at)
+        stale = stale_error(daily.data_update, reference, max_age_h, self._tz, at=at)
+        if stale is None:
+            return daily
+        log.warning(
+            "forecast.stale",
+            date=date.isoformat(),
+            data_update=None if daily.data_update is None else short(daily.data_update, 40),
+            age_h=stale_age_h(daily.data_update, reference, self._tz),
+            max_age_h=max_age_h,
+            reference=iso_or_none(reference),
+            reason=stale.reason,
+        )
+        return stale
+
     def _remember(self, good: GoodForecast) -> None:
         # the same issue fetched again (a retry) replaces its copy rather than pushing older issues out
         self._recent = [g for g in self._recent if g.daily.data_update != good.daily.data_update]
@@ -235,15 +260,12 @@ async def decide_now(
         (until its end time) or else the coming one.
 
     One attempt, no retries (an operator is waiting); the last-good fallback reads the daemon's persisted
-    forecasts if the data folder is readable. Network and data problems give a decision with
-    ``fallback_used`` true and the reason.
+    forecasts if the data folder is readable. Network and data problems, and a stale forecast
+    (`freshness`), give a decision with ``fallback_used`` true and the reason.
     """
-    fc = config.forecast
-    night = (
-        date
-        if date is not None
-        else coming_night_date(clock(), config.setpoints.night_charge, config.site.tz)
-    )
+    fc, tz = config.forecast, config.site.tz
+    night_charge = config.setpoints.night_charge
+    night = date if date is not None else coming_night_date(clock(), night_charge, tz)
     try:
         recent = load_state(Path(config.daemon.data_dir) / DECISIONS_FILE).recent
     except ValueError:
@@ -253,6 +275,9 @@ async def decide_now(
         source = await fetch_daily(fc.base_url, fc.location_id, fc.timeout_s)
     except ForecastError as exc:
         source = exc
-    return decide_night(
-        source, night, config.setpoints, FallbackState(fc.fallback, recent), fetched_at=clock()
-    )
+    fetched_at = clock()
+    if isinstance(source, IpmaDaily):  # the daemon's stale-data rule, as the night's run would apply it
+        reference, at = age_reference(night_window(night, night_charge, tz).decision, fetched_at)
+        source = stale_error(source.data_update, reference, fc.max_age_h, tz, at=at) or source
+    fallback = FallbackState(fc.fallback, fresh_when_fetched(recent, fc.max_age_h, tz))
+    return decide_night(source, night, config.setpoints, fallback, fetched_at=fetched_at)
