@@ -155,3 +155,48 @@ def test_the_day_is_the_sites_local_day(tmp_path: Any) -> None:
         log.cycle(CycleRecord(t_utc=t + 2.0, pv_w=0.0, load_w=500.0, battery_w=0.0, soc=0.3), None)
     [summary] = events(logs, "daily_summary")
     assert summary["day"] == "2018-01-01" and summary["energy_kwh"]["load"] == round(500 * 2 / 3.6e6, 3)
+
+
+SPRING = dt.datetime(2026, 3, 29, 1, 0, tzinfo=dt.UTC)  # Lisbon: 01:00 WET becomes 02:00 WEST, the start
+
+
+def night_charge_starts(first: dt.datetime, decided: dt.datetime, cloudy_at_first: bool = False) -> list[Any]:
+    """The daemon's cycles from `first` to 02:10 WEST of the spring-forward day through the real core,
+    the forecast deciding "cloudy" at `decided` (or known from the start: a persisted decision)."""
+    from controller import decision as api
+    from controller.timeutil import utc_offset_s
+
+    cfg = Config.model_validate({"setpoints": {"strategy": "scm-rr-wf"}})
+    sp = api.core_setpoints(cfg)
+    state = api.CoreState.fresh(cfg.setpoints.moving_average_samples)
+    log = EventLog(cfg)
+    t, end = first.timestamp(), (SPRING + dt.timedelta(minutes=10)).timestamp()
+    with capture_logs() as logs:
+        while t < end:
+            cloudy = True if cloudy_at_first or t >= decided.timestamp() else None
+            d = api.decide(api.Measurements(pv_w=0.0, load_w=400.0, soc=0.3), state, sp,
+                           t + utc_offset_s(t, cfg.site.tz), cloudy)  # fmt: skip
+            state = d.state
+            log.cycle(CycleRecord(t_utc=t, soc=0.3, battery_w=d.command_w, mode=d.mode.name.lower()), d)
+            t += 2.0
+    return events(logs, "night_charge_started")
+
+
+@pytest.mark.parametrize(
+    ("first", "decided", "persisted", "resumed"),
+    [
+        # running all night: 01:30 does not exist, the job runs at 02:00 WEST, the charge start, and the
+        # core goes from waiting to charging in one cycle (before: "resumed": true)
+        (SPRING - dt.timedelta(minutes=30), SPRING + dt.timedelta(seconds=4), False, False),
+        (SPRING - dt.timedelta(minutes=30), SPRING, False, False),  # decided by the first cycle after the gap
+        # a restart mid-charge: the persisted decision is there at the first cycle
+        (SPRING + dt.timedelta(minutes=5), SPRING, True, True),
+    ],
+    ids=["decided-after-the-gap", "decided-at-the-gap", "restart-mid-charge"],
+)
+def test_resumed_says_whether_the_run_began_after_the_charge_start_not_how_the_core_got_there(
+    first: dt.datetime, decided: dt.datetime, persisted: bool, resumed: bool
+) -> None:
+    [start] = night_charge_starts(first, decided, persisted)
+    assert start["resumed"] is resumed
+    assert start["at_utc"] == (max(first, decided)).strftime("%Y-%m-%dT%H:%M:%SZ")

@@ -2,7 +2,8 @@
 
 - ``night_charge_started`` / ``night_charge_ended``: when the core's night charge starts and ends, with
   the SOC before and after, the energy charged (AC) and imported meanwhile, why it ended (``target-reached``,
-  ``window-ended``, ``daemon-stopped``);
+  ``window-ended``, ``daemon-stopped``); ``resumed`` when the run began after the night's charge start
+  time (a restart during the charge);
 - ``mode_changed``: a mode that has held for `MODE_DEBOUNCE_S` (a ramp held for a few cycles is not news:
   it is counted in ``brief_changes`` of the next line and in the daily summary);
 - ``daily_summary``: at each local midnight, and at the stop for the day so far: energy per flow [kWh] and
@@ -28,8 +29,9 @@ import structlog
 from config.schema import Config
 from controller import core
 from controller.daemon.energy import FLOWS, EnergyIntegrator
+from controller.daemon.forecast.nights import night_window
 from controller.kpi import FLOW_NAMES, TOTAL_NAMES, EnergyFlows, energy_flows, kpis
-from controller.timeutil import iso_utc
+from controller.timeutil import iso_utc, night_date, seconds_of_day, utc_offset_s
 
 if TYPE_CHECKING:
     from controller.daemon.record import CycleRecord
@@ -149,9 +151,9 @@ class EventLog:
         self._config = config
         self._steps = EnergyIntegrator(config.setpoints.control_period_s)
         self._held: CycleRecord | None = None  # the last record: its step ends at the next one
+        self._first_utc: float | None = None  # this run's first cycle
         self._day: _Day | None = None
         self._night: _NightCharge | None = None
-        self._phase = core.NIGHT_WAITING
         self._mode: str | None = None  # the mode last logged (or seen first)
         self._candidate: tuple[str, float] | None = None  # a new mode and since when
         self._brief = 0
@@ -168,6 +170,8 @@ class EventLog:
         if held is not None:
             seconds = self._steps.step_s(held.t_utc, record.t_utc)
             self._end_step(held, seconds)
+        if self._first_utc is None:
+            self._first_utc = record.t_utc
         date = self._date(record.t_utc)
         if self._day is not None and date != self._day.date:
             self._summary(complete=True)
@@ -305,8 +309,19 @@ class EventLog:
 
     # -- the night charge
 
+    def _resumed(self, t_utc: float) -> bool:
+        """Whether a charge seen starting at `t_utc` was under way before this run began: its first cycle
+        came after the night's charge start time (a restart inside the charge window). Not the phase the
+        core went through: a decision that arrives at or after the start time (the spring-forward night,
+        where 01:30 does not exist and the job runs at 02:00, the start) goes from waiting to charging in
+        one cycle, as a restart does."""
+        if self._first_utc is None:
+            return False
+        nc, tz = self._config.setpoints.night_charge, self._config.site.tz
+        night = night_date(t_utc + utc_offset_s(t_utc, tz), seconds_of_day(nc.decision_time))
+        return self._first_utc > night_window(night, nc, tz).start.timestamp()
+
     def _night_charge(self, r: CycleRecord, phase: int, decision: Decision) -> None:
-        was, self._phase = self._phase, phase
         if phase == core.NIGHT_CHARGING and self._night is None:
             self._night = _NightCharge(r.t_utc, r.soc, last_soc=r.soc)
             nc = self._config.setpoints.night_charge
@@ -318,7 +333,7 @@ class EventLog:
                 target_soc=nc.target_soc,
                 power_w=nc.power_w if nc.power_w != "auto" else _round(float(power), 0),
                 armed_by=_ARMED_BY.get(int(decision.state.field("night_armed_by")), "unknown"),
-                resumed=was != core.NIGHT_ARMED,
+                resumed=self._resumed(r.t_utc),
             )
         elif self._night is not None:
             if phase == core.NIGHT_CHARGING:
