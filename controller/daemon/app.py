@@ -4,10 +4,11 @@ forecast job, live setpoint edits, signals and systemd together, and shuts down 
 Start-up: load and validate the configuration, lock the data folder (a second daemon on it is refused
 with the PID of the first; `controller.daemon.lock`), open the telemetry database, start the metrics endpoint,
 connect the devices (a device that is down is not fatal: the loop's fallback covers it), restore the
-persisted forecast decisions and run tonight's decision if it was missed, schedule the daily job, send
-READY=1. Each cycle: take a valid live edit, run the forecast job when a simulated clock passes its time,
-read-decide-write, record. SIGTERM or SIGINT: finish the cycle, command the shutdown setpoint, flush the
-telemetry, close everything, send STOPPING=1, exit 0. SIGHUP: re-read the configuration file now.
+persisted forecast decisions and run tonight's decision if it was missed, schedule the daily job (and, on
+the system clock, the wall-clock check that catches a clock step), send READY=1. Each cycle: take a valid
+live edit, run the forecast job when a simulated clock passes its time, read-decide-write, record. SIGTERM
+or SIGINT: finish the cycle, command the shutdown setpoint, flush the telemetry, close everything, send
+STOPPING=1, exit 0. SIGHUP: re-read the configuration file now.
 
 `--shadow` puts a `ShadowInverter` (controller/daemon/shadow.py) between the loop's last guard and the
 inverter: the same run, but no write ever reaches the device; telemetry marks its rows `shadow`.
@@ -327,6 +328,7 @@ class Daemon:
 
         scheduler: AsyncIOScheduler | None = None
         if isinstance(self.clock, SystemClock):
+            from controller.daemon.forecast.clockcheck import ClockCheck
             from controller.daemon.forecast.schedule import (
                 make_scheduler,
                 reschedule_on_edit,
@@ -339,6 +341,9 @@ class Daemon:
             self.scheduler = scheduler = make_scheduler(cfg)
             start_forecast_schedule(scheduler, forecast, cfg)
             live.subscribe("scheduler", reschedule_on_edit(scheduler, forecast))
+            # APScheduler sleeps its waits on the monotonic clock: a forward step of the wall clock is
+            # caught by this check (every 30 s), which also wakes the scheduler to work its wait out again
+            self._background(ClockCheck(forecast, scheduler).run(), "forecast-clock-check")
         elif self._stepped:  # the plant's clock does not move while this runs: deterministic
             await self._until_stopped(forecast.run_missed(self.utc_now()))
         else:  # accelerated: time runs on while IPMA answers, so in the background as in production

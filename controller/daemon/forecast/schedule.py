@@ -10,6 +10,9 @@ APScheduler 3's own CronTrigger gets both daylight-saving changes of Europe/Lisb
 `DailyLocalTimeTrigger` keeps CronTrigger's arithmetic and fixes both: a time that occurs twice fires at
 its first occurrence only, a time that does not exist fires at the end of the gap (02:00 local, the first
 instant the clock shows a later time). Either way the job runs exactly once per local day.
+
+The job decides through `ForecastService.run_due`, as the wall-clock check does (`clockcheck`): a night is
+decided once, by whichever comes first.
 """
 
 from __future__ import annotations
@@ -81,12 +84,22 @@ def make_scheduler(config: Config) -> AsyncIOScheduler:
 
 
 async def run_forecast_job(service: ForecastService) -> None:
-    """The job: decide the night running now (the one whose decision time just passed)."""
-    date = service.night_date()
+    """The job: decide the night whose decision time just passed, unless it is decided or being decided
+    (the wall-clock check came first, after a clock step)."""
+    now = service.now()
     try:
-        await service.run(date)
+        decision = await service.run_due(now, trigger="schedule")
     except Exception:  # the scheduler would log it too, but not as structured JSON
-        log.exception("forecast.job_failed", date=date.isoformat())
+        log.exception("forecast.job_failed", date=service.night_date(now).isoformat())
+        return
+    if decision is None:
+        date = service.night_date(now)
+        why = "not due"
+        if service.decision_for(date) is not None:
+            why = "decided"
+        elif service.running(date):
+            why = "being decided"
+        log.info("forecast.job_skipped", date=date.isoformat(), why=why)
 
 
 def start_forecast_schedule(scheduler: AsyncIOScheduler, service: ForecastService, config: Config) -> Job:

@@ -74,6 +74,7 @@ class ForecastService:
         self._on_decision = on_decision
         self.path = Path(config.daemon.data_dir if data_dir is None else data_dir) / DECISIONS_FILE
         self._lock = asyncio.Lock()
+        self._running: set[dt.date] = set()  # nights whose run has begun and not ended
         try:
             state = load_state(self.path)
         except ValueError as exc:
@@ -91,6 +92,10 @@ class ForecastService:
 
     def decision_for(self, date: dt.date) -> ForecastDecision | None:
         return self._decisions.get(date)
+
+    def running(self, date: dt.date) -> bool:
+        """Whether a run for the night of `date` has begun and not ended."""
+        return date in self._running
 
     @property
     def latest(self) -> ForecastDecision | None:
@@ -118,19 +123,47 @@ class ForecastService:
 
     # The job's side.
 
-    async def run(self, date: dt.date) -> ForecastDecision:
+    def due(self, now: dt.datetime | None = None) -> NightWindow | None:
+        """The night whose decision is due at `now`: its decision time has passed, its window still runs,
+        and it is neither decided nor being decided. None when there is none."""
+        now = self.now() if now is None else now.astimezone(dt.UTC)
+        window = self.window(self.night_date(now))
+        if not window.decision <= now < window.end:
+            return None
+        if window.date in self._decisions or window.date in self._running:
+            return None
+        return window
+
+    async def run_due(self, now: dt.datetime | None = None, *, trigger: str) -> ForecastDecision | None:
+        """Decide the night that is due at `now` (`due`), once: whichever of the daily job and the clock
+        check comes first runs it, the other finds it decided or running and does nothing (None)."""
+        window = self.due(now)
+        if window is None:
+            return None
+        return await self.run(window.date, trigger=trigger)
+
+    async def run(self, date: dt.date, *, trigger: str = "direct") -> ForecastDecision:
         """Fetch (with retries until the night's charge start), decide, log and persist; never raises
-        for network or data problems."""
-        async with self._lock:
-            decision, attempts = await self._decide_with_retries(date)
-            self._decisions[date] = decision
-            log.info(
-                "forecast.decision",
-                **{k: v for k, v in decision.to_json().items() if v is not None},
-                attempts=attempts,
-            )
-            if not self._read_only:
-                await self._persist()
+        for network or data problems.
+
+        trigger : what started the run, in the log line: ``schedule`` (the daily job), ``clock-check``
+            (`clockcheck.ClockCheck`, after a wall-clock step), ``missed-run`` (at start-up).
+        """
+        self._running.add(date)  # before the first await: `due` sees it at once
+        try:
+            async with self._lock:
+                decision, attempts = await self._decide_with_retries(date)
+                self._decisions[date] = decision
+                log.info(
+                    "forecast.decision",
+                    **{k: v for k, v in decision.to_json().items() if v is not None},
+                    attempts=attempts,
+                    trigger=trigger,
+                )
+                if not self._read_only:
+                    await self._persist()
+        finally:
+            self._running.discard(date)
         if self._on_decision is not None:
             try:
                 self._on_decision(decision)
@@ -161,7 +194,7 @@ class ForecastService:
             decision_time=iso_or_none(window.decision),
             retried_fallback=known is not None,
         )
-        return await self.run(date)
+        return await self.run(date, trigger="missed-run")
 
     async def _decide_with_retries(self, date: dt.date) -> tuple[ForecastDecision, int]:
         fc = self._forecast
