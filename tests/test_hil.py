@@ -195,3 +195,26 @@ def test_a_plant_faulted_for_the_whole_run_stops_it_early_with_a_failed_verdict(
     (problem,) = result["verdict"]["problems"]
     assert problem.startswith("stopped after ") and "has not left fallback for 3" in problem
     assert "pv-meter" in problem or "inverter" in problem
+
+
+def test_a_stepped_run_decides_the_night_through_the_production_schedule(tmp_path: Path) -> None:
+    """From before 01:30 to after the 02:00 start: the daily job on the plant's clock (APScheduler, the
+    trigger, `run_forecast_job`), not a shortcut of the loop; the IPMA stand-in issuing as IPMA does."""
+    out = tmp_path / "night"
+    start = dt.datetime(2018, 1, 3, 1, 20, tzinfo=dt.UTC)  # Lisbon is on UTC in January; 3 January cloudy
+    result = run_hil(HilSpec(None, "stepped", Strategy.SCM_RR_WF, start, 0.75, out))
+
+    assert result["verdict"] == {"pass": True, "problems": []}
+    log = out / "daemon.log"
+    [scheduled] = log_events(log, "forecast.scheduled")
+    assert scheduled["next_run"] == "2018-01-03T01:30:00+00:00", "the job is scheduled on the plant's time"
+    [decided] = log_events(log, "forecast.decision")
+    assert decided["trigger"] == "schedule" and decided["decided_at"] == "2018-01-03T01:30:00+00:00"
+    assert decided["cloudy"] is True and decided["fallback_used"] is False
+    assert decided["data_update"] == "2018-01-02T19:31:02"  # the previous evening's issue: fresh
+    assert not log_events(log, "forecast.caught_up") and not log_events(log, "forecast.job_skipped")
+    [started] = log_events(log, "night_charge_started")
+    assert started["at_utc"] == "2018-01-03T02:00:00Z" and started["resumed"] is False
+    rows = read_cycles(out / "telemetry.sqlite", columns=["t_utc", "forecast_cloudy"])
+    decided_rows = rows["t_utc"][rows["forecast_cloudy"] == 1]
+    assert decided_rows[0] == dt.datetime(2018, 1, 3, 1, 30, tzinfo=dt.UTC).timestamp()  # in that cycle

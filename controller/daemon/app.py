@@ -4,11 +4,11 @@ forecast job, live setpoint edits, signals and systemd together, and shuts down 
 Start-up: load and validate the configuration, lock the data folder (a second daemon on it is refused
 with the PID of the first; `controller.daemon.lock`), open the telemetry database, start the metrics endpoint,
 connect the devices (a device that is down is not fatal: the loop's fallback covers it), restore the
-persisted forecast decisions and run tonight's decision if it was missed, schedule the daily job (and, on
-the system clock, the wall-clock check that catches a clock step), send READY=1. Each cycle: take a valid
-live edit, run the forecast job when a simulated clock passes its time, read-decide-write, record. SIGTERM
-or SIGINT: finish the cycle, command the shutdown setpoint, flush the telemetry, close everything, send
-STOPPING=1, exit 0. SIGHUP: re-read the configuration file now.
+persisted forecast decisions and run tonight's decision if it was missed, schedule the daily job (and the
+wall-clock check that catches a clock step), send READY=1. Each cycle: take a valid live edit, wake the
+daily job's scheduler when the clock is a simulated one, read-decide-write, record. SIGTERM or SIGINT:
+finish the cycle, command the shutdown setpoint, flush the telemetry, close everything, send STOPPING=1,
+exit 0. SIGHUP: re-read the configuration file now.
 
 `--shadow` puts a `ShadowInverter` (controller/daemon/shadow.py) between the loop's last guard and the
 inverter: the same run, but no write ever reaches the device; telemetry marks its rows `shadow`.
@@ -51,6 +51,8 @@ from controller.timeutil import ClockKind, ClockSpec, ClockSpecError, parse_inst
 
 if TYPE_CHECKING:
     from apscheduler.schedulers.asyncio import AsyncIOScheduler
+
+    from controller.daemon.forecast.clockcheck import ClockCheck
 
 log = structlog.get_logger("vrfb_ems.daemon")
 
@@ -215,7 +217,7 @@ class Daemon:
         self.data_dir = Path(config.daemon.data_dir)
         self._closers: list[Callable[[], object]] = []  # closed in reverse order; may return awaitables
         self.loop: ControlLoop | None = None
-        self.scheduler: AsyncIOScheduler | None = None  # the 01:30 job's, on the system clock only
+        self.scheduler: AsyncIOScheduler | None = None  # the 01:30 job's (on a simulated clock: its time)
         self._tasks: set[asyncio.Task[object]] = set()  # background jobs (forecast), cancelled at stop
         self._stop_timer: threading.Timer | None = None
 
@@ -312,6 +314,7 @@ class Daemon:
                 metrics.config_reload(False)
                 watcher.refused = 0
 
+        scheduler, check, driver = self._forecast_schedule(forecast)
         self.loop = loop = ControlLoop(
             cfg,
             pv_meter=pv_meter,
@@ -321,33 +324,24 @@ class Daemon:
             forecast=forecast,
             sinks=sinks,
             before_cycle=before_cycle,
-            on_cycle_start=None if isinstance(self.clock, SystemClock) else self._clock_driven_jobs(forecast),
+            on_cycle_start=driver,
         )
         live.subscribe("loop", lambda old, new: loop.apply_config(new))
         self._install_signals(watcher)
 
-        scheduler: AsyncIOScheduler | None = None
-        if isinstance(self.clock, SystemClock):
-            from controller.daemon.forecast.clockcheck import ClockCheck
-            from controller.daemon.forecast.schedule import (
-                make_scheduler,
-                reschedule_on_edit,
-                start_forecast_schedule,
-            )
+        from controller.daemon.forecast.schedule import reschedule_on_edit, start_forecast_schedule
 
-            # A missed decision retries IPMA until the charge start: in the background, never in the way
-            # of the control loop (which passes "not decided yet" to the core meanwhile).
-            self._background(forecast.run_missed(self.utc_now()), "forecast-missed-run")
-            self.scheduler = scheduler = make_scheduler(cfg)
-            start_forecast_schedule(scheduler, forecast, cfg)
-            live.subscribe("scheduler", reschedule_on_edit(scheduler, forecast))
-            # APScheduler sleeps its waits on the monotonic clock: a forward step of the wall clock is
-            # caught by this check (every 30 s), which also wakes the scheduler to work its wait out again
-            self._background(ClockCheck(forecast, scheduler).run(), "forecast-clock-check")
-        elif self._stepped:  # the plant's clock does not move while this runs: deterministic
+        if self._stepped:  # the plant's clock does not move while this runs: deterministic
             await self._until_stopped(forecast.run_missed(self.utc_now()))
-        else:  # accelerated: time runs on while IPMA answers, so in the background as in production
+        else:  # a missed decision retries IPMA until the charge start: in the background, never in the
+            # way of the control loop (which passes "not decided yet" to the core meanwhile)
             self._background(forecast.run_missed(self.utc_now()), "forecast-missed-run")
+        start_forecast_schedule(scheduler, forecast, cfg)
+        live.subscribe("scheduler", reschedule_on_edit(scheduler, forecast))
+        # APScheduler sleeps its waits on the monotonic clock: the check (every 30 s) catches a step of the
+        # wall clock; on the stepped clock the loop runs it at each cycle instead (`driver`)
+        if not self._stepped:
+            self._background(check.run(), "forecast-clock-check")
 
         sp = cfg.setpoints
         log.info(
@@ -368,7 +362,7 @@ class Daemon:
         finally:
             self._arm_stop_deadline()
             notifier.stopping("stopping: commanding the shutdown setpoint")
-            if scheduler is not None:
+            if scheduler.running:
                 scheduler.shutdown(wait=False)
             await self._cancel_background()
             await self._shutdown(loop)
@@ -395,22 +389,33 @@ class Daemon:
             inverter = ShadowInverter(inverter, keepalive_s=keepalive, clock=self.clock.monotonic)
         return pv, grid, inverter
 
-    def _clock_driven_jobs(self, forecast: ForecastService) -> Callable[[], Awaitable[None]]:
-        """Under a simulated clock the wall-clock scheduler would fire at the wrong time: run the decision
-        from the loop instead, at the first cycle at or after the night's decision time (inline on the
-        plant's stepped clock, in the background on an accelerated one)."""
+    def _forecast_schedule(
+        self, forecast: ForecastService
+    ) -> tuple[AsyncIOScheduler, ClockCheck, Callable[[], Awaitable[None]] | None]:
+        """The daily job's scheduler, the wall-clock check, and what the loop runs at each cycle start.
 
-        async def jobs() -> None:
-            now = self.utc_now()
-            date = forecast.night_date(now)
-            window = forecast.window(date)
-            if window.decision <= now < window.end and forecast.decision_for(date) is None:
-                if self._stepped:
-                    await self._until_stopped(forecast.run(date))
-                elif not any(t.get_name() == f"forecast-{date}" for t in self._tasks):
-                    self._background(forecast.run(date), f"forecast-{date}")
+        On the system clock: APScheduler's own timer, and the check every 30 s (`clockcheck`). On a
+        simulated clock the same scheduler, trigger and job on the daemon's time, woken by the loop
+        (`driven`): on the plant's stepped clock the cycle waits for the job and runs the check, so a run is
+        deterministic; on an accelerated one the job runs in the background, as in production.
+        """
+        from controller.daemon.forecast.clockcheck import ClockCheck
+        from controller.daemon.forecast.schedule import make_scheduler
 
-        return jobs
+        simulated = not isinstance(self.clock, SystemClock)
+        self.scheduler = scheduler = make_scheduler(self.config, cycle_driven=simulated)
+        check = ClockCheck(forecast, scheduler, monotonic=self.clock.monotonic)
+        if not simulated:
+            return scheduler, check, None
+        from controller.daemon.forecast.driven import CycleDriver, use_scheduler_time
+
+        self._closers.append(use_scheduler_time(self.clock.time))  # until the run ends
+        fc = self.config.forecast
+        deadline_s = (fc.retries + 1) * fc.timeout_s + fc.retries * fc.backoff_max_s + 60.0
+        stepped = self._stepped
+        driver = CycleDriver(scheduler, settle=self._until_stopped if stepped else None,
+                             check=check if stepped else None, deadline_s=deadline_s)  # fmt: skip
+        return scheduler, check, driver
 
     @property
     def _stepped(self) -> bool:

@@ -12,7 +12,8 @@ its first occurrence only, a time that does not exist fires at the end of the ga
 instant the clock shows a later time). Either way the job runs exactly once per local day.
 
 The job decides through `ForecastService.run_due`, as the wall-clock check does (`clockcheck`): a night is
-decided once, by whichever comes first.
+decided once, by whichever comes first. Under a simulated clock (HIL, demo) the same scheduler, trigger
+and job run on the daemon's clock, woken by the control loop (`driven`).
 """
 
 from __future__ import annotations
@@ -78,9 +79,20 @@ def misfire_grace_s(night: NightCharge) -> int:
     return max(60, int((e - d) % 86400))
 
 
-def make_scheduler(config: Config) -> AsyncIOScheduler:
-    """An asyncio scheduler in the site's time zone (create it inside the running event loop)."""
-    return AsyncIOScheduler(timezone=config.site.tz)
+class CycleDrivenScheduler(AsyncIOScheduler):  # type: ignore[misc]  # APScheduler ships no type information
+    """An `AsyncIOScheduler` without a timer of its own, for a simulated clock: its waits would be seconds
+    of simulated time slept on the event loop's real clock. The control loop wakes it at every cycle start
+    instead (`driven.CycleDriver`), which is when a simulated clock moves."""
+
+    def _start_timer(self, wait_seconds: float | None) -> None:
+        self._stop_timer()
+
+
+def make_scheduler(config: Config, *, cycle_driven: bool = False) -> AsyncIOScheduler:
+    """An asyncio scheduler in the site's time zone (create it inside the running event loop);
+    `cycle_driven`: a `CycleDrivenScheduler`, for a simulated clock."""
+    kind = CycleDrivenScheduler if cycle_driven else AsyncIOScheduler
+    return kind(timezone=config.site.tz)
 
 
 async def run_forecast_job(service: ForecastService) -> None:
