@@ -155,6 +155,25 @@ async def test_two_triggers_at_once_decide_the_night_once(ipma_server: IpmaServe
     assert [e["why"] for e in events(logs, "forecast.job_skipped")] == ["being decided"]
 
 
+async def test_at_start_up_the_missed_run_decides_and_the_check_gives_way(
+    ipma_server: IpmaServer, tmp_path: Path
+) -> None:
+    gate = threading.Event()
+    ipma_server.daily(Reply.json(forecast_for(NIGHT), gate=gate))
+    clocks = Clocks(DECISION + dt.timedelta(minutes=15))  # started at 01:45, nothing decided
+    service = ForecastService(make_config(ipma_server, tmp_path), clock=clocks)
+    check = ClockCheck(service, monotonic=clocks.monotonic)
+    assert await check.check() is None  # its bearings only, although the night is overdue
+    missed = asyncio.create_task(service.run_missed())
+    await asyncio.to_thread(ipma_server.requested.wait, WAIT_S)
+    clocks.advance(30.0)
+    assert await check.check() is None  # being decided
+    assert await service.run_missed() is None  # a second start-up run (a restart) gives way too
+    gate.set()
+    decision = await asyncio.wait_for(missed, WAIT_S)
+    assert decision is not None and ipma_server.hits() == 1
+
+
 # --- the real scheduler and a stepped wall clock --------------------------------------------------------------
 
 

@@ -16,8 +16,10 @@ service's), and:
   runs, it is neither decided nor being decided) and either the clock jumped or the decision is overdue by
   a whole check period (the job had its chance), it runs it now (``forecast.caught_up``).
 
-The daily job decides through `ForecastService.run_due` too, so a night is decided once, by whichever comes
-first; the other finds it decided or running.
+The first check only takes its bearings (a decision missed while the daemon was down is
+`ForecastService.run_missed`'s, at start-up). The daily job decides through `ForecastService.run_due` too,
+and `run_missed` gives way to a run under way, so a night is decided once, by whichever comes first; the
+others find it decided or running.
 """
 
 from __future__ import annotations
@@ -68,15 +70,15 @@ class ClockCheck:
         """One check; the decision it ran, if any. Never raises for network or data problems."""
         now = self._service.now()
         wall, mono = now.timestamp(), self._monotonic()
-        jumped = False
-        if self._last is not None:
-            step_s = (wall - self._last[0]) - (mono - self._last[1])
-            if abs(step_s) > JUMP_S:
-                jumped = True
-                log.warning("forecast.clock_jump", step_s=round(step_s, 3), wall_utc=iso_or_none(now))
-                if self._scheduler is not None:
-                    self._scheduler.wakeup()  # its next run, worked out again from the new wall time
-        self._last = (wall, mono)
+        last, self._last = self._last, (wall, mono)
+        if last is None:  # the first check only takes its bearings: a run missed at start-up is run_missed's
+            return None
+        step_s = (wall - last[0]) - (mono - last[1])
+        jumped = abs(step_s) > JUMP_S
+        if jumped:
+            log.warning("forecast.clock_jump", step_s=round(step_s, 3), wall_utc=iso_or_none(now))
+            if self._scheduler is not None and self._scheduler.running:
+                self._scheduler.wakeup()  # its next run, worked out again from the new wall time
         window = self._service.due(now)
         if window is None:
             return None

@@ -184,6 +184,8 @@ class ForecastService:
         window = self.window(date)
         if not window.decision <= now < window.end:
             return None
+        if self.running(date):  # the daily job or the clock check is at it already
+            return None
         known = self._decisions.get(date)
         if known is not None and not (known.fallback_used and now < window.start):
             log.info("forecast.restored", date=date.isoformat(), cloudy=known.cloudy, reason=known.reason)
