@@ -540,14 +540,8 @@ class Forecast(_Strict):
     retries: int = Field(6, ge=0, le=100, description="retries after a failed query")
     backoff_initial_s: float = Field(10.0, gt=0, description="first retry delay, doubled each retry [s]")
     backoff_max_s: float = Field(300.0, gt=0, description="longest retry delay [s]")
-    max_age_h: float = Field(
-        24.0,
-        gt=0,
-        le=120,
-        description="a forecast issued (dataUpdate) longer than this before the night's decision time is "
-        "stale and treated as missing [h]; 24: the previous day's IPMA updates (about 10:00 and 20:00) "
-        "still count, older ones do not",
-    )
+    max_age_h: float = Field(24.0, gt=0, le=120, description="a forecast issued (dataUpdate) longer than "
+                             "this before the night's decision is stale: treated as missing [h]")  # fmt: skip
     fallback: Literal["charge", "no-charge", "last-good"] = Field(
         "last-good",
         description="decision when no valid forecast is had by the charge start",
