@@ -13,7 +13,7 @@ simulated week (default) on the embedded demo profiles, strategy SCM+RR+WF, whil
   empty, truncated, nested, binary, duplicate keys, values out of bounds), and SIGHUPs;
 - the daemon's IPMA stand-in misbehaving at random per request (HTTP 500, not JSON, JSON nested
   deep, a body trickled at 2 bytes/s, no answer, a reset connection, the wrong schema), else answering
-  the demo week's forecast.
+  the demo week's forecast as IPMA would have issued it last at the soak's simulated time.
 
 At the end it prints one JSON line:
 

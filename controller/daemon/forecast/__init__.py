@@ -18,7 +18,10 @@ One concern a module:
 - `service`: `ForecastService` (async): retries with exponential backoff until the charge start,
   refuses stale answers, decides, logs one event, persists; answers the control loop's ``cloudy_for(date)``;
 - `schedule`: the daily job at the decision time, on a trigger that is right across both daylight-saving
-  changes (APScheduler's own cron trigger fires twice or late).
+  changes (APScheduler's own cron trigger fires twice or late);
+- `clockcheck`: `ClockCheck`, beside the job: a step of the wall clock is caught and a due decision run
+  at once (APScheduler sleeps its waits on the monotonic clock); job and check decide a night once;
+- `driven`: the same scheduler, trigger and job under a simulated clock (HIL, demo), woken by the loop.
 
 Dates. A *night* is named by the local date of its decision time (`controller.timeutil.night_date`), and
 the service keys its decisions by that date: ``cloudy_for(night_date(t_local_s, decision_s))`` is what the
@@ -32,6 +35,7 @@ What the daemon does (all inside its running event loop)::
     await service.run_missed(now)                       # at start-up: a 01:30 run missed while down
     scheduler = make_scheduler(config)
     start_forecast_schedule(scheduler, service, config)  # the daily job at the decision time
+    asyncio.create_task(ClockCheck(service, scheduler).run())  # every 30 s: catches a clock step
     ControlLoop(config, ..., forecast=service)           # the loop calls service.cloudy_for(date)
     # live edits (controller.daemon.live_config): the service and the job subscribe
     live.subscribe("forecast", lambda old, new: service.update_setpoints(new.setpoints))
