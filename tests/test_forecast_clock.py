@@ -1,33 +1,28 @@
-"""The night's decision across wall-clock steps (the clock check), once per night whoever runs it, and the
-production scheduler driven by a simulated clock (as in HIL runs), over real HTTP on loopback."""
+"""The night's decision across wall-clock steps (the clock check), once per night whoever runs it, over real
+HTTP on loopback. The daily job under a simulated clock is `tests/test_forecast_driven.py`'s."""
 
 from __future__ import annotations
 
-import ast
 import asyncio
 import datetime as dt
 import threading
 import zoneinfo
-from collections.abc import Awaitable
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
-import apscheduler
 import pytest
 import structlog
 
 from config.schema import Config
 from controller.daemon.forecast import ForecastService
 from controller.daemon.forecast.clockcheck import JUMP_S, ClockCheck
-from controller.daemon.forecast.driven import PATCHED, CycleDriver, scheduler_time
 from controller.daemon.forecast.schedule import (
     FORECAST_JOB_ID,
     make_scheduler,
     run_forecast_job,
     start_forecast_schedule,
 )
-from controller.timeutil import local_instant
 from tests.ipma_server import IpmaServer, Reply, fixture_json
 
 LISBON = zoneinfo.ZoneInfo("Europe/Lisbon")
@@ -230,82 +225,3 @@ async def test_apscheduler_alone_sleeps_through_a_forward_step_the_check_does_no
             checking.cancel()
         scheduler.shutdown(wait=False)
         await asyncio.sleep(0)
-
-
-# --- the production scheduler on a simulated clock (`driven`) --------------------------------------------------
-
-
-async def settle(job: Awaitable[object]) -> None:
-    await job
-
-
-@pytest.mark.parametrize(
-    ("night", "fires"),
-    [
-        (dt.date(2026, 1, 5), dt.datetime(2026, 1, 5, 1, 30, tzinfo=dt.UTC)),
-        (dt.date(2026, 3, 29), dt.datetime(2026, 3, 29, 1, 0, tzinfo=dt.UTC)),  # 02:00 WEST, end of the gap
-        (dt.date(2026, 10, 25), dt.datetime(2026, 10, 25, 0, 30, tzinfo=dt.UTC)),  # the first 01:30
-    ],
-    ids=["winter", "spring-forward", "fall-back"],
-)
-async def test_a_simulated_clock_drives_the_production_job_once_in_the_right_cycle(
-    ipma_server: IpmaServer, tmp_path: Path, night: dt.date, fires: dt.datetime
-) -> None:
-    """The cycle-driven scheduler, the trigger and the job on a stepped clock, 2 s cycles from 00:00 UTC
-    to 02:30 UTC: each cycle wakes the scheduler and waits for what it started, as the daemon does."""
-    ipma_server.daily(forecast_for(night))
-    config = make_config(ipma_server, tmp_path)
-    clock = [dt.datetime(night.year, night.month, night.day, tzinfo=dt.UTC).timestamp()]
-    service = ForecastService(config, clock=lambda: dt.datetime.fromtimestamp(clock[0], dt.UTC))
-    with scheduler_time(lambda: clock[0]), structlog.testing.capture_logs() as logs:
-        scheduler = make_scheduler(config, cycle_driven=True)
-        check = ClockCheck(service, scheduler, monotonic=lambda: clock[0])
-        driver = CycleDriver(scheduler, settle=settle, check=check)
-        try:
-            start_forecast_schedule(scheduler, service, config)
-            seen: list[float] = []  # the cycles that saw the night decided
-            while clock[0] < fires.timestamp() + 3600.0:
-                await driver()
-                if service.cloudy_for(night) is not None:
-                    seen.append(clock[0])
-                clock[0] += 2.0
-            job = scheduler.get_job(FORECAST_JOB_ID)
-            assert job.next_run_time.astimezone(dt.UTC) == local_instant(
-                night + dt.timedelta(days=1), dt.time(1, 30), LISBON
-            )
-        finally:
-            scheduler.shutdown(wait=False)
-            await asyncio.sleep(0)
-    assert seen[0] == fires.timestamp(), "decided in the first cycle at its fire time, before it went on"
-    [decided] = events(logs, "forecast.decision")
-    assert decided["trigger"] == "schedule" and decided["decided_at"] == fires.isoformat()
-    assert ipma_server.hits() == 1 and not events(logs, "forecast.caught_up")
-
-
-def test_scheduler_time_is_put_back() -> None:
-    originals = [m.datetime for m in PATCHED]
-    with scheduler_time(lambda: 0.0):
-        assert all(m.datetime.now(dt.UTC) == dt.datetime(1970, 1, 1, tzinfo=dt.UTC) for m in PATCHED)
-    assert [m.datetime for m in PATCHED] == originals == [dt.datetime, dt.datetime]
-
-
-def test_apscheduler_reads_the_time_only_where_the_daemon_points_it_at_its_clock() -> None:
-    """Why `scheduler_time` patches two names and no more. If this fails, APScheduler changed: a module on
-    the daemon's path now reads the clock another way, and a simulated run would see the system clock."""
-    unused = {"triggers/interval.py", "triggers/date.py", "triggers/calendarinterval.py"}  # not our triggers
-    root = Path(apscheduler.__file__).parent
-    readers: set[str] = set()
-    for path in root.rglob("*.py"):
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-            if isinstance(node, ast.Attribute) and node.attr in {
-                "now",
-                "utcnow",
-                "today",
-                "time",
-                "monotonic",
-            }:
-                base = node.value
-                if isinstance(base, ast.Name) and base.id in {"datetime", "date", "time"}:
-                    readers.add(path.relative_to(root).as_posix())
-    patched = {Path(m.__file__).relative_to(root).as_posix() for m in PATCHED}
-    assert readers - unused == patched == {"schedulers/base.py", "executors/base.py"}

@@ -198,8 +198,9 @@ def test_a_plant_faulted_for_the_whole_run_stops_it_early_with_a_failed_verdict(
 
 
 def test_a_stepped_run_decides_the_night_through_the_production_schedule(tmp_path: Path) -> None:
-    """From before 01:30 to after the 02:00 start: the daily job on the plant's clock (APScheduler, the
-    trigger, `run_forecast_job`), not a shortcut of the loop; the IPMA stand-in issuing as IPMA does."""
+    """From before 01:30 to after the 02:00 start: the production trigger and job (`DailyLocalTimeTrigger`,
+    `run_forecast_job`) on the plant's clock, run from the cycle start by the loop's timer (`driven`), not
+    a shortcut of the loop; the IPMA stand-in issuing as IPMA does."""
     out = tmp_path / "night"
     start = dt.datetime(2018, 1, 3, 1, 20, tzinfo=dt.UTC)  # Lisbon is on UTC in January; 3 January cloudy
     result = run_hil(HilSpec(None, "stepped", Strategy.SCM_RR_WF, start, 0.75, out))
@@ -208,6 +209,7 @@ def test_a_stepped_run_decides_the_night_through_the_production_schedule(tmp_pat
     log = out / "daemon.log"
     [scheduled] = log_events(log, "forecast.scheduled")
     assert scheduled["next_run"] == "2018-01-03T01:30:00+00:00", "the job is scheduled on the plant's time"
+    assert (scheduled["trigger"], scheduled["timer"]) == ("DailyLocalTimeTrigger", "CycleScheduler")
     [decided] = log_events(log, "forecast.decision")
     assert decided["trigger"] == "schedule" and decided["decided_at"] == "2018-01-03T01:30:00+00:00"
     assert decided["cloudy"] is True and decided["fallback_used"] is False

@@ -5,8 +5,8 @@ Start-up: load and validate the configuration, lock the data folder (a second da
 with the PID of the first; `controller.daemon.lock`), open the telemetry database, start the metrics endpoint,
 connect the devices (a device that is down is not fatal: the loop's fallback covers it), restore the
 persisted forecast decisions and run tonight's decision if it was missed, schedule the daily job (and the
-wall-clock check that catches a clock step), send READY=1. Each cycle: take a valid live edit, wake the
-daily job's scheduler when the clock is a simulated one, read-decide-write, record. SIGTERM or SIGINT:
+wall-clock check that catches a clock step), send READY=1. Each cycle: take a valid live edit, run the
+daily job if it is due when the clock is a simulated one, read-decide-write, record. SIGTERM or SIGINT:
 finish the cycle, command the shutdown setpoint, flush the telemetry, close everything, send STOPPING=1,
 exit 0. SIGHUP: re-read the configuration file now.
 
@@ -50,9 +50,8 @@ from controller.errors import UserError, as_user_error
 from controller.timeutil import ClockKind, ClockSpec, ClockSpecError, parse_instant
 
 if TYPE_CHECKING:
-    from apscheduler.schedulers.asyncio import AsyncIOScheduler
-
     from controller.daemon.forecast.clockcheck import ClockCheck
+    from controller.daemon.forecast.schedule import JobScheduler
 
 log = structlog.get_logger("vrfb_ems.daemon")
 
@@ -217,7 +216,7 @@ class Daemon:
         self.data_dir = Path(config.daemon.data_dir)
         self._closers: list[Callable[[], object]] = []  # closed in reverse order; may return awaitables
         self.loop: ControlLoop | None = None
-        self.scheduler: AsyncIOScheduler | None = None  # the 01:30 job's (on a simulated clock: its time)
+        self.scheduler: JobScheduler | None = None  # the 01:30 job's (a simulated clock's: `driven`)
         self._tasks: set[asyncio.Task[object]] = set()  # background jobs (forecast), cancelled at stop
         self._stop_timer: threading.Timer | None = None
 
@@ -314,7 +313,7 @@ class Daemon:
                 metrics.config_reload(False)
                 watcher.refused = 0
 
-        scheduler, check, driver = self._forecast_schedule(forecast)
+        scheduler, check, cycle_start = self._forecast_schedule(forecast)
         self.loop = loop = ControlLoop(
             cfg,
             pv_meter=pv_meter,
@@ -324,7 +323,7 @@ class Daemon:
             forecast=forecast,
             sinks=sinks,
             before_cycle=before_cycle,
-            on_cycle_start=driver,
+            on_cycle_start=cycle_start,
         )
         live.subscribe("loop", lambda old, new: loop.apply_config(new))
         self._install_signals(watcher)
@@ -339,7 +338,7 @@ class Daemon:
         start_forecast_schedule(scheduler, forecast, cfg)
         live.subscribe("scheduler", reschedule_on_edit(scheduler, forecast))
         # APScheduler sleeps its waits on the monotonic clock: the check (every 30 s) catches a step of the
-        # wall clock; on the stepped clock the loop runs it at each cycle instead (`driver`)
+        # wall clock; on the stepped clock the loop runs it at each cycle instead (`cycle_start`)
         if not self._stepped:
             self._background(check.run(), "forecast-clock-check")
 
@@ -391,31 +390,37 @@ class Daemon:
 
     def _forecast_schedule(
         self, forecast: ForecastService
-    ) -> tuple[AsyncIOScheduler, ClockCheck, Callable[[], Awaitable[None]] | None]:
+    ) -> tuple[JobScheduler, ClockCheck, Callable[[], Awaitable[None]] | None]:
         """The daily job's scheduler, the wall-clock check, and what the loop runs at each cycle start.
 
-        On the system clock: APScheduler's own timer, and the check every 30 s (`clockcheck`). On a
-        simulated clock the same scheduler, trigger and job on the daemon's time, woken by the loop
-        (`driven`): on the plant's stepped clock the cycle waits for the job and runs the check, so a run is
-        deterministic; on an accelerated one the job runs in the background, as in production.
+        On the system clock: APScheduler's `AsyncIOScheduler` and its own timer, the check every 30 s in
+        the background (`clockcheck`). On a simulated clock APScheduler would read the system clock and
+        sleep on the event loop's: a `CycleScheduler` takes its place (`driven`), with the same trigger
+        and job, on the daemon's clock, run at each cycle start. On the plant's stepped clock the cycle
+        waits for the job (within a deadline) and runs the check, so a run is deterministic; on an
+        accelerated one the job runs in the background and the check every 30 s, as in production.
         """
         from controller.daemon.forecast.clockcheck import ClockCheck
-        from controller.daemon.forecast.schedule import make_scheduler
 
-        simulated = not isinstance(self.clock, SystemClock)
-        self.scheduler = scheduler = make_scheduler(self.config, cycle_driven=simulated)
-        check = ClockCheck(forecast, scheduler, monotonic=self.clock.monotonic)
-        if not simulated:
-            return scheduler, check, None
-        from controller.daemon.forecast.driven import CycleDriver, use_scheduler_time
+        if isinstance(self.clock, SystemClock):
+            from controller.daemon.forecast.schedule import make_scheduler
 
-        self._closers.append(use_scheduler_time(self.clock.time))  # until the run ends
+            self.scheduler = scheduler = make_scheduler(self.config)
+            return scheduler, ClockCheck(forecast, scheduler, monotonic=self.clock.monotonic), None
+        from controller.daemon.forecast.driven import CycleScheduler
+
+        self.scheduler = cycle = CycleScheduler(self.config.site.tz, self.utc_now)
+        check = ClockCheck(forecast, cycle, monotonic=self.clock.monotonic)
+        if not self._stepped:
+            return cycle, check, cycle.run_pending
         fc = self.config.forecast
-        deadline_s = (fc.retries + 1) * fc.timeout_s + fc.retries * fc.backoff_max_s + 60.0
-        stepped = self._stepped
-        driver = CycleDriver(scheduler, settle=self._until_stopped if stepped else None,
-                             check=check if stepped else None, deadline_s=deadline_s)  # fmt: skip
-        return scheduler, check, driver
+        wait_s = (fc.retries + 1) * fc.timeout_s + fc.retries * fc.backoff_max_s + 60.0  # the longest run
+
+        async def cycle_start() -> None:
+            await self._until_stopped(cycle.run_pending(wait_s=wait_s))
+            await self._until_stopped(check.check())
+
+        return cycle, check, cycle_start
 
     @property
     def _stepped(self) -> bool:

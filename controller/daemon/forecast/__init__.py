@@ -21,7 +21,8 @@ One concern a module:
   changes (APScheduler's own cron trigger fires twice or late);
 - `clockcheck`: `ClockCheck`, beside the job: a step of the wall clock is caught and a due decision run
   at once (APScheduler sleeps its waits on the monotonic clock); job and check decide a night once;
-- `driven`: the same scheduler, trigger and job under a simulated clock (HIL, demo), woken by the loop.
+- `driven`: `CycleScheduler`, the timer under a simulated clock (HIL, demo): the same trigger and job,
+  run from the control loop's cycle start on the daemon's time.
 
 Dates. A *night* is named by the local date of its decision time (`controller.timeutil.night_date`), and
 the service keys its decisions by that date: ``cloudy_for(night_date(t_local_s, decision_s))`` is what the

@@ -12,8 +12,12 @@ its first occurrence only, a time that does not exist fires at the end of the ga
 instant the clock shows a later time). Either way the job runs exactly once per local day.
 
 The job decides through `ForecastService.run_due`, as the wall-clock check does (`clockcheck`): a night is
-decided once, by whichever comes first. Under a simulated clock (HIL, demo) the same scheduler, trigger
-and job run on the daemon's clock, woken by the control loop (`driven`).
+decided once, by whichever comes first.
+
+`start_forecast_schedule` takes the scheduler as a `JobScheduler`: the part of APScheduler's public API
+the daemon uses. In production that is an `AsyncIOScheduler` on the system clock. Under a simulated clock
+(HIL runs, the demo) it is a `driven.CycleScheduler`, timed by the control loop on the daemon's clock,
+which asks the same trigger for its fire times and runs the same job.
 """
 
 from __future__ import annotations
@@ -21,10 +25,9 @@ from __future__ import annotations
 import datetime as dt
 import zoneinfo
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 import structlog
-from apscheduler.job import Job
 from apscheduler.schedulers.asyncio import AsyncIOScheduler
 from apscheduler.triggers.cron import CronTrigger
 
@@ -79,20 +82,39 @@ def misfire_grace_s(night: NightCharge) -> int:
     return max(60, int((e - d) % 86400))
 
 
-class CycleDrivenScheduler(AsyncIOScheduler):  # type: ignore[misc]  # APScheduler ships no type information
-    """An `AsyncIOScheduler` without a timer of its own, for a simulated clock: its waits would be seconds
-    of simulated time slept on the event loop's real clock. The control loop wakes it at every cycle start
-    instead (`driven.CycleDriver`), which is when a simulated clock moves."""
-
-    def _start_timer(self, wait_seconds: float | None) -> None:
-        self._stop_timer()
+def make_scheduler(config: Config) -> AsyncIOScheduler:
+    """An asyncio scheduler in the site's time zone (create it inside the running event loop)."""
+    return AsyncIOScheduler(timezone=config.site.tz)
 
 
-def make_scheduler(config: Config, *, cycle_driven: bool = False) -> AsyncIOScheduler:
-    """An asyncio scheduler in the site's time zone (create it inside the running event loop);
-    `cycle_driven`: a `CycleDrivenScheduler`, for a simulated clock."""
-    kind = CycleDrivenScheduler if cycle_driven else AsyncIOScheduler
-    return kind(timezone=config.site.tz)
+class JobScheduler(Protocol):
+    """What the daemon asks of a scheduler: a subset of APScheduler 3's public `BaseScheduler` API, which
+    `AsyncIOScheduler` has, and `driven.CycleScheduler` (a simulated clock's) has too."""
+
+    @property
+    def running(self) -> bool: ...
+
+    def add_job(
+        self,
+        func: Callable[..., Any],
+        trigger: Any,
+        *,
+        args: list[Any] | tuple[Any, ...],
+        id: str,
+        name: str,
+        misfire_grace_time: int,
+        coalesce: bool,
+        max_instances: int,
+        replace_existing: bool,
+    ) -> Any: ...
+
+    def get_job(self, job_id: str) -> Any: ...
+
+    def start(self) -> None: ...
+
+    def wakeup(self) -> None: ...
+
+    def shutdown(self, wait: bool = True) -> None: ...
 
 
 async def run_forecast_job(service: ForecastService) -> None:
@@ -114,8 +136,9 @@ async def run_forecast_job(service: ForecastService) -> None:
         log.info("forecast.job_skipped", date=date.isoformat(), why=why)
 
 
-def start_forecast_schedule(scheduler: AsyncIOScheduler, service: ForecastService, config: Config) -> Job:
-    """Add (or replace) the daily decision job and start the scheduler if it is not running yet.
+def start_forecast_schedule(scheduler: JobScheduler, service: ForecastService, config: Config) -> Any:
+    """Add (or replace) the daily decision job and start the scheduler if it is not running yet; the job
+    (APScheduler's `Job`, or a `driven.CycleJob`).
 
     Call it from inside the running event loop; call it again after a live edit of the decision time.
     coalesce: runs missed while the loop was stalled collapse into one; misfire_grace_time: a late run
@@ -144,13 +167,13 @@ def start_forecast_schedule(scheduler: AsyncIOScheduler, service: ForecastServic
         decision_time=night.decision_time.isoformat("minutes"),
         timezone=tz.key,
         next_run=None if next_run is None else next_run.isoformat(),
+        trigger=type(job.trigger).__name__,
+        timer=type(scheduler).__name__,  # AsyncIOScheduler; CycleScheduler under a simulated clock
     )
     return job
 
 
-def reschedule_on_edit(
-    scheduler: AsyncIOScheduler, service: ForecastService
-) -> Callable[[Config, Config], None]:
+def reschedule_on_edit(scheduler: JobScheduler, service: ForecastService) -> Callable[[Config, Config], None]:
     """A live-configuration subscriber: after an edit of the night's decision or end time (the trigger
     and the misfire grace), the daily job is replaced, so it fires at the new time from the next day on
     (or today, when the new time is still ahead)."""
