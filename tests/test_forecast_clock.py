@@ -8,11 +8,10 @@ import datetime as dt
 import threading
 import zoneinfo
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
-import pytest
 import structlog
+from apscheduler.events import EVENT_JOB_EXECUTED
 
 from config.schema import Config
 from controller.daemon.forecast import ForecastService
@@ -169,59 +168,46 @@ async def test_at_start_up_the_missed_run_decides_and_the_check_gives_way(
     assert decision is not None and ipma_server.hits() == 1
 
 
-# --- the real scheduler and a stepped wall clock --------------------------------------------------------------
+# --- the real scheduler beside the check ---------------------------------------------------------------------
 
 
-async def test_apscheduler_alone_sleeps_through_a_forward_step_the_check_does_not(
-    ipma_server: IpmaServer, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+async def test_after_a_forward_step_the_check_decides_and_the_real_schedulers_job_gives_way(
+    ipma_server: IpmaServer, tmp_path: Path
 ) -> None:
-    """The production AsyncIOScheduler and job on this event loop, its wall clock stepped 2 h forward at
-    01:00 (APScheduler reads the time through `datetime.now` in two modules; only that is replaced)."""
+    """The production AsyncIOScheduler and job on this event loop and the real clock, beside the check as the
+    daemon runs them; the wall clock the service and the check read is stepped 2 h forward at 01:00.
+    Nothing of APScheduler is replaced: its job is made due through its public `modify_job`."""
     ipma_server.daily(forecast_for(NIGHT))
     loop = asyncio.get_running_loop()
     offset = [(DECISION - dt.timedelta(minutes=30)).timestamp() - loop.time()]  # the wall clock: 01:00
 
-    def wall_s() -> float:
-        return loop.time() + offset[0]
-
     def wall() -> dt.datetime:
-        return dt.datetime.fromtimestamp(wall_s(), dt.UTC)
+        return dt.datetime.fromtimestamp(loop.time() + offset[0], dt.UTC)
 
     config = make_config(ipma_server, tmp_path)
     service = ForecastService(config, clock=wall)
-    scheduler_clock = SimpleNamespace(now=lambda tz=None: wall().astimezone(tz))
-    monkeypatch.setattr("apscheduler.schedulers.base.datetime", scheduler_clock)
-    monkeypatch.setattr("apscheduler.executors.base.datetime", scheduler_clock)
     scheduler = make_scheduler(config)
-    check = ClockCheck(service, scheduler, monotonic=loop.time, period_s=0.05)
-    checking: asyncio.Task[None] | None = None
+    ran = asyncio.Event()
+    scheduler.add_listener(lambda event: loop.call_soon_threadsafe(ran.set), EVENT_JOB_EXECUTED)
+    check = ClockCheck(service, scheduler, monotonic=loop.time)
     try:
         with structlog.testing.capture_logs() as logs:
             start_forecast_schedule(scheduler, service, config)
-            checking = asyncio.create_task(check.run())  # as the daemon runs it, from the start
-            await asyncio.sleep(0.2)
+            assert await check.check() is None  # its bearings, at 01:00
             offset[0] += 2 * 3600.0  # 01:00 becomes 03:00
-            # what APScheduler does by itself: its timer, set for 01:30 on the loop's clock, is still
-            # half an hour away, so it would decide at 03:30 wall time, late by the step
-            assert scheduler._timeout.when() - loop.time() > 1700.0  # private, but the point here
-            for _ in range(int(WAIT_S / 0.02)):  # the check, then the woken scheduler's job
-                if service.decision_for(NIGHT) is not None and events(logs, "forecast.job_skipped"):
-                    break
-                await asyncio.sleep(0.02)
-        decision = service.decision_for(NIGHT)
-        assert decision is not None and decision.decided_at is not None
-        assert decision.decided_at < DECISION + dt.timedelta(hours=2, minutes=30)  # not 03:30: at once
+            decision = await check.check()  # woken, the real scheduler finds nothing due on its clock
+            assert decision is not None and decision.decided_at is not None
+            assert decision.decided_at < DECISION + dt.timedelta(hours=2)  # at once, not at 03:30
+            scheduler.modify_job(FORECAST_JOB_ID, next_run_time=dt.datetime.now(config.site.tz))
+            async with asyncio.timeout(WAIT_S):
+                await ran.wait()  # the job, run by the scheduler's own timer and executor
         assert [e["trigger"] for e in events(logs, "forecast.decision")] == ["clock-check"]
-        # woken, the scheduler ran its due job, which found the night decided, and moved to the next
-        assert [e["why"] for e in events(logs, "forecast.job_skipped")] in (
-            ["decided"],
-            ["being decided"],
-        )
-        job = scheduler.get_job(FORECAST_JOB_ID)
-        assert job.next_run_time.astimezone(dt.UTC) == DECISION + dt.timedelta(days=1)
+        assert [e["why"] for e in events(logs, "forecast.job_skipped")] == ["decided"]
+        assert events(logs, "forecast.clock_jump")[0]["step_s"] == 7200.0
         assert ipma_server.hits() == 1
+        job = scheduler.get_job(FORECAST_JOB_ID)  # and on to the next decision time of the real clock
+        now = dt.datetime.now(dt.UTC)
+        assert now < job.next_run_time <= now + dt.timedelta(hours=25)
     finally:
-        if checking is not None:
-            checking.cancel()
         scheduler.shutdown(wait=False)
         await asyncio.sleep(0)
