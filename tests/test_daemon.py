@@ -562,29 +562,6 @@ async def test_a_live_edit_of_the_decision_time_moves_the_daily_job_on_the_syste
     }
 
 
-async def test_an_accelerated_clock_decides_the_night_through_the_production_trigger_and_job(
-    tmp_path: Path, ipma: IpmaServer
-) -> None:
-    """As the demo and real-time HIL runs drive it: the daily job is the production trigger and job on the
-    daemon's clock, run by the loop's timer in the background (the devices refuse: the fallback covers it)."""
-    ipma.daily(ipma_document(dt.datetime(2018, 1, 2, 19, 31, 2)))  # the issue of the evening before
-    with refused_port() as port:
-        doc = config_doc(PlantPorts(port, port, port), tmp_path / "data", ipma.base_url, "scm-rr-wf")
-        doc["devices"]["battery_inverter"]["device_id"] = 3  # one port for all: each its own id
-        cfg = write_yaml(tmp_path / "site.yaml", doc)
-        start = "2018-01-03T01:29:40+00:00"  # Lisbon is on UTC in January
-        async with daemon(cfg, tmp_path / "daemon.log", "--start", start, clock="accelerated:10") as d:
-            await wait_for("the decision", lambda: bool(d.events("forecast.decision")), d)
-            assert await d.stop() == 0, d.log_text()
-    [scheduled] = d.events("forecast.scheduled")
-    assert scheduled["next_run"] == "2018-01-03T01:30:00+00:00", "on the daemon's clock, not the system's"
-    assert (scheduled["trigger"], scheduled["timer"]) == ("DailyLocalTimeTrigger", "CycleScheduler")
-    [decided] = d.events("forecast.decision")
-    assert decided["trigger"] == "schedule" and decided["date"] == "2018-01-03"
-    assert decided["decided_at"] >= "2018-01-03T01:30:00+00:00" and decided["fallback_used"] is False
-    assert not d.events("forecast.missed_run") and ipma.hits() == 1
-
-
 # --- bad input --------------------------------------------------------------------------------------------
 
 

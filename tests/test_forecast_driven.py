@@ -22,7 +22,10 @@ from controller.daemon.forecast.schedule import (
     start_forecast_schedule,
 )
 from controller.timeutil import local_instant
+from simulator.plant import PlantPorts
 from tests.ipma_server import IpmaServer, Reply
+from tests.ports import refused_port
+from tests.test_daemon import config_doc, daemon, ipma_document, wait_for, write_yaml
 from tests.test_forecast_clock import events, forecast_for, make_config
 
 LISBON = zoneinfo.ZoneInfo("Europe/Lisbon")
@@ -232,3 +235,30 @@ def test_a_taken_id_is_refused_unless_replaced() -> None:
     later = DailyLocalTimeTrigger(dt.time(1, 10), LISBON)
     replaced = scheduler.add_job(job, later, id="a", replace_existing=True)
     assert scheduler.get_jobs() == [replaced] and replaced.next_run_time == utc(2026, 1, 5, 1, 10)
+
+
+# --- in the daemon ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow  # a real daemon process
+async def test_an_accelerated_clock_decides_the_night_through_the_production_trigger_and_job(
+    tmp_path: Path, ipma_server: IpmaServer
+) -> None:
+    """As the demo and real-time HIL runs drive it: the daily job is the production trigger and job on the
+    daemon's clock, run by the loop's timer in the background (the devices refuse: the fallback covers it)."""
+    ipma_server.daily(ipma_document(dt.datetime(2018, 1, 2, 19, 31, 2)))  # the issue of the evening before
+    with refused_port() as port:
+        doc = config_doc(PlantPorts(port, port, port), tmp_path / "data", ipma_server.base_url, "scm-rr-wf")
+        doc["devices"]["battery_inverter"]["device_id"] = 3  # one port for all: each its own id
+        cfg = write_yaml(tmp_path / "site.yaml", doc)
+        start = "2018-01-03T01:29:40+00:00"  # Lisbon is on UTC in January
+        async with daemon(cfg, tmp_path / "daemon.log", "--start", start, clock="accelerated:10") as d:
+            await wait_for("the decision", lambda: bool(d.events("forecast.decision")), d)
+            assert await d.stop() == 0, d.log_text()
+    [scheduled] = d.events("forecast.scheduled")
+    assert scheduled["next_run"] == "2018-01-03T01:30:00+00:00", "on the daemon's clock, not the system's"
+    assert (scheduled["trigger"], scheduled["timer"]) == ("DailyLocalTimeTrigger", "CycleScheduler")
+    [decided] = d.events("forecast.decision")
+    assert decided["trigger"] == "schedule" and decided["date"] == "2018-01-03"
+    assert decided["decided_at"] >= "2018-01-03T01:30:00+00:00" and decided["fallback_used"] is False
+    assert not d.events("forecast.missed_run") and ipma_server.hits() == 1
