@@ -11,12 +11,18 @@ One concern a module:
 - `decision`: `decide_night` (pure): the decision for one night from a forecast or an error, the setpoints and
   the fallback policy; it takes the entry whose ``forecastDate`` is the local date prepared for, never
   "the first entry"; ``idWeatherType`` -99 and 0 mean "no information";
+- `freshness`: the stale-data rule (pure): a forecast issued more than ``forecast.max_age_h`` before the
+  night's decision time, or with no readable issue time, is a ``stale`` error, so the fallback decides;
 - `store`: the decisions file, written atomically, so a daemon restarted during the night resumes an
   armed charge;
 - `service`: `ForecastService` (async): retries with exponential backoff until the charge start,
-  decides, logs one event, persists; answers the control loop's ``cloudy_for(date)``;
+  refuses stale answers, decides, logs one event, persists; answers the control loop's ``cloudy_for(date)``;
 - `schedule`: the daily job at the decision time, on a trigger that is right across both daylight-saving
-  changes (APScheduler's own cron trigger fires twice or late).
+  changes (APScheduler's own cron trigger fires twice or late);
+- `clockcheck`: `ClockCheck`, beside the job: a step of the wall clock is caught and a due decision run
+  at once (APScheduler sleeps its waits on the monotonic clock); job and check decide a night once;
+- `driven`: `CycleScheduler`, the timer under a simulated clock (HIL, demo): the same trigger and job,
+  run from the control loop's cycle start on the daemon's time.
 
 Dates. A *night* is named by the local date of its decision time (`controller.timeutil.night_date`), and
 the service keys its decisions by that date: ``cloudy_for(night_date(t_local_s, decision_s))`` is what the
@@ -30,6 +36,7 @@ What the daemon does (all inside its running event loop)::
     await service.run_missed(now)                       # at start-up: a 01:30 run missed while down
     scheduler = make_scheduler(config)
     start_forecast_schedule(scheduler, service, config)  # the daily job at the decision time
+    asyncio.create_task(ClockCheck(service, scheduler).run())  # every 30 s: catches a clock step
     ControlLoop(config, ..., forecast=service)           # the loop calls service.cloudy_for(date)
     # live edits (controller.daemon.live_config): the service and the job subscribe
     live.subscribe("forecast", lambda old, new: service.update_setpoints(new.setpoints))
