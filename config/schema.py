@@ -9,6 +9,7 @@ from __future__ import annotations
 import datetime as dt
 import enum
 import ipaddress
+import math
 import typing
 import zoneinfo
 from typing import Annotated, Literal
@@ -209,11 +210,39 @@ class RampControl(_Strict):
         "ramp control only [0..1] (0.05 with a 0.20-0.70 window: SCM in 0.25-0.65)",
     )
     limiter_rate_fraction: float = Field(
-        0.9,
+        0.5,
         gt=0,
         le=1,
-        description="limiter: the slope it allows the grid exchange, as a fraction of the ramp limit [-] "
-        "(below 1 so that measurement noise does not make a held ramp count as a violation)",
+        description="limiter: the slope it allows the grid exchange, and its distance from the value "
+        "metered one window before, as a fraction of the ramp limit [-] (below 1: the rest is headroom "
+        "for what the loop's delay and the inverter's lag let through)",
+    )
+    window_s: float = Field(
+        60.0,
+        ge=2,
+        le=900,
+        description="limiter: the ramp limit holds over any window this long, as a utility's meter reads "
+        "it [s]",
+    )
+    scope: Literal["grid", "pv_output"] = Field(
+        "grid",
+        description="limiter: what it bounds: grid, the grid exchange (the load's changes are smoothed "
+        "too); pv_output, the PV + battery output alone (a PV plant's ramp rule)",
+    )
+
+
+class GridLimits(_Strict):
+    """The grid connection's contract: import and export caps the battery holds where it has power and
+    energy (peak shaving); the night charge throttles to stay under the import cap."""
+
+    import_limit_w: float | None = Field(
+        None, gt=0, description="the most the site may draw from the grid [W]; null = no cap"
+    )
+    export_limit_w: float | None = Field(
+        None, ge=0, description="the most the site may feed into the grid [W]; null = no cap"
+    )
+    margin_w: float = Field(
+        100.0, ge=0, description="the battery aims this far inside a cap, for the loop's delay [W]"
     )
 
 
@@ -243,6 +272,7 @@ class Setpoints(_Strict):
         return value
 
     night_charge: NightCharge = NightCharge()
+    grid: GridLimits = GridLimits()
     fallback_power_w: float = Field(
         0.0, description="battery command when measurements are missing or implausible [W], + = discharge"
     )
@@ -260,6 +290,14 @@ class Setpoints(_Strict):
     def moving_average_samples(self) -> int:
         """Samples in the moving-average window (20 s at 2 s -> 10)."""
         return max(1, round(self.moving_average_window_s / self.control_period_s))
+
+    @property
+    def ring_samples(self) -> int:
+        """Slots of the core's ring buffer: the paper method's moving average, or the limiter's history of
+        the metered exchange over one window (a time and a value per cycle, and some to spare)."""
+        if self.ramp_control.method == "paper":
+            return self.moving_average_samples
+        return 2 * (math.ceil(self.ramp_control.window_s / self.control_period_s) + 4)
 
 
 class DeviceEndpoint(_Strict):

@@ -34,7 +34,10 @@ setpoints:
   ramp_control:
     method: limiter             # limiter: bound the grid exchange's ramp | paper: the paper's flowchart
     soc_reserve: 0.05           # SOC kept from SCM at each end of the window, for ramp control (SCM 25-65 %)
-    limiter_rate_fraction: 0.9  # the limiter ramps the grid at 90 % of the limit
+    limiter_rate_fraction: 0.5  # the limiter ramps the grid at half the limit, and keeps it within half the
+                                # limit of what was metered a window before: the rest is for the loop's delay
+    window_s: 60                # the limit holds over any 60 s, as a utility's meter reads it
+    scope: grid                 # grid: the grid exchange | pv_output: PV + battery alone (a PV plant's rule)
   moving_average_window_s: 20.0 # the paper method's PV moving average
   cloudy_weather_types: [4, 5, 14, 16, 17, 18]   # IPMA idWeatherType, paper Table 3 (bold)
   night_charge:
@@ -44,4 +47,8 @@ setpoints:
     end_time: "08:00"
     target_soc: 0.50
     low_soc_trigger: null       # off; e.g. 0.22 also arms the charge when the SOC is near the lower limit
+  grid:
+    import_limit_w: null        # the contract's caps [W]: the battery holds them where it has power and
+    export_limit_w: null        # energy, the night charge throttles under the import cap; null = none
+    margin_w: 100               # aim this far inside a cap
   fallback_power_w: 0

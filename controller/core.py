@@ -60,6 +60,9 @@ REASON_RAMP_INFEASIBLE = 4  # a ramp violation the SOC window does not let the b
 REASON_MISSING_PV = 5
 REASON_MISSING_LOAD = 6
 REASON_MISSING_SOC = 7
+REASON_IMPORT_CAP = 8  # the command holds (or throttles to) the grid's import cap
+REASON_EXPORT_CAP = 9  # ... its export cap
+REASON_SOC_TAPER = 10  # the limiter tapers the command at the ramp limit, the SOC nearing its window's edge
 
 # --- flags (bit field) ---------------------------------------------------------------------------------
 FLAG_RAMP_VIOLATION = 1  # raw PV slope to the previous sample >= the limit (paper Eq. 1)
@@ -104,9 +107,24 @@ SETPOINTS = np.dtype(
         ("night_target_soc", np.float64),
         ("low_soc_trigger", np.float64),  # NaN = off
         ("fallback_w", np.float64),
+        ("window_s", np.float64),  # the limiter holds the ramp limit over any window this long [s]
+        ("scope", np.int64),  # SCOPE_*: what the limiter bounds
+        ("import_cap_w", np.float64),  # the grid's import cap [W]; NaN = none
+        ("export_cap_w", np.float64),  # its export cap [W, >= 0]; NaN = none
+        ("cap_margin_w", np.float64),  # aim this far inside a cap [W]
+        ("taper_dis_wh_per_soc", np.float64),  # AC energy a discharge gets from one unit of SOC, low [Wh]
+        ("taper_ch_wh_per_soc", np.float64),  # AC energy a charge puts in one unit of SOC, low [Wh]
+        ("soc_step", np.float64),  # the SOC register's resolution [0..1] (0: exact): the taper plans
+        # for a SOC up to a step below what it reads
+        ("hist_commanded", np.int64),  # 1: the limiter's history is the exchange as commanded, a - cmd (a
+        # simulation whose battery delivers each command within its step); 0: as metered (the real loop)
     ],
     align=True,
 )
+
+SCOPE_GRID = 0  # the limiter bounds the grid exchange (load changes smoothed too)
+SCOPE_OUTPUT = 1  # ... the PV + battery output alone
+TAPER_MARGIN = 1.5  # the taper plans for this much more energy than it needs
 
 STATE = np.dtype(
     [
@@ -120,8 +138,15 @@ STATE = np.dtype(
         ("night_index", np.int64),  # which night (days since the epoch, counted from the decision time)
         ("night_armed_by", np.int64),  # ARMED_BY_*
         ("night_power_w", np.float64),  # this night's power under `power_w: auto` [W] (NaN = not chosen)
-        ("grid_ref_w", np.float64),  # the limiter's grid-exchange reference [W] (NaN = none)
+        ("grid_ref_w", np.float64),  # the limiter's reference [W] (NaN = none): the grid exchange, or
+        # minus the PV + battery output (scope pv_output)
         ("grid_ref_t", np.float64),  # t_local_s it was set at
+        ("hist_head", np.int64),  # the limiter's history in the ring: next (time, value) slot
+        ("hist_count", np.int64),  # entries in it
+        ("soc_est", np.float64),  # the SOC between two steps of its register, for the taper (NaN = none)
+        ("soc_est_read", np.float64),  # the register's reading it started from
+        ("soc_est_t", np.float64),  # t_local_s of the estimate
+        ("soc_est_known", np.int64),  # 1 once a step of the register placed it (0: within half a step)
     ],
     align=True,
 )
@@ -147,6 +172,9 @@ def new_state() -> Record:
     s["night_power_w"] = np.nan
     s["grid_ref_w"] = np.nan
     s["grid_ref_t"] = np.nan
+    s["soc_est"] = np.nan
+    s["soc_est_read"] = np.nan
+    s["soc_est_t"] = np.nan
     return state
 
 
@@ -342,6 +370,8 @@ def step(
         power = sp.night_power_w if sp.night_power_w == sp.night_power_w else st.night_power_w
         base, reason = _clip(-power, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
         mode = MODE_NIGHT_CHARGE
+        if pv_ok and load_w == load_w:  # the night charge throttles to stay under the import cap
+            base, reason = _caps(base, reason, load_w - pv_w, soc, p_charge_avail_w, p_discharge_avail_w, sp)
         if not limiter or load_w != load_w or not pv_ok:  # no grid reference to hold without meters
             st.grid_ref_w = np.nan
             if reason != REASON_NONE:
@@ -358,20 +388,30 @@ def step(
         if limiter:  # SCM leaves the reserve at each end of the window to the limiter
             lo, hi = soc_min + sp.soc_reserve, soc_max - sp.soc_reserve
         base, reason = _clip(load_w - pv_w, soc, lo, hi, p_charge_avail_w, p_discharge_avail_w, sp)
+        # the grid's caps, with the whole SOC window: the reserve is there for the grid's sake too
+        base, reason = _caps(base, reason, load_w - pv_w, soc, p_charge_avail_w, p_discharge_avail_w, sp)
         mode = MODE_SCM
         if not limiter:
             if reason != REASON_NONE:
                 flags |= FLAG_CLIPPED
             return base, mode, reason, flags
 
-    # The limiter: the grid exchange follows the base command's at no more than the limiter's slope.
-    target = load_w - pv_w - base
+    # The limiter: what it bounds (the grid exchange, or minus the PV + battery output) is x = a - battery;
+    # x follows the base command's at no more than the limiter's slope, and within the limiter's band of
+    # the value metered one window before the next sample: the ramp limit over any window, as metered.
+    a = load_w - pv_w if sp.scope == SCOPE_GRID else -pv_w
+    target = a - base
+    x_now = a - battery_w if math.isfinite(battery_w) else np.nan
     ref = st.grid_ref_w
     elapsed = t_local_s - st.grid_ref_t
     if not (ref == ref and 0.0 < elapsed <= GAP_PERIODS * sp.period_s):
-        # first cycle, or after a gap or a fallback: start from the grid exchange as it is now
-        ref = load_w - pv_w - battery_w if math.isfinite(battery_w) else target
+        # first cycle, or after a gap or a fallback: start from the exchange as it is now
+        ref = x_now if x_now == x_now else target
         elapsed = sp.period_s
+        st.hist_count = 0
+        st.hist_head = 0
+    if x_now == x_now and sp.hist_commanded == 0:
+        _hist_push(t_local_s, x_now, st, ring)
     per_min_w = sp.limiter_rate_fraction * sp.ramp_limit_pct_per_min / 100.0 * sp.nameplate_w
     slope_w = per_min_w * elapsed / 60.0
     if target > ref + slope_w:
@@ -380,15 +420,26 @@ def step(
         ref -= slope_w
     else:
         ref = target
+    before = _hist_at(t_local_s + sp.period_s - sp.window_s, st, ring, sp.period_s)
+    if before == before:
+        band_w = per_min_w * sp.window_s / 60.0
+        ref = min(max(ref, before - band_w), before + band_w)
     cmd = base
     if ref != target:
-        cmd, held = _clip(
-            load_w - pv_w - ref, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp
-        )
+        cmd, held = _clip(a - ref, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
         mode = MODE_RAMP
         reason = held
-        if held != REASON_NONE:  # the battery cannot hold the ramp fully: the reference follows it
-            ref = load_w - pv_w - cmd
+        cmd, tapered = _taper(cmd, _soc_estimate(soc, battery_w, t_local_s, sp, st), per_min_w / 60.0, sp, st)
+        if tapered:
+            reason = REASON_SOC_TAPER
+        if held != REASON_NONE or tapered:  # the battery cannot hold the ramp fully: the reference follows it
+            ref = a - cmd
+    capped, cap_reason = _caps(cmd, reason, load_w - pv_w, soc, p_charge_avail_w, p_discharge_avail_w, sp)
+    if capped != cmd:  # the caps come first: the contract's power over its ramp
+        cmd, reason = capped, cap_reason
+        ref = a - cmd
+    if sp.hist_commanded != 0:
+        _hist_push(t_local_s, a - cmd, st, ring)
     if reason != REASON_NONE:
         flags |= FLAG_CLIPPED
     if flags & FLAG_RAMP_VIOLATION and (mode != MODE_RAMP or reason == REASON_NONE):
@@ -396,6 +447,120 @@ def step(
     st.grid_ref_w = ref
     st.grid_ref_t = t_local_s
     return cmd, mode, reason, flags
+
+
+@njit(cache=True, inline="always")
+def _caps(
+    cmd: float,
+    reason: int,
+    net_w: float,
+    soc: float,
+    p_charge_avail: float,
+    p_discharge_avail: float,
+    sp: Record,
+) -> tuple[float, int]:
+    """Bound a command so that the grid exchange (``net_w - cmd``, ``net_w`` = load - PV) stays inside the
+    import and export caps less their margin, as far as the SOC window and the power allow."""
+    cap = sp.import_cap_w
+    if cap == cap:
+        least = net_w - max(cap - sp.cap_margin_w, 0.0)  # the least discharge (or most charge) allowed
+        if cmd < least:
+            held, _ = _clip(least, soc, sp.soc_min, sp.soc_max, p_charge_avail, p_discharge_avail, sp)
+            if held > cmd:
+                cmd, reason = held, REASON_IMPORT_CAP
+    cap = sp.export_cap_w
+    if cap == cap:
+        most = net_w + max(cap - sp.cap_margin_w, 0.0)
+        if cmd > most:
+            held, _ = _clip(most, soc, sp.soc_min, sp.soc_max, p_charge_avail, p_discharge_avail, sp)
+            if held < cmd:
+                cmd, reason = held, REASON_EXPORT_CAP
+    return cmd, reason
+
+
+@njit(cache=True, inline="always")
+def _soc_estimate(soc: float, battery_w: float, t: float, sp: Record, st: Record) -> float:
+    """The SOC as the taper plans with it: the register's reading, placed within its step by the moment
+    the register last stepped (it reads the next value at a rounding boundary, half a step away) and moved
+    since by the metered power, with the energy per SOC on the side that brings the ends nearer."""
+    half = 0.5 * sp.soc_step
+    est, read = st.soc_est, st.soc_est_read
+    elapsed = t - st.soc_est_t
+    if half <= 0.0:  # an exact SOC
+        est = soc
+    elif not (est == est and read == read and 0.0 < elapsed <= GAP_PERIODS * sp.period_s):
+        est = soc
+        st.soc_est_known = 0
+    elif soc < read:  # the register stepped down: the SOC has just crossed the boundary below the old value
+        est = soc + half
+        st.soc_est_known = 1
+    elif soc > read:
+        est = soc - half
+        st.soc_est_known = 1
+    elif battery_w == battery_w:
+        per_soc = sp.taper_dis_wh_per_soc if battery_w > 0.0 else sp.taper_ch_wh_per_soc
+        est -= battery_w * elapsed / 3600.0 / per_soc
+        est = min(max(est, soc - half), soc + half)
+    st.soc_est, st.soc_est_read, st.soc_est_t = est, soc, t
+    return float(est)
+
+
+@njit(cache=True, inline="always")
+def _taper(cmd: float, soc: float, rate_w_per_s: float, sp: Record, st: Record) -> tuple[float, bool]:
+    """Near an end of the SOC window the command is at most what can still be ramped down to 0 W at the
+    limiter's rate with the energy left before that end: |P| <= sqrt(2 r E), so it tapers at the rate
+    instead of stopping in one step when the SOC gets there. `soc` is `_soc_estimate`'s: the window's
+    hard stop comes when the register reads its end, half a step before the end itself, and before a
+    step of the register has placed the estimate it may be half a step nearer the end than it says."""
+    half = 0.5 * sp.soc_step
+    unsure = half if st.soc_est_known == 0 else 0.0
+    if cmd > 0.0:
+        left = soc - unsure - (sp.soc_min + half)
+        energy_j = max(left, 0.0) * sp.taper_dis_wh_per_soc * 3600.0 / TAPER_MARGIN
+        most = math.sqrt(2.0 * rate_w_per_s * energy_j)
+        if cmd > most:
+            return most, True
+    elif cmd < 0.0:
+        left = (sp.soc_max - half) - soc - unsure
+        energy_j = max(left, 0.0) * sp.taper_ch_wh_per_soc * 3600.0 / TAPER_MARGIN
+        most = math.sqrt(2.0 * rate_w_per_s * energy_j)
+        if -cmd > most:
+            return -most, True
+    return cmd, False
+
+
+@njit(cache=True, inline="always")
+def _hist_push(t: float, x: float, st: Record, ring: FloatArray) -> None:
+    """Append (t, x) to the limiter's history: the ring as (time, value) pairs, the oldest overwritten."""
+    slots = len(ring) // 2
+    head = st.hist_head
+    ring[2 * head] = t
+    ring[2 * head + 1] = x
+    st.hist_head = head + 1 if head + 1 < slots else 0
+    if st.hist_count < slots:
+        st.hist_count += 1
+
+
+@njit(cache=True, inline="always")
+def _hist_at(t_want: float, st: Record, ring: FloatArray, period_s: float) -> float:
+    """The value of the history at `t_want` (the entry within half a period of it), NaN when none."""
+    n = st.hist_count
+    slots = len(ring) // 2
+    if n == 0 or slots == 0:
+        return np.nan
+    newest = st.hist_head - 1 if st.hist_head > 0 else slots - 1
+    back = int(math.floor((ring[2 * newest] - t_want) / period_s + 0.5))  # noqa: RUF046 - an int in numba too
+    best = np.nan
+    best_gap = 0.5 * period_s + 1e-6
+    for k in (back - 1, back, back + 1):  # the estimate, and its neighbours after an irregular step
+        if 0 <= k < n:
+            j = newest - k
+            if j < 0:
+                j += slots
+            gap = abs(ring[2 * j] - t_want)
+            if gap <= best_gap:
+                best, best_gap = ring[2 * j + 1], gap
+    return float(best)
 
 
 @njit(cache=True, inline="always")

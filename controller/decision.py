@@ -36,6 +36,9 @@ class Reason(enum.IntEnum):
     MISSING_PV = core.REASON_MISSING_PV
     MISSING_LOAD = core.REASON_MISSING_LOAD
     MISSING_SOC = core.REASON_MISSING_SOC
+    IMPORT_CAP = core.REASON_IMPORT_CAP
+    EXPORT_CAP = core.REASON_EXPORT_CAP
+    SOC_TAPER = core.REASON_SOC_TAPER
 
     @property
     def label(self) -> str:
@@ -106,28 +109,31 @@ def for_core(record: core.Record) -> Any:
 
 @dataclass(frozen=True, slots=True)
 class CoreState:
-    """The core's state between cycles: the scalar record and the paper method's ring buffer, in the form
-    `core.step` takes in this process (`for_core`)."""
+    """The core's state between cycles: the scalar record and the ring buffer (the paper method's moving
+    average, or the limiter's history of the metered exchange), in the form `core.step` takes in this
+    process (`for_core`)."""
 
     record: Any  # core.Record when compiled, a one-element list of a plain record otherwise
     ring: Any  # core.FloatArray when compiled, a list of floats otherwise
 
     @classmethod
-    def fresh(cls, ma_samples: int) -> CoreState:
-        ring = core.new_ring(ma_samples)
+    def fresh(cls, ring_samples: int) -> CoreState:
+        """A fresh state with a ring of `ring_samples` slots (`config.schema.Setpoints.ring_samples`)."""
+        ring = core.new_ring(ring_samples)
         return cls(for_core(core.new_state()), ring if COMPILED else ring.tolist())
 
     def copy(self) -> CoreState:
         return CoreState([self.record[0].copy()] if isinstance(self.record, list) else self.record.copy(),
                          self.ring.copy())  # fmt: skip
 
-    def with_ring(self, ma_samples: int) -> CoreState:
-        """This state with a fresh ring of `ma_samples` (a changed window): the filter restarts, the
-        night-charge and limiter state carry on."""
+    def with_ring(self, ring_samples: int) -> CoreState:
+        """This state with a fresh ring of `ring_samples` (a changed window or method): the filter and the
+        limiter's history restart, the night-charge state and the limiter's reference carry on."""
         state = self.copy()
         row = state.record[0]
         row.ma_sum, row.ma_count, row.ma_head, row.ma_adds, row.prev_t = 0.0, 0, 0, 0, math.nan
-        ring = core.new_ring(ma_samples)
+        row.hist_head, row.hist_count = 0, 0
+        ring = core.new_ring(ring_samples)
         return CoreState(state.record, ring if isinstance(self.ring, np.ndarray) else ring.tolist())
 
     def field(self, name: str) -> Any:
@@ -194,6 +200,17 @@ def setpoint_record(setpoints: Setpoints, battery: Battery, site: Site) -> core.
     r["night_target_soc"] = nc.target_soc
     r["low_soc_trigger"] = math.nan if nc.low_soc_trigger is None else nc.low_soc_trigger
     r["fallback_w"] = setpoints.fallback_power_w
+    r["window_s"] = rc.window_s
+    r["scope"] = core.SCOPE_GRID if rc.scope == "grid" else core.SCOPE_OUTPUT
+    grid = setpoints.grid
+    r["import_cap_w"] = math.nan if grid.import_limit_w is None else grid.import_limit_w
+    r["export_cap_w"] = math.nan if grid.export_limit_w is None else grid.export_limit_w
+    r["cap_margin_w"] = grid.margin_w
+    # The taper's energy, on the low side both ways: a discharge gets the DC energy of the SOC span less
+    # the round trip's and the inverter's losses; a charge fills it with no less than the DC energy.
+    dc_wh_per_soc = battery.capacity_wh / battery.capacity_soc_span
+    r["taper_dis_wh_per_soc"] = dc_wh_per_soc * battery.dc_round_trip_efficiency * battery.ac_dc_efficiency
+    r["taper_ch_wh_per_soc"] = dc_wh_per_soc
     return sp
 
 

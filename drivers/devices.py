@@ -37,6 +37,7 @@ __all__ = [
     "SunSpecInverter",
     "make_inverter",
     "make_meter",
+    "soc_register_resolution",
 ]
 
 
@@ -397,3 +398,19 @@ def make_inverter(
             f"(known maps: {sorted(INVERTER_ROLES)} and sunspec)"
         )
     return RegisterInverter(driver, roles, invert=endpoint.invert_power, revert_s=revert_s, monotonic=stamp)
+
+
+def soc_register_resolution(map_name: str) -> float | None:
+    """The SOC step [0..1] of an inverter map's SOC register; None when the map's scale is dynamic
+    (a SunSpec scale factor) or the map names no SOC register."""
+    roles = INVERTER_ROLES.get(map_name)
+    if roles is None:
+        return None
+    try:
+        reg = load_register_map(map_name).get(roles.soc)
+    except Exception:  # an unknown map is the daemon's error to report, not the simulation's
+        return None
+    if reg.scale_register is not None:
+        return None
+    step = abs(reg.scale)
+    return step / 100.0 if reg.unit == "%" else step

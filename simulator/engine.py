@@ -27,6 +27,7 @@ from config.schema import Config, Strategy
 from controller import core
 from controller.decision import CoreState, setpoint_record
 from controller.timeutil import EPOCH, OFFSET_STEP_S, local_days, night_calendar, offset_calendar
+from drivers.devices import soc_register_resolution
 from simulator import vrfb
 from simulator.profiles import Profiles
 
@@ -176,25 +177,6 @@ class Response:
         )
 
 
-def soc_register_resolution(map_name: str) -> float | None:
-    """The SOC step [0..1] of an inverter map's SOC register; None when the map's scale is dynamic
-    (a SunSpec scale factor) or the map names no SOC register."""
-    from drivers.devices import INVERTER_ROLES
-    from drivers.registermap import load_register_map
-
-    roles = INVERTER_ROLES.get(map_name)
-    if roles is None:
-        return None
-    try:
-        reg = load_register_map(map_name).get(roles.soc)
-    except Exception:  # an unknown map is the daemon's error to report, not the simulation's
-        return None
-    if reg.scale_register is not None:
-        return None
-    step = abs(reg.scale)
-    return step / 100.0 if reg.unit == "%" else step
-
-
 @dataclass(frozen=True)
 class CloudyDays:
     """Per local date, whether the day is forecast cloudy, and where that came from."""
@@ -307,13 +289,17 @@ class StrategyRun:
         self.strategy = strategy
         setpoints = config.setpoints.model_copy(update={"strategy": strategy, "control_period_s": period_s})
         self._sp = setpoint_record(setpoints, config.battery, config.site)
+        # the limiter's history holds what this run's meters read: the command itself when the battery
+        # delivers it within its step (ideal), the power metered at the start of the step otherwise
+        self._sp[0]["hist_commanded"] = int(self.response.kind == "ideal")
+        self._sp[0]["soc_step"] = self.response.soc_resolution
         self.model = battery_model(vrfb.VrfbParams.from_battery(config.battery))
         span = np.array([first_utc, last_utc], dtype=np.float64)
         self._offsets = offset_calendar(span, config.site.tz)
         self._nights = night_calendar(
             span, self._offsets, float(self._sp[0].night_decision_s), dict(forecast.cloudy)
         )
-        self._state = CoreState.fresh(setpoints.moving_average_samples)
+        self._state = CoreState.fresh(setpoints.ring_samples)
         self.soc0 = self.soc = float(config.battery.initial_soc)
         self._p_inverter = 0.0
         self._metered = vrfb.idle_or(0.0) - float(self.model.tables[0, vrfb.H_STANDBY_W])

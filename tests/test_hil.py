@@ -43,7 +43,8 @@ def test_stepped_half_hour_matches_the_simulation(tmp_path: Path) -> None:
         assert result["grid_violations_agree"][definition] is True
     assert result["grid_violations_hil"]["paper"] > 0  # a cloudy half hour: something to count
     assert result["crr_hil"] is not None and result["crr_sim"] is not None
-    assert abs(result["crr_hil"] - result["crr_sim"]) <= 0.03
+    raw = result["ramps_hil"]["paper"]["original"]
+    assert abs(result["crr_hil"] - result["crr_sim"]) <= max(0.03, 1.0 / raw) + 1e-9, "within a sample"
     assert result["faults"] == {}, "a steady, healthy plant shows no fault"
     assert result["energy_counters_max_rel_diff"] < 0.005, "the counters' kWh are the telemetry's"
     assert result["fallback_cycles"] == 0 and result["verdict"] == {"pass": True, "problems": []}
@@ -58,9 +59,10 @@ def test_stepped_night_charge_follows_the_simulation(tmp_path: Path) -> None:
     out = tmp_path / "night"
     start = dt.datetime(2018, 1, 3, 1, 50, tzinfo=dt.UTC)  # the cloudy 3 January: the night charge runs
     # 02:00 start: the limiter ramps the grid from SCM's discharge into the 2700 W charge for a few minutes
-    result = run_hil(HilSpec(None, "stepped", Strategy.SCM_RR_WF, start, 0.3, out))
+    result = run_hil(HilSpec(None, "stepped", Strategy.SCM_RR_WF, start, 0.5, out))
 
-    assert result["telemetry_rows"] == result["cycles"] == result["expected_cycles"] == 540
+    # the limiter ramps the grid into the 2,700 W charge at half the limit: about 8 minutes, then night-charge
+    assert result["telemetry_rows"] == result["cycles"] == result["expected_cycles"] == 900
     assert result["overruns"] == 0 and result["faults"] == {}
     assert result["soc_mae_pp"] is not None and result["soc_mae_pp"] < 0.3
     assert result["soc_mae_pp_plant_truth"] is not None and result["soc_mae_pp_plant_truth"] < 0.3

@@ -14,8 +14,9 @@ from controller.decision import CoreState, Decision, Measurements, Mode, Reason,
 
 NOON = 17532 * 86400.0 + 12 * 3600.0  # 2018-01-01 12:00 local
 DT = 2.0
-# The limiter lets the grid exchange move by 0.9 x 10 %/min of 6740 W: 20.22 W between samples 2 s apart.
-SLOPE_W = 0.9 * 0.10 * 6740.0 * DT / 60.0
+# The limiter lets the grid exchange move by its fraction (0.5) x 10 %/min of 6740 W: 11.23 W between samples
+# 2 s apart.
+SLOPE_W = RampControl().limiter_rate_fraction * 0.10 * 6740.0 * DT / 60.0
 
 
 def sp_for(
@@ -42,7 +43,7 @@ def grid(m: Measurements, d: Decision) -> float:
 
 
 def drive(sp: core.Record, series: list[Measurements], t0: float = NOON) -> list[Decision]:
-    state = CoreState.fresh(int(sp[0].ma_samples))
+    state = CoreState.fresh(Setpoints().ring_samples)
     out = []
     for k, m in enumerate(series):
         d = decide(m, state, sp, t0 + DT * k, None)
@@ -55,7 +56,7 @@ def test_a_pv_drop_is_held_at_the_limit_until_scm_is_met_again() -> None:
     """SOC in SCM's upper reserve (0.66 > 0.65): SCM exports the surplus, the grid sees PV. A drop from
     5000 to 2000 W is ramped by discharging, over as many cycles as it takes, then SCM takes over again."""
     before = [Measurements(5000.0, 1000.0, 0.66)] * 5
-    after = [Measurements(2000.0, 1000.0, 0.66)] * 200
+    after = [Measurements(2000.0, 1000.0, 0.66)] * 400
     ds = drive(sp_for(), before + after)
     assert all(d.mode is Mode.SCM and d.command_w == 0.0 and d.reason is Reason.SOC_HIGH for d in ds[:5])
     first = ds[5]
@@ -212,7 +213,7 @@ def test_the_command_never_leaves_the_soc_window_or_the_power_limits(
     setup: tuple[core.Record, Battery], cycles: list[tuple], t0: float
 ) -> None:
     sp, battery = setup
-    state = CoreState.fresh(int(sp[0].ma_samples))
+    state = CoreState.fresh(Setpoints().ring_samples)
     t = t0
     for pv, load, soc, ch, dis, cloudy, dt_s in cycles:
         t += dt_s

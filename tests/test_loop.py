@@ -87,12 +87,13 @@ async def test_scm_command_from_measured_grid_pv_and_battery() -> None:
 
 async def test_the_limiter_starts_from_the_grid_exchange_as_measured() -> None:
     """First cycle of the default strategy: SCM wants the grid at 0 W, it is at 500 W: the limiter ramps
-    it from there instead of stepping (0.9 x 10 %/min of 6740 W = 20.22 W per 2 s cycle)."""
+    it from there instead of stepping (0.5 x 10 %/min of 6740 W = 11.23 W per 2 s cycle)."""
     loop, clock, pv, grid, inv, rec = make_loop()
     inv.power_w = 200.0
     await run_cycles(loop, 1)
     r = rec.records[0]
-    assert r.mode == "ramp" and r.battery_cmd_w == pytest.approx(200.0 + 0.9 * 0.1 * 6740.0 * 2.0 / 60.0)
+    fraction = Config().setpoints.ramp_control.limiter_rate_fraction
+    assert r.mode == "ramp" and r.battery_cmd_w == pytest.approx(200.0 + fraction * 0.1 * 6740.0 * 2.0 / 60.0)
 
 
 async def test_a_meter_that_stops_answering_gives_the_fallback_logged_once() -> None:
@@ -175,10 +176,12 @@ async def test_a_live_edit_applies_at_the_next_cycle_boundary() -> None:
 
 
 async def test_a_new_filter_window_keeps_the_night_state() -> None:
-    loop, *_ = make_loop()
+    paper = Config().setpoints.ramp_control.model_copy(update={"method": "paper"})
+    loop, *_ = make_loop(Config().model_copy(update={"setpoints": Config().setpoints.model_copy(
+        update={"ramp_control": paper})}))  # fmt: skip
     loop.state.record[0].night_phase = NightPhase.CHARGING
-    sp = Config().setpoints.model_copy(update={"moving_average_window_s": 60.0})
-    loop.apply_config(Config().model_copy(update={"setpoints": sp}))
+    sp = loop.config.setpoints.model_copy(update={"moving_average_window_s": 60.0})
+    loop.apply_config(loop.config.model_copy(update={"setpoints": sp}))
     assert len(loop.state.ring) == 30 and loop.state.field("night_phase") == NightPhase.CHARGING
 
 

@@ -36,7 +36,6 @@ from controller.decision import (
     CoreState,
     Decision,
     Measurements,
-    core_setpoints,
     decide,
 )
 from controller.ramps import RampWatch
@@ -119,9 +118,9 @@ class ControlLoop:
         self._faults = FaultLog()
         self._readings = ReadingValidator(config)
         self.config = config
-        self.sp = core_setpoints(config)
+        self.sp = _setpoints(config)
         self._decision_s = seconds_of_day(config.setpoints.night_charge.decision_time)
-        self.state = CoreState.fresh(config.setpoints.moving_average_samples)
+        self.state = CoreState.fresh(config.setpoints.ring_samples)
         self.last_command_w: float = 0.0
         self._shadow = isinstance(inverter, ShadowInverter)  # `run --shadow`: nothing is ever written
         self._clock_failing = False
@@ -131,16 +130,16 @@ class ControlLoop:
     # --- configuration ---------------------------------------------------------------------------
     def apply_config(self, config: Config) -> None:
         """Take new setpoints at a cycle boundary; the filter restarts only if its window changed."""
-        old_n = self.config.setpoints.moving_average_samples
+        old_n = self.config.setpoints.ring_samples
         self.config = config
-        self.sp = core_setpoints(config)
+        self.sp = _setpoints(config)
         self._decision_s = seconds_of_day(config.setpoints.night_charge.decision_time)
         self._readings.apply_config(config)
         self.inverter.limits = CommandLimits.from_battery(config.battery)
         self.inverter.soc_max_age_s = config.daemon.stale_after_s
         for group in self._groups():
             group.apply_config(config)
-        new_n = config.setpoints.moving_average_samples
+        new_n = config.setpoints.ring_samples
         if new_n != old_n:
             self.state = self.state.with_ring(new_n)
 
@@ -332,3 +331,13 @@ def _retry_now(device: object) -> None:
         _retry_now(inner)
     for unit in getattr(device, "units", ()):
         _retry_now(getattr(unit, "guard", None))
+
+
+def _setpoints(config: Config) -> object:
+    """The core's setpoints of `config`, with the SOC register's resolution of its inverters' map."""
+    from controller.decision import config_setpoint_record, for_core
+    from drivers.devices import soc_register_resolution
+
+    record = config_setpoint_record(config)
+    record[0]["soc_step"] = soc_register_resolution(config.devices.inverters()[0].map) or 0.0
+    return for_core(record)
