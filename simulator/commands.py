@@ -81,10 +81,11 @@ def register(sub: Any) -> None:
     )
     p.add_argument(
         "--response",
-        choices=["lagged", "ideal"],
+        choices=["lagged", "ideal", "oracle"],
         default="lagged",
         help="how the battery answers: lagged (default: measure, then act, through the inverter's lag, "
-        "as the daemon lives it) or ideal (the command is delivered within its step, as in the paper)",
+        "as the daemon lives it), ideal (the command is delivered within its step, as in the paper) or "
+        "oracle (lagged, but the controller sees the coming sample: the physical floor of a controller)",
     )
     p.add_argument(
         "--ramp-method",

@@ -61,6 +61,7 @@ def _simulate(
     p_inverter: float,
     metered: float,
     lagged: bool,
+    lookahead: bool,
     lag_mean: float,
     lag_end: float,
     soc_per_unit: float,
@@ -87,8 +88,9 @@ def _simulate(
         p_charge, p_discharge = vrfb.available_power(soc, tables)
         if lagged:
             metered = vrfb.idle_or(p_inverter) - standby
+        seen = k + 1 if lookahead and k + 1 < len(pv_w) else k  # the oracle sees the coming sample
         cmd, mode, _reason, flags = core.step(
-            pv_w[k], load_w[k], _quantised(soc, soc_per_unit), p_charge, p_discharge, metered, cloudy,
+            pv_w[seen], load_w[seen], _quantised(soc, soc_per_unit), p_charge, p_discharge, metered, cloudy,
             t_local, sp, state, ring,
         )  # fmt: skip
         out_soc[k] = soc
@@ -152,13 +154,16 @@ class Response:
     inverter's register gives it (`soc_resolution`).
     """
 
-    kind: Literal["ideal", "lagged"] = "lagged"
+    kind: Literal["ideal", "lagged", "oracle"] = "lagged"
     time_constant_s: float = 1.0
     soc_resolution: float = 0.0  # [0..1] per count of the SOC register; 0 = exact
 
     def describe(self) -> str:
         if self.kind == "ideal":
             return "ideal (the command is delivered within its step)"
+        if self.kind == "oracle":
+            lag = f"{self.time_constant_s:g} s"
+            return f"oracle (lagged, {lag}, but the controller sees the coming sample's PV and load: a floor)"
         step = 100.0 * self.soc_resolution
         res = f"SOC read in steps of {step:g} %" if step else "SOC exact"
         return f"lagged (measure, then act; first-order lag {self.time_constant_s:g} s; {res})"
@@ -166,12 +171,12 @@ class Response:
     @classmethod
     def for_site(cls, config: Config, kind: str = "lagged") -> Response:
         """The response of the configured site: the plant's inverter lag, the inverter map's SOC step."""
-        if kind not in ("ideal", "lagged"):
-            raise ValueError(f"unknown battery response {kind!r}; expected ideal or lagged")
+        if kind not in ("ideal", "lagged", "oracle"):
+            raise ValueError(f"unknown battery response {kind!r}; expected ideal, lagged or oracle")
         if kind == "ideal":
             return cls("ideal", 0.0, 0.0)
         return cls(
-            "lagged",
+            "oracle" if kind == "oracle" else "lagged",
             float(config.plant.response_time_constant_s),
             soc_register_resolution(config.devices.inverters()[0].map) or 0.0,
         )
@@ -329,8 +334,9 @@ class StrategyRun:
         t0 = time.thread_time()
         self.soc, self._p_inverter, self._metered = _simulate(
             pv_w, load_w, t_utc, self._offsets, self._nights, self._sp, self._state.record, self._state.ring,
-            self.model.tables, self.soc, self._p_inverter, self._metered, self.response.kind == "lagged",
-            self._lag_mean, self._lag_end, self._per_unit, self.dt_s, start, stop,
+            self.model.tables, self.soc, self._p_inverter, self._metered, self.response.kind != "ideal",
+            self.response.kind == "oracle", self._lag_mean, self._lag_end, self._per_unit, self.dt_s,
+            start, stop,
             out.battery_cmd_w, out.battery_w, out.soc, out.mode, out.flags,
         )  # fmt: skip
         self.engine_s += time.thread_time() - t0
