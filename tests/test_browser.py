@@ -93,7 +93,7 @@ async def check_page(out: Path, start: dt.datetime, hours: float, screenshot: Pa
     assert CHROMIUM is not None
     truth: dict[float, tuple[float, float]] = {}  # t_utc -> (true SOC, PV [W]) at each tick
     with IpmaServer() as ipma, contextlib.ExitStack() as stack:
-        ipma.daily(ipma_document())
+        ipma.daily(ipma_document(issued=dt.datetime(start.year, start.month, start.day, 0, 31, 2)))
         async with Plant(
             Config(), "stepped", start=start, meters_port=0, inverter_port=0, control_port=0
         ) as plant:

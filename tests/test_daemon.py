@@ -444,8 +444,9 @@ async def test_a_restart_during_the_night_charge_resumes_from_the_persisted_deci
                      control_port=0) as plant:  # fmt: skip
         cfg = write_yaml(tmp_path / "site.yaml", config_doc(plant, data, ipma.base_url, "scm-rr-wf"))
         async with daemon(cfg, tmp_path / "first.log") as first:
-            # the limiter ramps the grid from SCM's discharge to the charge at 10 %/min: minutes, not one step
-            charged = dt.datetime(2018, 1, 3, 2, 10, tzinfo=dt.UTC).timestamp()
+            # the limiter ramps the grid from SCM's discharge to the charge at half the 10 %/min limit: about
+            # 11 minutes, not one step
+            charged = dt.datetime(2018, 1, 3, 2, 15, tzinfo=dt.UTC).timestamp()
             await wait_for("the night charge", lambda: plant.state.t_utc >= charged, first)
             assert plant.state.setpoint_w == -2700.0
             assert await first.stop() == 0, first.log_text()

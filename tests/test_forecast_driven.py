@@ -254,7 +254,9 @@ async def test_an_accelerated_clock_decides_the_night_through_the_production_tri
         start = "2018-01-03T01:29:40+00:00"  # Lisbon is on UTC in January
         async with daemon(cfg, tmp_path / "daemon.log", "--start", start, clock="accelerated:10") as d:
             await wait_for("the decision", lambda: bool(d.events("forecast.decision")), d)
-            assert await d.stop() == 0, d.log_text()
+            # no device answers: the stop cannot confirm 0 W at the inverter, and says so (exit 1)
+            assert await d.stop() == 1, d.log_text()
+            assert d.events("shutdown_setpoint_unconfirmed")
     [scheduled] = d.events("forecast.scheduled")
     assert scheduled["next_run"] == "2018-01-03T01:30:00+00:00", "on the daemon's clock, not the system's"
     assert (scheduled["trigger"], scheduled["timer"]) == ("DailyLocalTimeTrigger", "CycleScheduler")
