@@ -158,7 +158,7 @@ def test_latest(extra: list[str]) -> int:
         env = Path(tmp) / "venv"
         print(f"creating a throw-away environment of the newest allowed versions in {env}", flush=True)
         venv.create(env, with_pip=True)
-        _pip(env, "upgrading pip", "install", "--quiet", "--upgrade", "pip")
+        _pip(env, "upgrading pip and setuptools", "install", "--quiet", "--upgrade", "pip", "setuptools")
         _pip(env, "installing the newest allowed versions", "install", "--quiet", "--upgrade",
              "--editable", f"{ROOT}[dev]")  # fmt: skip
         installed = _freeze(env)
