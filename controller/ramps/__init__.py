@@ -1,0 +1,84 @@
+"""PV ramp-rate counting: three definitions of a violation, the counts on the grid exchange, a moving average.
+
+A ramp rate is always Eq. (1) of Foles et al.: the change of power over a time difference, relative to the
+nameplate, in %/min::
+
+    RR = (P(t) - P(t - dt_R)) / P_N / dt_R[min] * 100
+
+The three definitions differ only in which two values are compared (see ``docs/kpis.md``):
+
+``"paper"`` (default)
+    consecutive samples of the series, ``dt_R`` = one control step. This is what the decision core flags
+    (``controller.core.FLAG_RAMP_VIOLATION``) and what reproduces the counts of the paper's Fig. 4(b) on
+    averaged series: a 900 s moving average cannot move faster than ``P_N`` per 15 min (6.7 %/min), so it
+    gives 0 violations at a 10 %/min limit.
+``"sliding-window"``
+    ``P(t)`` against ``P(t - window)``, every sample (grid-code style). With the default 60 s window the
+    test is ``|P(t) - P(t - 60 s)| >= limit % of P_N``.
+``"interval-average"``
+    consecutive averages over back-to-back intervals of ``window`` seconds (EPRI / NREL style), the
+    intervals counted from the first sample of the series.
+
+A violation is ``|RR| >= limit`` (the core's test). Ramps are counted on the series the world sees
+(`count_ramps`): the raw PV, the grid exchange (metered, or ``load - pv - battery``) and the PV + battery
+output with the delivered battery power. A raw-PV violation is *controlled* when the grid exchange stayed
+within the limit at the same comparison; the paper's own count, what the core commanded, is kept apart
+as ``commanded``. Everything here is vectorised numpy and allocates
+O(N): one year at 2 s (15.8 M samples) is counted in well under a second per definition.
+"""
+
+from controller.ramps.counter import (
+    COMMANDED,
+    CONTROLLED,
+    COUNT_FIELDS,
+    GRID_VIOLATIONS,
+    INFEASIBLE,
+    ORIGINAL,
+    OUTPUT_VIOLATIONS,
+    Available,
+    RampCounter,
+)
+from controller.ramps.counts import RampCounts, count_ramps, infeasible_violations
+from controller.ramps.definitions import (
+    DEFAULT_DEFINITION,
+    DEFAULT_WINDOW_S,
+    DEFINITIONS,
+    BoolArray,
+    Definition,
+    FloatArray,
+    count_violations,
+    interval_averages,
+    moving_average,
+    ramp_rates,
+    violations,
+    window_samples,
+)
+from controller.ramps.watch import RampWatch
+
+__all__ = [
+    "COMMANDED",
+    "CONTROLLED",
+    "COUNT_FIELDS",
+    "DEFAULT_DEFINITION",
+    "DEFAULT_WINDOW_S",
+    "DEFINITIONS",
+    "GRID_VIOLATIONS",
+    "INFEASIBLE",
+    "ORIGINAL",
+    "OUTPUT_VIOLATIONS",
+    "Available",
+    "BoolArray",
+    "Definition",
+    "FloatArray",
+    "RampCounter",
+    "RampCounts",
+    "RampWatch",
+    "count_ramps",
+    "count_violations",
+    "infeasible_violations",
+    "interval_averages",
+    "moving_average",
+    "ramp_rates",
+    "violations",
+    "window_samples",
+]
