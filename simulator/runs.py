@@ -12,7 +12,7 @@ from controller import ramps
 from controller.errors import UserError
 from controller.kpi import compute_kpis
 from controller.timeutil import parse_instant
-from simulator.engine import CloudyDays, RunResult, battery_model, nights_charged
+from simulator.engine import CloudyDays, Response, RunResult, battery_model, nights_charged
 from simulator.profiles import (
     Profiles,
     build_profiles,
@@ -166,9 +166,21 @@ def file_forecast(weather: str, cfg: Config) -> CloudyDays:
     )
 
 
-def evaluate(result: RunResult, cfg: Config, definition: str) -> dict[str, Any]:
-    """The kpis.json entry of one run: KPIs from the same code the daemon's telemetry uses."""
+def loop_of(cfg: Config, response: Response) -> ramps.Loop:
+    """What bounds the simulated battery's answer (the causes of the grid's violations): the site's
+    limits, the response's inverter lag and the SOC as its register reads it."""
+    return ramps.Loop.from_config(
+        cfg, time_constant_s=response.time_constant_s, soc_resolution=response.soc_resolution
+    )
+
+
+def evaluate(
+    result: RunResult, cfg: Config, definition: str, response: Response | None = None
+) -> dict[str, Any]:
+    """The kpis.json entry of one run: KPIs from the same code the daemon's telemetry uses. `response`:
+    the battery response the run was simulated with (default: the site's lagged one)."""
     sp = cfg.setpoints
+    response = Response.for_site(cfg) if response is None else response
     model = battery_model(VrfbParams.from_battery(cfg.battery))
     charge_avail, discharge_avail = model.available_power_series(result.soc)
     counts = ramps.count_ramps(
@@ -184,6 +196,9 @@ def evaluate(result: RunResult, cfg: Config, definition: str) -> dict[str, Any]:
         discharge_avail_w=discharge_avail,
         standby_w=cfg.battery.standby_w,
         ramp_controlled=result.ramp_controlled,
+        battery_cmd_w=result.battery_cmd_w,
+        soc=result.soc,
+        loop=loop_of(cfg, response),
     )
     k = compute_kpis(
         result.pv_w,

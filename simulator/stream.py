@@ -40,6 +40,7 @@ from simulator.profiles.source import ProfileSource
 from simulator.progress import QUIET, Progress
 from simulator.report import daily
 from simulator.report.timeseries import TIMESERIES_COLUMNS, TimeseriesFile, WriterThread, resampled
+from simulator.runs import loop_of
 
 F64 = npt.NDArray[np.float64]
 
@@ -167,6 +168,7 @@ class _Run:
         self.ramps = ramps.RampCounter(
             dt_s, config.site.pv.nameplate_w, config.setpoints.ramp_limit_pct_per_min,
             definition=definition, standby_w=config.battery.standby_w,
+            loop=loop_of(config, self.run.response),
         )  # fmt: skip
         self.soc = daily.SocRange()
         self.nights: set[int] = set()
@@ -186,6 +188,7 @@ class _Run:
         self.ramps.add(
             pv, grid_w=grid, battery_w=out.battery_w, load_w=load, available=available,
             ramp_controlled=(out.flags & core.FLAG_RAMP_CONTROLLED) != 0, bucket=bucket,
+            battery_cmd_w=out.battery_cmd_w, soc=out.soc,
         )  # fmt: skip
         self.soc.add(out.soc, bucket)
         charging = out.mode == core.MODE_NIGHT_CHARGE

@@ -286,8 +286,14 @@ def _random_series(n: int, seed: int) -> dict[str, np.ndarray]:
     grid = load - pv - battery
     weak = np.repeat(rng.random(n // 100 + 1) < 0.5, 100)[:n]  # stretches where the battery has little
     ch, dis = (rng.uniform(0, 5000, n) * np.where(weak, 0.01, 1.0) for _ in range(2))
+    command = battery + 30.0 + np.where(rng.random(n) < 0.3, rng.normal(0, 300, n), 0.0)
+    command[rng.random(n) < 0.01] = np.nan
+    soc = np.clip(0.45 + np.cumsum(rng.normal(0.0, 0.004, n)), 0.1, 0.8)  # reaches both ends of the window
     return {"pv": pv, "load": load, "battery": battery, "grid": grid, "ch": ch, "dis": dis,
-            "flags": rng.random(n) < 0.5}  # fmt: skip
+            "flags": rng.random(n) < 0.5, "cmd": command, "soc": soc}  # fmt: skip
+
+
+LOOP = ramps.Loop(soc_min=0.2, soc_max=0.7, standby_w=30.0, discharge_max_w=4000.0, soc_resolution=0.01)
 
 
 def _chunked(s: dict[str, np.ndarray], cuts: list[int], counter: ramps.RampCounter) -> ramps.RampCounts:
@@ -296,7 +302,7 @@ def _chunked(s: dict[str, np.ndarray], cuts: list[int], counter: ramps.RampCount
         ch, dis = s["ch"][a:b], s["dis"][a:b]
         counter.add(s["pv"][a:b], grid_w=s["grid"][a:b], battery_w=s["battery"][a:b], load_w=s["load"][a:b],
                     available=lambda at, ch=ch, dis=dis: (ch[at], dis[at]), ramp_controlled=s["flags"][a:b],
-                    bucket=np.arange(a, b) // 997)  # fmt: skip
+                    bucket=np.arange(a, b) // 997, battery_cmd_w=s["cmd"][a:b], soc=s["soc"][a:b])  # fmt: skip
     return counter.counts()
 
 
@@ -307,12 +313,14 @@ def test_counting_in_chunks_gives_the_whole_series_counts_exactly(definition: st
     whole = ramps.count_ramps(
         s["pv"], DT, PN, LIMIT, definition=definition, window_s=window_s, grid_w=s["grid"],
         battery_w=s["battery"], load_w=s["load"], charge_avail_w=s["ch"], discharge_avail_w=s["dis"],
-        standby_w=30.0, ramp_controlled=s["flags"],
+        standby_w=30.0, ramp_controlled=s["flags"], battery_cmd_w=s["cmd"], soc=s["soc"], loop=LOOP,
     )  # fmt: skip
     assert whole.original > 20 and whole.infeasible and whole.controlled and whole.output_violations
+    assert whole.causes is not None and all(n > 0 for n in whole.causes.samples.values()), whole.causes
     rng = np.random.default_rng(1)
     for cuts in ([], [1], [5, 6, 7, 19_999], sorted(rng.choice(20_000, 80, replace=False).tolist())):
-        counter = ramps.RampCounter(DT, PN, LIMIT, definition=definition, window_s=window_s, standby_w=30.0)
+        counter = ramps.RampCounter(DT, PN, LIMIT, definition=definition, window_s=window_s, standby_w=30.0,
+                                    loop=LOOP)  # fmt: skip
         assert _chunked(s, cuts, counter) == whole, cuts
         per_bucket = counter.bucket_counts()
         assert per_bucket[:, ramps.ORIGINAL].sum() == whole.original and len(per_bucket) >= 20_000 // 997

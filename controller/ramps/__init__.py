@@ -27,6 +27,7 @@ as ``commanded``. Everything here is vectorised numpy and allocates
 O(N): one year at 2 s (15.8 M samples) is counted in well under a second per definition.
 """
 
+from controller.ramps.causes import CAUSES, CauseCounter, CauseCounts, EventTally, Loop
 from controller.ramps.counter import (
     COMMANDED,
     CONTROLLED,
@@ -47,15 +48,18 @@ from controller.ramps.definitions import (
     Definition,
     FloatArray,
     count_violations,
+    effective_window,
     interval_averages,
     moving_average,
     ramp_rates,
     violations,
     window_samples,
 )
+from controller.ramps.series import SERIES, SeriesCounter, SeriesRamps, series_ramps
 from controller.ramps.watch import RampWatch
 
 __all__ = [
+    "CAUSES",
     "COMMANDED",
     "CONTROLLED",
     "COUNT_FIELDS",
@@ -66,19 +70,28 @@ __all__ = [
     "INFEASIBLE",
     "ORIGINAL",
     "OUTPUT_VIOLATIONS",
+    "SERIES",
     "Available",
     "BoolArray",
+    "CauseCounter",
+    "CauseCounts",
     "Definition",
+    "EventTally",
     "FloatArray",
+    "Loop",
     "RampCounter",
     "RampCounts",
     "RampWatch",
+    "SeriesCounter",
+    "SeriesRamps",
     "count_ramps",
     "count_violations",
+    "effective_window",
     "infeasible_violations",
     "interval_averages",
     "moving_average",
     "ramp_rates",
+    "series_ramps",
     "violations",
     "window_samples",
 ]

@@ -7,7 +7,7 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 
-from controller.jit import njit
+from controller.ramps.causes import CauseCounter, Loop
 from controller.ramps.counts import RampCounts
 from controller.ramps.definitions import (
     DEFAULT_DEFINITION,
@@ -16,9 +16,11 @@ from controller.ramps.definitions import (
     FloatArray,
     _check_definition,
     _floats,
+    effective_window,
     interval_averages,
     window_samples,
 )
+from controller.ramps.series import Masks, SeriesCounter
 
 # The columns of `RampCounter.bucket_counts`: the fields of `RampCounts`, per bucket.
 ORIGINAL, CONTROLLED, GRID_VIOLATIONS, OUTPUT_VIOLATIONS, INFEASIBLE, COMMANDED = range(6)
@@ -29,64 +31,17 @@ Available = Callable[[IntArray], tuple[FloatArray, FloatArray]]
 """The battery's available (charge, discharge) AC power [W] at the given steps of the current chunk."""
 
 
-@njit(cache=True, nogil=True)
-def _count_samples(
-    pv: FloatArray,
-    grid: FloatArray,
-    battery: FloatArray,
-    controlled_flag: BoolArray,
-    prev_pv: FloatArray,
-    prev_grid: FloatArray,
-    prev_out: FloatArray,
-    bucket: npt.NDArray[np.int64],
-    use_grid: bool,
-    use_battery: bool,
-    use_flags: bool,
-    use_bucket: bool,
-    nameplate_w: float,
-    span_min: float,
-    limit: float,
-    counts: npt.NDArray[np.int64],
-    raw_at: IntArray,
-) -> int:
-    """`violations` of the "paper" and "sliding-window" definitions, one pass over a chunk, counted per
-    bucket: the same operations in the same order as `ramp_rates`, so every comparison agrees bit for bit.
-    `prev_*` hold the `lag` samples before the chunk (NaN before the series). Returns how many raw-PV
-    violations it wrote into `raw_at` (their indices)."""
-    lag = len(prev_pv)
-    n_raw = 0
-    for k in range(len(pv)):
-        before = pv[k - lag] if k >= lag else prev_pv[k]
-        raw = abs((pv[k] - before) / nameplate_w / span_min * 100.0) >= limit
-        b = bucket[k] if use_bucket else 0
-        if raw:
-            counts[b, 0] += 1
-            raw_at[n_raw] = k
-            n_raw += 1
-        if use_grid:
-            before = grid[k - lag] if k >= lag else prev_grid[k]
-            if abs((grid[k] - before) / nameplate_w / span_min * 100.0) >= limit:
-                counts[b, 2] += 1
-            elif raw:
-                counts[b, 1] += 1
-        if use_battery:
-            before = pv[k - lag] + battery[k - lag] if k >= lag else prev_out[k]
-            if abs((pv[k] + battery[k] - before) / nameplate_w / span_min * 100.0) >= limit:
-                counts[b, 3] += 1
-        if use_flags and raw and controlled_flag[k]:
-            counts[b, 5] += 1
-    return n_raw
-
-
 class RampCounter:
     """`count_ramps` over a series that arrives in consecutive chunks, with the same counts, exactly.
 
     Each chunk's comparisons reach back into the previous one (the last sample, the last `window`, the
     interval the chunk cut in two), so the counter carries that much of the series and nothing more: a
-    year at 2 s is counted in a few megabytes. "paper" and "sliding-window" run one compiled pass per
-    chunk; "interval-average" forms the interval means with `interval_averages` itself. The infeasible
-    count needs the battery's available power only where the raw PV violates, so it is asked for at those
-    steps (`available`), not computed for every step.
+    year at 2 s is counted in a few megabytes. "paper" and "sliding-window" take the masks of the
+    series' `SeriesCounter` (which also counts every definition of each series, ``series``);
+    "interval-average" forms the interval means with `interval_averages` itself. The infeasible count
+    needs the battery's available power only where the raw PV violates, so it is asked for at those steps
+    (`available`), not computed for every step; so do the causes of the grid's violations
+    (`controller.ramps.causes.CauseCounter`).
 
     Counts can also be kept per bucket (an integer per step, e.g. the hour of the period it falls in; a
     violation belongs to the bucket of its sample, an interval's to that of its first sample):
@@ -94,7 +49,7 @@ class RampCounter:
 
     Parameters
     ----------
-    dt_s, nameplate_w, limit_pct_per_min, definition, window_s, standby_w
+    dt_s, nameplate_w, limit_pct_per_min, definition, window_s, standby_w, loop
         As for `count_ramps`.
     """
 
@@ -107,6 +62,7 @@ class RampCounter:
         definition: str = DEFAULT_DEFINITION,
         window_s: float = DEFAULT_WINDOW_S,
         standby_w: float = 0.0,
+        loop: Loop | None = None,
     ) -> None:
         self.definition = _check_definition(definition)
         if not nameplate_w > 0:
@@ -114,10 +70,17 @@ class RampCounter:
         if not dt_s > 0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
         self.dt_s, self.nameplate_w = float(dt_s), float(nameplate_w)
+        window_s = effective_window(window_s, dt_s)
         self.limit_pct_per_min, self.window_s, self.standby_w = (
             float(limit_pct_per_min),
             float(window_s),
             standby_w,
+        )
+        self.loop = loop
+        self._every = {name: SeriesCounter(dt_s, nameplate_w, limit_pct_per_min, window_s)
+                       for name in ("pv", "grid", "output")}  # fmt: skip
+        self._causes = (
+            None if loop is None else CauseCounter(dt_s, nameplate_w, limit_pct_per_min, loop, window_s)
         )
         self._lag = 1 if self.definition == "paper" else window_samples(window_s, dt_s)
         span_s = dt_s if self.definition == "paper" else window_s
@@ -140,16 +103,19 @@ class RampCounter:
         available: Available | None = None,
         ramp_controlled: npt.ArrayLike | None = None,
         bucket: npt.ArrayLike | None = None,
+        battery_cmd_w: npt.ArrayLike | None = None,
+        soc: npt.ArrayLike | None = None,
     ) -> None:
         """Count the next chunk of the series.
 
         Parameters
         ----------
-        pv_w, grid_w, battery_w, load_w, ramp_controlled
+        pv_w, grid_w, battery_w, load_w, ramp_controlled, battery_cmd_w, soc
             As for `count_ramps`, this chunk's part; give the same ones with every chunk.
         available : callable, optional
             ``available(steps) -> (charge_avail_w, discharge_avail_w)`` at those steps of this chunk (with
-            `grid_w` and `load_w`, gives ``infeasible``).
+            `grid_w` and `load_w`, gives ``infeasible``; with `grid_w`, `battery_w`, `soc` and the
+            counter's `loop`, the causes).
         bucket : array_like of int, optional
             The bucket of each step (>= 0, non-decreasing is not required).
         """
@@ -158,11 +124,14 @@ class RampCounter:
         grid = self._series(grid_w, n, "grid_w")
         battery = self._series(battery_w, n, "battery_w")
         load = self._series(load_w, n, "load_w")
+        states = self._series(soc, n, "soc")
+        command = self._series(battery_cmd_w, n, "battery_cmd_w")
         flags = None if ramp_controlled is None else np.asarray(ramp_controlled, dtype=np.bool_)
         if flags is not None and flags.shape != pv.shape:
             raise ValueError(f"shape mismatch: pv {pv.shape}, ramp_controlled {flags.shape}")
+        causes = self._causes is not None and grid is not None and battery is not None and states is not None
         given = (grid is not None, battery is not None, grid is not None and load is not None
-                 and available is not None, flags is not None and self.definition == "paper")  # fmt: skip
+                 and available is not None, flags is not None, causes and available is not None)  # fmt: skip
         if self._given is None:
             self._given = given
         elif given != self._given:
@@ -176,15 +145,25 @@ class RampCounter:
             self._grow(int(buckets.max()) + 1 if n else 1)
         if n == 0:
             return
+        masks = {"pv": self._every["pv"].add(pv)}
+        if grid is not None:
+            masks["grid"] = self._every["grid"].add(grid)
+        if battery is not None:
+            masks["output"] = self._every["output"].add(pv + battery)
         if self.definition == "interval-average":
             self._add_intervals(pv, grid, battery, load, available, buckets)
         else:
-            self._add_samples(pv, grid, battery, load, available, flags, buckets)
+            self._add_samples(masks, grid, load, pv, available, buckets)
+        if flags is not None:  # the paper's count of commands, on the paper's definition
+            self._bump(COMMANDED, self._rows(buckets, np.flatnonzero(masks["pv"].per_sample & flags)))
+        if self._causes is not None and given[4]:
+            assert grid is not None and battery is not None and states is not None and available is not None
+            self._causes.add(grid, battery, command, states, masks["grid"].sliding_window, available)
 
     def counts(self) -> RampCounts:
         """The counts so far, as `count_ramps` gives them for the whole series."""
         total = self._counts.sum(axis=0)
-        grid, battery, infeasible, commanded = self._given or (False, False, False, False)
+        grid, battery, infeasible, commanded, causes = self._given or (False,) * 5
 
         def field(column: int, present: bool) -> int | None:
             return int(total[column]) if present else None
@@ -201,7 +180,10 @@ class RampCounter:
             nameplate_w=self.nameplate_w,
             dt_s=self.dt_s,
             window_s=None if self.definition == "paper" else self.window_s,
-        )
+            series={name: c.counts() for name, c in self._every.items()
+                    if name == "pv" or (name == "grid" and grid) or (name == "output" and battery)},
+            causes=self._causes.counts() if self._causes is not None and causes else None,
+        )  # fmt: skip
 
     def bucket_counts(self) -> npt.NDArray[np.int64]:
         """Counts per bucket, one row per bucket, columns `COUNT_FIELDS` (0 where a series is not given)."""
@@ -228,29 +210,31 @@ class RampCounter:
 
     def _add_samples(
         self,
-        pv: FloatArray,
+        masks: dict[str, Masks],
         grid: FloatArray | None,
-        battery: FloatArray | None,
         load: FloatArray | None,
+        pv: FloatArray,
         available: Available | None,
-        flags: BoolArray | None,
         buckets: npt.NDArray[np.int64] | None,
     ) -> None:
-        lag, n = self._lag, pv.size
-        none = np.zeros(0)
+        """ "paper" and "sliding-window": the series' masks of this chunk, counted per bucket."""
+        lag = self._lag
+
+        def hits(name: str) -> BoolArray:
+            m = masks[name]
+            return m.per_sample if self.definition == "paper" else m.sliding_window
+
+        raw = hits("pv")
+        self._bump(ORIGINAL, self._rows(buckets, np.flatnonzero(raw)))
+        if "grid" in masks:
+            seen = hits("grid")
+            self._bump(GRID_VIOLATIONS, self._rows(buckets, np.flatnonzero(seen)))
+            self._bump(CONTROLLED, self._rows(buckets, np.flatnonzero(raw & ~seen)))
+        if "output" in masks:
+            self._bump(OUTPUT_VIOLATIONS, self._rows(buckets, np.flatnonzero(hits("output"))))
         prev_grid = self._before("grid")
-        raw_at = np.empty(n, dtype=np.intp)
-        span_min = self.dt_s / 60.0 if self.definition == "paper" else lag * self.dt_s / 60.0
-        n_raw = _count_samples(
-            pv, none if grid is None else grid, none if battery is None else battery,
-            np.zeros(0, dtype=np.bool_) if flags is None else flags,
-            self._before("pv"), prev_grid, self._before("out"),
-            np.zeros(0, dtype=np.int64) if buckets is None else buckets,
-            grid is not None, battery is not None, bool(self._given and self._given[3]), buckets is not None,
-            self.nameplate_w, span_min, self.limit_pct_per_min, self._counts, raw_at,
-        )  # fmt: skip
-        if self._given and self._given[2] and n_raw and grid is not None and load is not None:
-            at = raw_at[:n_raw]
+        at = np.flatnonzero(raw)
+        if self._given and self._given[2] and at.size and grid is not None and load is not None:
             ch, dis = self._available(available, at)
             compared = np.where(at >= lag, grid[np.maximum(at - lag, 0)], prev_grid[np.minimum(at, lag - 1)])
             need = (load[at] - pv[at]) - compared
@@ -258,14 +242,14 @@ class RampCounter:
             hi = dis - self.standby_w + self._limit_w
             with np.errstate(invalid="ignore"):
                 hopeless = (need <= lo) | (need >= hi)
-            rows = np.zeros(len(at), dtype=np.int64) if buckets is None else buckets[at]
-            np.add.at(self._counts[:, INFEASIBLE], rows[hopeless], 1)
-        # what the next chunk compares with: the last `lag` samples (fewer when the chunk is short)
-        self._tail["pv"] = self._last(self._before("pv"), pv)
-        if grid is not None:
+            self._bump(INFEASIBLE, self._rows(buckets, at[hopeless]))
+        if grid is not None:  # what the next chunk's infeasible count compares with: the last `lag` samples
             self._tail["grid"] = self._last(prev_grid, grid)
-        if battery is not None:
-            self._tail["out"] = self._last(self._before("out"), pv + battery)
+
+    @staticmethod
+    def _rows(buckets: npt.NDArray[np.int64] | None, at: IntArray) -> npt.NDArray[np.int64]:
+        """The bucket of each step `at` (0 without buckets)."""
+        return np.zeros(at.size, dtype=np.int64) if buckets is None else buckets[at]
 
     def _last(self, before: FloatArray, x: FloatArray) -> FloatArray:
         if x.size >= self._lag:

@@ -3,12 +3,14 @@ the raw-PV violations no battery power could have held (`infeasible_violations`)
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from controller.ramps.causes import CauseCounter, CauseCounts, Loop
 from controller.ramps.definitions import (
     _DESCRIPTIONS,
     DEFAULT_DEFINITION,
@@ -21,8 +23,10 @@ from controller.ramps.definitions import (
     _on_samples,
     _per_comparison,
     count_violations,
+    effective_window,
     violations,
 )
+from controller.ramps.series import SeriesCounter, SeriesRamps
 
 
 def infeasible_violations(
@@ -84,7 +88,7 @@ class RampCounts:
     Attributes
     ----------
     definition : str
-        The violation definition used ("paper", "sliding-window" or "interval-average").
+        The violation definition of the counts below ("paper", "sliding-window" or "interval-average").
     original : int
         Violations of the raw PV series (what the grid would see without a battery).
     controlled : int or None
@@ -98,12 +102,18 @@ class RampCounts:
         Raw-PV violations that no battery power within the available limits could have kept within the
         limit (`infeasible_violations`); None without the inputs.
     commanded : int or None
-        "paper" only: raw-PV violation steps at which the core commanded the full smoothing
-        (``FLAG_RAMP_CONTROLLED``): the paper's count, what it commanded, not what the grid saw.
+        Raw-PV violation samples under the *paper's* definition, whatever `definition` is, at which the
+        core commanded the full smoothing (``FLAG_RAMP_CONTROLLED``): the paper's count, what it
+        commanded, not what the grid saw; None without the flags.
     limit_pct_per_min, nameplate_w, dt_s : float
         The limit [%/min of the nameplate], ``P_N`` [W] and the control step [s].
     window_s : float or None
         Window [s] of the non-paper definitions; None for "paper".
+    series : mapping of str to SeriesRamps, optional
+        Every definition's count of each series counted (`controller.ramps.series.SERIES`: "pv", "grid",
+        "output").
+    causes : CauseCounts, optional
+        The grid's sliding-window violations per cause (`controller.ramps.causes`).
     """
 
     definition: str
@@ -117,6 +127,8 @@ class RampCounts:
     nameplate_w: float
     dt_s: float
     window_s: float | None
+    series: Mapping[str, SeriesRamps] | None = None
+    causes: CauseCounts | None = None
 
     @property
     def crr(self) -> float | None:
@@ -125,9 +137,18 @@ class RampCounts:
         return self.controlled / self.original if self.original and self.controlled is not None else None
 
     @property
+    def original_paper(self) -> int | None:
+        """Raw-PV violations under the paper's definition (the denominator of `crr_commanded`)."""
+        if self.series is not None and "pv" in self.series:
+            return self.series["pv"].per_sample
+        return self.original if self.definition == "paper" else None
+
+    @property
     def crr_commanded(self) -> float | None:
-        """The paper's CRR, ``commanded / original`` [0..1]: the share of violations it commanded away."""
-        return self.commanded / self.original if self.original and self.commanded is not None else None
+        """The paper's CRR, ``commanded / original`` under the paper's definition [0..1]: the share of
+        violations it commanded away."""
+        original = self.original_paper
+        return self.commanded / original if original and self.commanded is not None else None
 
     def __add__(self, other: RampCounts) -> RampCounts:
         """The counts of two periods counted alike (e.g. telemetry segments of different steps)."""
@@ -141,6 +162,10 @@ class RampCounts:
         def plus(a: int | None, b: int | None) -> int | None:
             return None if a is None or b is None else a + b
 
+        series = None
+        if self.series is not None and other.series is not None:
+            series = {k: self.series[k] + other.series[k] for k in self.series if k in other.series}
+        causes = None if self.causes is None or other.causes is None else self.causes + other.causes
         return RampCounts(
             definition=self.definition,
             original=self.original + other.original,
@@ -153,6 +178,8 @@ class RampCounts:
             nameplate_w=self.nameplate_w,
             dt_s=self.dt_s,
             window_s=self.window_s,
+            series=series,
+            causes=causes,
         )
 
     def as_dict(self) -> dict[str, Any]:
@@ -172,7 +199,22 @@ class RampCounts:
             "dt_s": float(self.dt_s),
             "window_s": None if self.window_s is None else float(self.window_s),
             "unit": unit,
+            "series": None if self.series is None else {k: v.as_dict() for k, v in self.series.items()},
+            "causes": None if self.causes is None else self.causes.as_dict(),
         }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> RampCounts:
+        """The inverse of `as_dict` (a day's counts read back to add them up)."""
+        keys = ("definition", "original", "controlled", "grid_violations", "output_violations", "infeasible",
+                "commanded", "limit_pct_per_min", "nameplate_w", "dt_s", "window_s")  # fmt: skip
+        series = d.get("series")
+        causes = d.get("causes")
+        return cls(
+            **{k: d[k] for k in keys},
+            series=None if series is None else {k: SeriesRamps.from_dict(v) for k, v in series.items()},
+            causes=None if causes is None else CauseCounts.from_dict(causes),
+        )
 
 
 def count_ramps(
@@ -190,6 +232,9 @@ def count_ramps(
     discharge_avail_w: npt.ArrayLike | None = None,
     standby_w: float = 0.0,
     ramp_controlled: npt.ArrayLike | None = None,
+    battery_cmd_w: npt.ArrayLike | None = None,
+    soc: npt.ArrayLike | None = None,
+    loop: Loop | None = None,
 ) -> RampCounts:
     """Count the violations of the raw PV, of the grid exchange and of the PV + battery output.
 
@@ -206,7 +251,7 @@ def count_ramps(
     definition : {"paper", "sliding-window", "interval-average"}
         Violation definition.
     window_s : float
-        Window [s] of the non-paper definitions.
+        Window [s] of the windowed definitions (rounded to a whole number of steps, `effective_window`).
     grid_w : array_like, optional
         The grid exchange [W], + = import: metered (telemetry) or ``load - pv - battery`` (simulation).
         Gives ``controlled`` and ``grid_violations``.
@@ -217,13 +262,19 @@ def count_ramps(
     standby_w : float
         The battery's standby draw [W], included in `battery_w` (see `infeasible_violations`).
     ramp_controlled : array_like of bool, optional
-        "paper" only: the core's ``FLAG_RAMP_CONTROLLED`` per step; gives ``commanded``.
+        The core's ``FLAG_RAMP_CONTROLLED`` per step; gives ``commanded`` (on the paper's definition).
+    battery_cmd_w, soc, loop : optional
+        The battery command per step [W] (NaN where not known), the SOC per step [0..1] and the limits
+        (`controller.ramps.causes.Loop`); with ``grid_w``, ``battery_w`` and the available power, the SOC
+        and the limits give ``causes`` (`controller.ramps.causes`; without the command no violation is
+        ``delay``).
 
     Returns
     -------
     RampCounts
     """
     d = _check_definition(definition)
+    window_s = effective_window(window_s, dt_s)
     pv = _floats(pv_w)
     raw = violations(pv, dt_s, nameplate_w, limit_pct_per_min, d, window_s)
 
@@ -240,7 +291,18 @@ def count_ramps(
     load = series(load_w, "load_w")
     ch = series(charge_avail_w, "charge_avail_w")
     dis = series(discharge_avail_w, "discharge_avail_w")
+    states = series(soc, "soc")
+    command = series(battery_cmd_w, "battery_cmd_w")
+
+    def every_definition(x: FloatArray) -> tuple[SeriesRamps, BoolArray, BoolArray]:
+        counter = SeriesCounter(dt_s, nameplate_w, limit_pct_per_min, window_s)
+        masks = counter.add(x)
+        return counter.counts(), masks.per_sample, masks.sliding_window
+
+    pv_all, pv_paper, _ = every_definition(pv)
+    by_series = {"pv": pv_all}
     controlled = grid_violations = output_violations = infeasible = commanded = None
+    causes = None
     if grid is not None:
         grid_hit = violations(grid, dt_s, nameplate_w, limit_pct_per_min, d, window_s)
         grid_violations = int(np.count_nonzero(grid_hit))
@@ -250,13 +312,20 @@ def count_ramps(
                 pv, load, grid, ch, dis, dt_s, nameplate_w, limit_pct_per_min, d, window_s, standby_w
             )
             infeasible = int(np.count_nonzero(raw & hopeless))
+        by_series["grid"], _, grid_sliding = every_definition(grid)
+        if battery is not None and states is not None and loop is not None and ch is not None:
+            cc, dd = ch, (np.full(pv.size, np.nan) if dis is None else dis)  # bound for the closure
+            causer = CauseCounter(dt_s, nameplate_w, limit_pct_per_min, loop, window_s)
+            causer.add(grid, battery, command, states, grid_sliding, lambda at: (cc[at], dd[at]))
+            causes = causer.counts()
     if battery is not None:
+        by_series["output"] = every_definition(pv + battery)[0]
         output_violations = count_violations(pv + battery, dt_s, nameplate_w, limit_pct_per_min, d, window_s)
-    if ramp_controlled is not None and d == "paper":
+    if ramp_controlled is not None:
         flags = np.asarray(ramp_controlled, dtype=np.bool_)
         if flags.shape != pv.shape:
             raise ValueError(f"shape mismatch: pv {pv.shape}, ramp_controlled {flags.shape}")
-        commanded = int(np.count_nonzero(raw & flags))
+        commanded = int(np.count_nonzero(pv_paper & flags))
     return RampCounts(
         definition=d,
         original=int(np.count_nonzero(raw)),
@@ -269,4 +338,6 @@ def count_ramps(
         nameplate_w=float(nameplate_w),
         dt_s=float(dt_s),
         window_s=None if d == "paper" else float(window_s),
+        series=by_series,
+        causes=causes,
     )

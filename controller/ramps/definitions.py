@@ -65,6 +65,18 @@ def window_samples(window_s: float, dt_s: float) -> int:
     return int(n)
 
 
+def effective_window(window_s: float, dt_s: float) -> float:
+    """The window the windowed definitions count with: `window_s` when it is a whole number of steps
+    (`window_samples`), else the nearest whole number of steps (at least one) times the step: a 0.7 s
+    control period counts a 60 s window as 86 steps, 60.2 s."""
+    if not (dt_s > 0 and window_s > 0):
+        raise ValueError(f"window_s ({window_s}) and dt_s ({dt_s}) must be > 0")
+    n = round(window_s / dt_s)
+    if n >= 1 and math.isclose(n * dt_s, window_s, rel_tol=1e-9, abs_tol=1e-9):
+        return float(window_s)
+    return max(1, n) * float(dt_s)
+
+
 def _window_differences(csum: FloatArray, n: int) -> FloatArray:
     """Sum over the trailing window of ``n`` samples from a cumulative sum that starts with 0."""
     m = csum.size - 1
