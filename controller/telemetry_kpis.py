@@ -20,7 +20,7 @@ BoolArray = npt.NDArray[np.bool_]
 
 KPI_COLUMNS: Final = (
     "pv_w", "load_w", "grid_w", "battery_w", "soc", "mode", "ramp_controlled", "strategy",
-    "p_charge_avail_w", "p_discharge_avail_w",
+    "p_charge_avail_w", "p_discharge_avail_w", "battery_cmd_w",
 )  # fmt: skip
 """The telemetry columns `telemetry_kpis` needs (t_utc comes always)."""
 
@@ -138,7 +138,7 @@ def telemetry_kpis(
     data: Mapping[str, npt.NDArray[Any]],
     meta: Mapping[str, str],
     *,
-    definition: str = "paper",
+    definition: str | None = None,
 ) -> dict[str, Any]:
     """The paper's KPIs over telemetry rows, with the KPI and ramp code of the offline simulator.
 
@@ -149,9 +149,11 @@ def telemetry_kpis(
         p_charge_avail_w and p_discharge_avail_w when present).
     meta : mapping
         The database's ``meta``: ``nameplate_w`` and ``ramp_limit_pct_per_min`` for the ramp counts
-        (defaults of the reference site when absent), ``capacity_wh`` for the losses.
-    definition : str
-        Ramp-violation definition (`controller.ramps`).
+        (defaults of the reference site when absent), ``capacity_wh`` for the losses; for the causes of
+        the grid's violations ``soc_min``, ``soc_max``, ``standby_w``, the inverter limits and
+        ``inverter_time_constant_s`` (the configuration's defaults when absent).
+    definition : str, optional
+        Ramp-violation definition (`controller.ramps`; default its default, the sliding window).
 
     Returns
     -------
@@ -179,6 +181,21 @@ def telemetry_kpis(
     discharge_avail = _available(data, "p_discharge_avail_w", _meta_float(meta, "discharge_power_max_w"))
     controlled = np.asarray(data["ramp_controlled"], dtype=np.bool_)
     standby = _meta_float(meta, "standby_w") or 0.0
+    command = np.asarray(data["battery_cmd_w"], dtype=np.float64) if "battery_cmd_w" in data else None
+    soc = np.asarray(data["soc"], dtype=np.float64)
+
+    def loop(step_s: float) -> ramps.Loop:
+        def value(key: str, default: float) -> float:
+            got = _meta_float(meta, key)
+            return default if got is None else got
+
+        b = defaults.battery
+        return ramps.Loop(
+            soc_min=value("soc_min", b.soc_min), soc_max=value("soc_max", b.soc_max), standby_w=standby,
+            charge_max_w=value("charge_power_max_w", b.charge_power_max_w),
+            discharge_max_w=value("discharge_power_max_w", b.discharge_power_max_w), period_s=step_s,
+            time_constant_s=value("inverter_time_constant_s", defaults.plant.response_time_constant_s),
+        )  # fmt: skip
 
     def segment(lo: int, hi: int, step_s: float) -> ramps.RampCounts:
         part = slice(lo, hi)
@@ -187,7 +204,7 @@ def telemetry_kpis(
             step_s,
             nameplate,
             limit,
-            definition=definition,
+            definition=ramps.DEFAULT_DEFINITION if definition is None else definition,
             window_s=ramps.DEFAULT_WINDOW_S,
             grid_w=grid[part],
             battery_w=bat[part],
@@ -196,12 +213,14 @@ def telemetry_kpis(
             discharge_avail_w=discharge_avail[part],
             standby_w=standby,
             ramp_controlled=controlled[part],
+            battery_cmd_w=None if command is None else command[part],
+            soc=soc[part],
+            loop=loop(step_s),
         )
 
     counts = segment(0, 0, nominal)  # no rows, nothing counted: the sum's start
     for lo, hi, seg_dt in ramp_segments(t, nominal):
         counts += segment(lo, hi, seg_dt)
-    soc = np.asarray(data["soc"], dtype=np.float64)
     finite = np.flatnonzero(np.isfinite(soc))
     soc_start = float(soc[finite[0]]) if finite.size else None
     soc_end = float(soc[finite[-1]]) if finite.size else None
@@ -280,8 +299,34 @@ def format_kpis(result: Mapping[str, Any], db: str) -> str:
             f"{r['nameplate_w']:g} W, in {r['unit']}): raw PV {r['original']}, metered grid exchange "
             f"{r['grid_violations']}, PV + battery {r['output_violations']}; of the raw PV violations "
             f"{r['controlled']} not seen at the grid, {r['infeasible']} beyond the battery's power, "
-            f"{r['commanded']} commanded away"
+            f"{r['commanded']} commanded away (on the paper's definition)"
         )
+        lines.extend(every_definition_lines(r))
     if len(m["strategies"]) > 1:
         lines.append(f"note: the window spans several strategies ({', '.join(m['strategies'])})")
     return "\n".join(lines)
+
+
+def every_definition_lines(r: Mapping[str, Any]) -> list[str]:
+    """The lines of every definition's counts and of the causes, from kpis.json's ``"ramps"`` entry."""
+    lines: list[str] = []
+    series = r.get("series") or {}
+    for name, label in (("grid", "metered grid exchange"), ("pv", "raw PV")):
+        s = series.get(name)
+        if not s:
+            continue
+        w = f"{s['window_s']:g} s"
+        step = s["largest_step_w"]
+        lines.append(
+            f"{label}, every definition: per sample {s['per_sample']}, {w} averages {s['interval_average']} "
+            f"(worst start {s['interval_average_worst']}), sliding {w} {s['sliding_window']['samples']} "
+            f"samples in {s['sliding_window']['events']} events, largest step "
+            f"{'n/a' if step is None else f'{step:.0f} W'}"
+        )
+    causes = r.get("causes")
+    if causes:
+        parts = ", ".join(
+            f"{c} {causes['samples'][c]} ({causes['events'][c]} events)" for c in causes["samples"]
+        )
+        lines.append(f"grid's sliding-window violations by cause: {parts}")
+    return lines

@@ -357,10 +357,11 @@ def _profile_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--ramp-definition",
-        choices=["paper", "sliding-window", "interval-average"],
-        default="paper",
-        help="how violating ramps are counted: paper (Eq. 1 per sample), sliding-window (60 s), "
-        "interval-average (60 s averages) (default: paper)",
+        choices=["sliding-window", "paper", "interval-average"],
+        default="sliding-window",
+        help="how the outcome's violating ramps (CRR, ...) are counted: sliding-window (any 60 s, as a "
+        "utility's meter reads it), paper (Eq. 1 per sample), interval-average (60 s averages) "
+        "(default: sliding-window; kpis.json holds every definition's counts either way)",
     )
     p.add_argument(
         "--out", metavar="DIR", required=True, type=cliargs.folder, help="output folder (required)"

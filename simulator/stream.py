@@ -230,7 +230,7 @@ def simulate_streaming(
     *,
     config: Config,
     response: Response | None = None,
-    definition: str = "paper",
+    definition: str = ramps.DEFAULT_DEFINITION,
     outputs: Outputs | None = None,
     progress: Progress = QUIET,
     chunk_steps: int = CHUNK_STEPS,
@@ -427,7 +427,8 @@ def _plots(
                 progress=bar.update,
             )  # fmt: skip
         steps = {name: _whole(r, source, results[name]) for name, r in state.items()}
-        files = plots.write_plots(steps, out, nameplate_w=nameplate, limit_pct_per_min=limit, formats=formats)
+        files = plots.write_plots(steps, out, nameplate_w=nameplate, limit_pct_per_min=limit, formats=formats,
+                                  definition=definition)  # fmt: skip
         bar.update(3 * len(formats))
         return files
 

@@ -303,6 +303,7 @@ def run_case(spec: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _simulate_case(spec: Mapping[str, Any]) -> dict[str, Any]:
+    from controller.ramps import DEFAULT_DEFINITION
     from simulator.engine import Response
     from simulator.profiles import demo_weather_path
     from simulator.runs import cases, file_forecast, open_inputs, parse_strategies
@@ -333,7 +334,7 @@ def _simulate_case(spec: Mapping[str, Any]) -> dict[str, Any]:
         runs = cases(strategies, [cfg.setpoints.ramp_control.method], cfg)
         streamed = simulate_streaming(
             source, runs, forecast, None, config=cfg, response=response,
-            definition=str(spec.get("ramp_definition", "paper")),
+            definition=str(spec.get("ramp_definition", DEFAULT_DEFINITION)),
             outputs=Outputs(timeseries="none", plots=False), threads=1,  # the sweep runs cases side by side
         )  # fmt: skip
     (entry,) = streamed.runs.values()

@@ -37,11 +37,15 @@ def test_stepped_half_hour_matches_the_simulation(tmp_path: Path) -> None:
         assert result[key] is not None and result[key] < 0.3, key
     assert result["steps_off_limits"] > 0
     # the ramps the daemon's grid meter saw, against the lagged simulation: within 15 % or 5 counts
-    for definition in ("paper", "interval-average"):
+    for definition in ("sliding-window", "paper", "interval-average"):
         hil, sim = result["grid_violations_hil"][definition], result["grid_violations_sim"][definition]
         assert abs(hil - sim) <= max(0.15 * max(hil, sim), 5), (definition, hil, sim)
         assert result["grid_violations_agree"][definition] is True
     assert result["grid_violations_hil"]["paper"] > 0  # a cloudy half hour: something to count
+    assert result["grid_sliding_events_agree"] is True
+    hil_causes, sim_causes = result["grid_causes_hil"]["samples"], result["grid_causes_sim"]["samples"]
+    assert sum(hil_causes.values()) == result["grid_violations_hil"]["sliding-window"]
+    assert hil_causes["controller"] == sim_causes["controller"] == 0, (hil_causes, sim_causes)
     assert result["crr_hil"] is not None and result["crr_sim"] is not None
     assert abs(result["crr_hil"] - result["crr_sim"]) <= 0.03
     assert result["faults"] == {}, "a steady, healthy plant shows no fault"

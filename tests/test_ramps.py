@@ -90,7 +90,7 @@ def test_paper_definition_agrees_with_the_core_flags() -> None:
         controlled[k] = bool(flags & core.FLAG_RAMP_CONTROLLED)
     mask = ramps.violations(pv, DT, float(sp[0].nameplate_w), float(sp[0].ramp_limit_pct_per_min))
     np.testing.assert_array_equal(mask, violation)
-    counts = ramps.count_ramps(pv, DT, PN, LIMIT, ramp_controlled=controlled)
+    counts = ramps.count_ramps(pv, DT, PN, LIMIT, definition="paper", ramp_controlled=controlled)
     assert counts.original == int(violation.sum()) > 0
     assert counts.commanded == int(controlled.sum()) > 0
 
@@ -149,7 +149,7 @@ def test_commanded_counts_the_flags_at_raw_violations() -> None:
     p = three_steps()
     flags = np.zeros(20, dtype=bool)
     flags[[5, 15, 17]] = True  # 17 is not a violation of the raw PV: not counted
-    c = ramps.count_ramps(p, DT, PN, LIMIT, ramp_controlled=flags)
+    c = ramps.count_ramps(p, DT, PN, LIMIT, definition="paper", ramp_controlled=flags)
     assert (c.definition, c.original, c.commanded) == ("paper", 3, 2)
     assert c.crr_commanded == pytest.approx(2 / 3)
     assert c.controlled is None and c.crr is None  # no grid series: the outcome cannot be counted
@@ -169,7 +169,8 @@ def test_crr_counts_what_the_grid_saw_not_what_was_commanded() -> None:
     grid = 3000.0 - pv - battery
     flags = np.zeros(20, dtype=bool)
     flags[[5, 10, 15]] = True  # "commanded" at every raw violation
-    c = ramps.count_ramps(pv, DT, PN, LIMIT, grid_w=grid, battery_w=battery, ramp_controlled=flags)
+    c = ramps.count_ramps(pv, DT, PN, LIMIT, definition="paper", grid_w=grid, battery_w=battery,
+                          ramp_controlled=flags)  # fmt: skip
     assert (c.original, c.commanded, c.controlled) == (3, 3, 1)
     assert c.crr == pytest.approx(1 / 3) and c.crr_commanded == 1.0
     np.testing.assert_array_equal(np.flatnonzero(ramps.violations(grid, DT, PN, LIMIT)), [10, 11, 15])
@@ -224,8 +225,8 @@ def test_a_violation_beyond_the_available_power_is_infeasible(definition: str) -
 
 def test_counts_of_two_periods_add_up() -> None:
     pv = three_steps()
-    a = ramps.count_ramps(pv[:12], DT, PN, LIMIT, grid_w=1000.0 - pv[:12])
-    b = ramps.count_ramps(pv[12:], DT, PN, LIMIT, grid_w=1000.0 - pv[12:])
+    a = ramps.count_ramps(pv[:12], DT, PN, LIMIT, definition="paper", grid_w=1000.0 - pv[:12])
+    b = ramps.count_ramps(pv[12:], DT, PN, LIMIT, definition="paper", grid_w=1000.0 - pv[12:])
     total = a + b
     assert (total.original, total.grid_violations, total.controlled) == (3, 3, 0)
     assert total.commanded is None  # not counted in either

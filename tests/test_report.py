@@ -76,7 +76,7 @@ def test_kpis_json_is_valid_and_keyed_by_strategy(tmp_path: Path) -> None:
             assert k in entry
         assert entry["meta"]["pv_source"] == "synthetic"
         assert entry["meta"]["nan"] is None and entry["meta"]["n"] == 3 and entry["meta"]["path"] == "x"
-        assert entry["ramps"]["definition"] == "paper"
+        assert entry["ramps"]["definition"] == "sliding-window"  # the outcome's default
         assert set(entry["energy_wh"]["flows"]) == set(kpi.FLOW_NAMES)
         assert entry["SCR"] == pytest.approx(results[name].kpis["SCR"])
     assert doc["scm"]["CRR_commanded"] == 0.0
@@ -105,7 +105,8 @@ def test_kpi_table_lists_every_kpi_and_the_definition() -> None:
     for k in kpi.KPI_NAMES:
         assert any(line.startswith(k + " ") for line in lines), k
     assert any(line.startswith("E_load") for line in lines)
-    assert "ramp definition: paper" in text
+    assert "ramp definition: sliding-window" in text
+    assert "CRR_commanded = those the controller commanded away, on the paper's definition" in text
     scr = next(line for line in lines if line.startswith("SCR "))
     assert "58.6" in scr and "59.2" in scr  # the paper's column
 

@@ -91,7 +91,9 @@ def test_the_demo_week_keeps_the_papers_properties(
         series.column_names
     )
     grid = series.column("grid_w").to_numpy()
-    assert doc["scm-rr"]["ramps"]["grid_violations"] == ramps.count_violations(grid, 2.0, 6740.0, 10.0)
+    assert doc["scm-rr"]["ramps"]["grid_violations"] == ramps.count_violations(
+        grid, 2.0, 6740.0, 10.0, "sliding-window"
+    )  # the outcome's default definition
 
 
 def test_the_limiter_controls_the_ramps_the_grid_sees_on_the_demo_week(tmp_path: Path) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import datetime as dt
 import json
 import sqlite3
@@ -383,7 +384,8 @@ def synthetic(n: int, seed: int) -> dict[str, np.ndarray]:
     pv = np.clip(3000.0 + np.cumsum(rng.normal(0.0, 40.0, n)), 0.0, 6740.0)
     pv[rng.random(n) < 0.05] += 600.0  # spikes: violating ramps
     load = 1500.0 + rng.normal(0.0, 300.0, n)
-    bat = np.clip(load - pv + rng.normal(0.0, 50.0, n), -5000.0, 5000.0)
+    steps = np.where((np.arange(n) // 400) % 2 == 1, 800.0, 0.0)  # the battery's own steps: grid violations
+    bat = np.clip(load - pv + rng.normal(0.0, 50.0, n) + steps, -5000.0, 5000.0)
     soc = np.clip(0.4 - np.cumsum(bat) * 2.0 / 3600.0 / 66500.0, 0.0, 1.0)
     return {
         "pv_w": pv,
@@ -455,6 +457,9 @@ def counts_of(d: dict[str, np.ndarray], lo: int, hi: int, step_s: float = 2.0) -
         discharge_avail_w=np.full(n, cfg.battery.discharge_power_max_w),
         standby_w=cfg.battery.standby_w,
         ramp_controlled=d["ramp_controlled"][part],
+        battery_cmd_w=d["battery_w"][part],  # as `write_db` writes it
+        soc=d["soc"][part],
+        loop=dataclasses.replace(ramps.Loop.from_config(cfg), period_s=step_s),
     )
 
 
@@ -473,8 +478,10 @@ def test_kpi_cli_gives_the_kpis_of_compute_kpis_on_the_same_arrays(tmp_path: Pat
     path = tmp_path / "t.sqlite"
     write_db(path, t, d)
     counts = counts_of(d, 0, n)
-    assert counts.original > 50 and counts.commanded is not None and 0 < counts.commanded < counts.original
+    assert counts.original > 50 and counts.commanded is not None and counts.original_paper is not None
+    assert 0 < counts.commanded < counts.original_paper
     assert counts.controlled is not None and counts.grid_violations  # a test with something to count
+    assert counts.causes is not None and counts.causes.samples["controller"] > 0
     expected = expected_kpis(d, 2.0, counts)
 
     done = kpi_cli("--db", str(path))

@@ -7,14 +7,16 @@ nameplate, in %/min::
 
 The three definitions differ only in which two values are compared (see ``docs/kpis.md``):
 
-``"paper"`` (default)
+``"paper"``
     consecutive samples of the series, ``dt_R`` = one control step. This is what the decision core flags
     (``controller.core.FLAG_RAMP_VIOLATION``) and what reproduces the counts of the paper's Fig. 4(b) on
     averaged series: a 900 s moving average cannot move faster than ``P_N`` per 15 min (6.7 %/min), so it
     gives 0 violations at a 10 %/min limit.
-``"sliding-window"``
-    ``P(t)`` against ``P(t - window)``, every sample (grid-code style). With the default 60 s window the
-    test is ``|P(t) - P(t - 60 s)| >= limit % of P_N``.
+``"sliding-window"`` (default)
+    ``P(t)`` against ``P(t - window)``, every sample: how a utility's meter reads a limit on the change
+    over *any* window. With the default 60 s window the test is ``|P(t) - P(t - 60 s)| >= limit % of
+    P_N``; its violations also count as events (`controller.ramps.series`) and each of the grid's has a
+    cause (`controller.ramps.causes`).
 ``"interval-average"``
     consecutive averages over back-to-back intervals of ``window`` seconds (EPRI / NREL style), the
     intervals counted from the first sample of the series.
@@ -23,8 +25,14 @@ A violation is ``|RR| >= limit`` (the core's test). Ramps are counted on the ser
 (`count_ramps`): the raw PV, the grid exchange (metered, or ``load - pv - battery``) and the PV + battery
 output with the delivered battery power. A raw-PV violation is *controlled* when the grid exchange stayed
 within the limit at the same comparison; the paper's own count, what the core commanded, is kept apart
-as ``commanded``. Everything here is vectorised numpy and allocates
-O(N): one year at 2 s (15.8 M samples) is counted in well under a second per definition.
+as ``commanded`` (always on the paper's definition). `SeriesCounter` counts every definition of a series
+at once. Everything here is vectorised numpy: whole arrays (`count_ramps`) or chunks in O(window) memory
+(`RampCounter`), with one implementation of each definition for both; `RampWatch` and `SlidingWatch`
+watch the daemon's readings live.
+
+Modules: `definitions` (rates, masks, averages), `series` (every definition of one series), `causes`
+(why the grid still violated), `counts` (`count_ramps`, `RampCounts`), `counter` (`RampCounter`),
+`watch` (live).
 """
 
 from controller.ramps.causes import CAUSES, CauseCounter, CauseCounts, EventTally, Loop
@@ -44,6 +52,7 @@ from controller.ramps.definitions import (
     DEFAULT_DEFINITION,
     DEFAULT_WINDOW_S,
     DEFINITIONS,
+    PAPER,
     BoolArray,
     Definition,
     FloatArray,
@@ -70,6 +79,7 @@ __all__ = [
     "INFEASIBLE",
     "ORIGINAL",
     "OUTPUT_VIOLATIONS",
+    "PAPER",
     "SERIES",
     "Available",
     "BoolArray",

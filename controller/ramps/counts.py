@@ -15,6 +15,7 @@ from controller.ramps.definitions import (
     _DESCRIPTIONS,
     DEFAULT_DEFINITION,
     DEFAULT_WINDOW_S,
+    PAPER,
     BoolArray,
     FloatArray,
     _check_definition,
@@ -38,7 +39,7 @@ def infeasible_violations(
     dt_s: float,
     nameplate_w: float,
     limit_pct_per_min: float,
-    definition: str = DEFAULT_DEFINITION,
+    definition: str = PAPER,
     window_s: float = DEFAULT_WINDOW_S,
     standby_w: float = 0.0,
 ) -> BoolArray:

@@ -14,7 +14,10 @@ BoolArray = npt.NDArray[np.bool_]
 
 Definition = Literal["paper", "sliding-window", "interval-average"]
 DEFINITIONS: tuple[str, ...] = get_args(Definition)
-DEFAULT_DEFINITION: Definition = "paper"
+PAPER: Definition = "paper"
+"""The default of the functions of one definition here (`ramp_rates`, `violations`, ...): Eq. (1)."""
+DEFAULT_DEFINITION: Definition = "sliding-window"
+"""The default of the outcome's counts (`count_ramps`, `RampCounter`, `vrfb-ems simulate`, `kpi`)."""
 DEFAULT_WINDOW_S = 60.0
 
 _DESCRIPTIONS = {
@@ -171,7 +174,7 @@ def ramp_rates(
     p_w: npt.ArrayLike,
     dt_s: float,
     nameplate_w: float,
-    definition: str = DEFAULT_DEFINITION,
+    definition: str = PAPER,
     window_s: float = DEFAULT_WINDOW_S,
 ) -> FloatArray:
     """Ramp rates, paper Eq. (1), under one of the three definitions.
@@ -222,7 +225,7 @@ def violations(
     dt_s: float,
     nameplate_w: float,
     limit_pct_per_min: float,
-    definition: str = DEFAULT_DEFINITION,
+    definition: str = PAPER,
     window_s: float = DEFAULT_WINDOW_S,
 ) -> BoolArray:
     """Where a series violates the ramp limit, one flag per sample.
@@ -265,7 +268,7 @@ def count_violations(
     dt_s: float,
     nameplate_w: float,
     limit_pct_per_min: float,
-    definition: str = DEFAULT_DEFINITION,
+    definition: str = PAPER,
     window_s: float = DEFAULT_WINDOW_S,
 ) -> int:
     """Number of violations of the ramp limit (see `violations`); samples, or interval pairs."""

@@ -17,6 +17,7 @@ loopback, compared with the offline simulation of the same window and strategy.
 
 from simulator.hil.compare import (
     HIL_RAMP_DEFINITIONS,
+    OUTCOME_DEFINITION,
     RunRecord,
     Simulated,
     counts_agree,
@@ -41,6 +42,7 @@ from simulator.ipma_standin import IpmaServer, ipma_daily_document
 __all__ = [
     "DEFAULT_START",
     "HIL_RAMP_DEFINITIONS",
+    "OUTCOME_DEFINITION",
     "START_TIMEOUT_S",
     "HilError",
     "HilSpec",

@@ -13,7 +13,9 @@ import numpy as np
 
 from config import Config, Strategy
 
-HIL_RAMP_DEFINITIONS = ("paper", "interval-average")  # per 2 s sample, and on 60 s interval averages
+# any 60 s (the outcome's, first), per 2 s sample, and on 60 s interval averages
+HIL_RAMP_DEFINITIONS = ("sliding-window", "paper", "interval-average")
+OUTCOME_DEFINITION = HIL_RAMP_DEFINITIONS[0]  # the CRR compared, and kpis.json's
 AGREE_REL, AGREE_ABS = 0.15, 5  # two violation counts agree within 15 % or 5 counts, the larger
 
 # The verdict of a run: what a run that did its job stays within.
@@ -193,7 +195,11 @@ def hil_vs_sim(
     hil_kpis, sim_kpis = run.kpis, sim.kpis
     grid_hil = {d: (hil_kpis[d].get("ramps") or {}).get("grid_violations") for d in HIL_RAMP_DEFINITIONS}
     grid_sim = {d: (sim_kpis[d].get("ramps") or {}).get("grid_violations") for d in HIL_RAMP_DEFINITIONS}
-    crr_hil, crr_sim = hil_kpis["paper"].get("CRR"), sim_kpis["paper"].get("CRR")
+    crr_hil, crr_sim = hil_kpis[OUTCOME_DEFINITION].get("CRR"), sim_kpis[OUTCOME_DEFINITION].get("CRR")
+    events_hil, events_sim = (
+        _sliding_events(hil_kpis[OUTCOME_DEFINITION]),
+        _sliding_events(sim_kpis[OUTCOME_DEFINITION]),
+    )
     rows = len(tel["t_utc"])
     return {
         "cycles": int(summary.get("cycles", rows)),
@@ -216,6 +222,11 @@ def hil_vs_sim(
         "grid_violations_hil": grid_hil,
         "grid_violations_sim": grid_sim,
         "grid_violations_agree": {d: counts_agree(grid_hil[d], grid_sim[d]) for d in HIL_RAMP_DEFINITIONS},
+        "grid_sliding_events_hil": events_hil,
+        "grid_sliding_events_sim": events_sim,
+        "grid_sliding_events_agree": counts_agree(events_hil, events_sim),
+        "grid_causes_hil": (hil_kpis[OUTCOME_DEFINITION].get("ramps") or {}).get("causes"),
+        "grid_causes_sim": (sim_kpis[OUTCOME_DEFINITION].get("ramps") or {}).get("causes"),
         "crr_hil": crr_hil,
         "crr_sim": crr_sim,
         "crr_diff_pp": None if crr_hil is None or crr_sim is None else _round(100.0 * abs(crr_hil - crr_sim)),
@@ -224,8 +235,16 @@ def hil_vs_sim(
         "faults": summary.get("faults", {}),
         "shutdown_confirmed": summary.get("shutdown_confirmed"),
         **fallback_counts(tel, judged_until_utc),
-        **energy_counters_vs_telemetry(summary.get("energy_j"), hil_kpis["paper"].get("energy_wh") or {}),
+        **energy_counters_vs_telemetry(
+            summary.get("energy_j"), hil_kpis[OUTCOME_DEFINITION].get("energy_wh") or {}
+        ),
     }
+
+
+def _sliding_events(k: dict[str, Any]) -> int | None:
+    """The grid's sliding-window violation events of a kpis.json entry."""
+    grid = (((k.get("ramps") or {}).get("series")) or {}).get("grid")
+    return None if not grid else int(grid["sliding_window"]["events"])
 
 
 # The daemon's energy counters (vrfb_ems_energy_joules_total{flow}) and the telemetry's energy totals.
@@ -352,9 +371,12 @@ def format_result(r: dict[str, Any]) -> str:
             f"max {_num(r['soc_max_abs_pp'], ' pp')}; end SOC: plant {pct(r['soc_end_plant_truth'])} "
             f"(register {pct(r['soc_end_hil'])}), simulation {pct(r['soc_end_sim'])} "
             f"(register {pct(r['soc_end_sim_register'])})",
-            f"grid ramp violations, HIL vs simulation: per sample {_num(hil['paper'])} vs "
+            f"grid ramp violations, HIL vs simulation: any 60 s {_num(hil['sliding-window'])} vs "
+            f"{_num(sim['sliding-window'])} samples ({_num(r.get('grid_sliding_events_hil'))} vs "
+            f"{_num(r.get('grid_sliding_events_sim'))} events), per sample {_num(hil['paper'])} vs "
             f"{_num(sim['paper'])}, 60 s interval averages {_num(hil['interval-average'])} vs "
             f"{_num(sim['interval-average'])}",
+            _causes_line(r),
             f"fallback: {r.get('fallback_cycles', 0)} of {r['cycles']} cycles",
             f"CRR (raw-PV violations the grid did not see): HIL {pct(r['crr_hil'])}, "
             f"simulation {pct(r['crr_sim'])}",
@@ -362,6 +384,14 @@ def format_result(r: dict[str, Any]) -> str:
             _energy_line(r),
         ]
     )
+
+
+def _causes_line(r: dict[str, Any]) -> str:
+    hil, sim = r.get("grid_causes_hil"), r.get("grid_causes_sim")
+    if not hil or not sim:
+        return "grid violations by cause: n/a"
+    parts = ", ".join(f"{c} {hil['samples'][c]} vs {sim['samples'][c]}" for c in hil["samples"])
+    return f"grid violations (any 60 s) by cause, HIL vs simulation: {parts}"
 
 
 def _unit_lines(r: dict[str, Any]) -> list[str]:

@@ -19,6 +19,7 @@ import yaml
 from config import Config, Strategy, load_config
 from simulator.hil.compare import (
     HIL_RAMP_DEFINITIONS,
+    OUTCOME_DEFINITION,
     RunRecord,
     Simulated,
     fault_started_counts,
@@ -285,14 +286,14 @@ def evaluate_run(cfg: Config, spec: HilSpec, steps: int, wall_s: float) -> dict[
     units_out = {f.device for f in check_faults_at(cfg, spec.faults_at) if f.kind is not FaultKind.CLEAR}
     sim_cfg, sim_limits = simulated_site(cfg, units_out)
     sim = simulate(sim_cfg, profiles, spec.strategy, forecast, response=response)
-    sim_kpis = {d: evaluate(sim, cfg, d) for d in HIL_RAMP_DEFINITIONS}
-    sim.kpis = sim_kpis["paper"]
+    sim_kpis = {d: evaluate(sim, cfg, d, response) for d in HIL_RAMP_DEFINITIONS}
+    sim.kpis = sim_kpis[OUTCOME_DEFINITION]
     write_kpis_json({spec.strategy.value: sim}, spec.out / "kpis-sim.json")
 
     db = spec.out / "telemetry.sqlite"
     tel, meta = read_cycles(db), read_meta(db)
     hil_kpis = {d: telemetry_kpis(tel, meta, definition=d) for d in HIL_RAMP_DEFINITIONS}
-    write_json(spec.out / "kpis.json", {spec.strategy.value: hil_kpis["paper"]})
+    write_json(spec.out / "kpis.json", {spec.strategy.value: hil_kpis[OUTCOME_DEFINITION]})
     summary: dict[str, Any] = {}
     with contextlib.suppress(OSError, ValueError):
         summary = json.loads((spec.out / "daemon-data" / "run-summary.json").read_text(encoding="utf-8"))

@@ -15,7 +15,7 @@ from matplotlib.figure import Figure
 
 from controller import core
 from controller.kpi import FLOW_NAMES, KPI_NAMES
-from controller.ramps import GRID_VIOLATIONS, ORIGINAL
+from controller.ramps import DEFAULT_DEFINITION, DEFAULT_WINDOW_S, GRID_VIOLATIONS, ORIGINAL, effective_window
 from controller.ramps import violations as ramp_violations
 from simulator.report.daily import Daily, EventWindow
 from simulator.report.results import F64, IDEAL, RAMP_STRATEGIES, KpiResults, Results, StrategyResult
@@ -151,9 +151,18 @@ def worst_ramp_events(
     return picked
 
 
-def _daily_violations(t: F64, x: F64, dt: float, nameplate_w: float, limit: float) -> tuple[F64, F64]:
-    """(day start [s UTC], violations of `x` that day) for the paper definition."""
-    hit = ramp_violations(x, dt, nameplate_w, limit)
+def _violations(
+    x: F64, dt: float, nameplate_w: float, limit: float, definition: str
+) -> npt.NDArray[np.bool_]:
+    """Where `x` violates under `definition` (its window: 60 s, in whole steps of `dt`)."""
+    return ramp_violations(x, dt, nameplate_w, limit, definition, effective_window(DEFAULT_WINDOW_S, dt))
+
+
+def _daily_violations(
+    t: F64, x: F64, dt: float, nameplate_w: float, limit: float, definition: str
+) -> tuple[F64, F64]:
+    """(day start [s UTC], violations of `x` that day) under `definition`."""
+    hit = _violations(x, dt, nameplate_w, limit, definition)
     day = np.floor(t / 86400.0)
     days, index = np.unique(day, return_inverse=True)
     counts = np.bincount(index, weights=hit.astype(np.float64), minlength=days.size).astype(np.float64)
@@ -169,14 +178,16 @@ def plot_ramps(
     limit_pct_per_min: float = 10.0,
     events: int = 3,
     half_width_s: float = 600.0,
+    definition: str = DEFAULT_DEFINITION,
 ) -> Path:
     """The ramps the grid sees: violations per day, then the worst PV ramp events zoomed.
 
     The top panel (periods of two days or more) counts per day the violations of the raw PV and of each
-    result's grid exchange (paper definition). Below, one row per event (the largest PV changes over 60 s,
-    `worst_ramp_events`) and one column per result: PV, PV + battery (delivered), the grid exchange
-    ``load - pv - battery`` with its violating samples marked, and the grid exchange the command aimed at
-    (``load - pv - command``: the limiter's envelope while it holds a ramp).
+    result's grid exchange (under `definition`, like the violations marked below). Below, one row per
+    event (the largest PV changes over 60 s, `worst_ramp_events`) and one column per result: PV,
+    PV + battery (delivered), the grid exchange ``load - pv - battery`` with its violating samples marked,
+    and the grid exchange the command aimed at (``load - pv - command``: the limiter's envelope while it
+    holds a ramp).
 
     Parameters
     ----------
@@ -194,6 +205,8 @@ def plot_ramps(
         How many events to zoom on.
     half_width_s : float
         Each zoom spans this much either side of the event [s].
+    definition : str
+        The violation definition counted and marked (`controller.ramps`; 60 s windows).
 
     Returns
     -------
@@ -225,19 +238,19 @@ def plot_ramps(
     row = 0
     if overview:
         ax = fig.add_subplot(grid_spec[0, :])
-        days, raw = _daily_violations(t_all, pv_all, dt, nameplate_w, limit_pct_per_min)
+        days, raw = _daily_violations(t_all, pv_all, dt, nameplate_w, limit_pct_per_min, definition)
         width = 0.8 / (len(names) + 1)
         x = np.arange(days.size, dtype=np.float64)
         ax.bar(x - 0.4 + width / 2, raw, width, color="tab:orange", label="raw PV")
         for i, name in enumerate(names):
             r = results[name]
             _, grid = _daily_violations(t_all, np.asarray(r.grid_w, dtype=np.float64), dt, nameplate_w,
-                                        limit_pct_per_min)  # fmt: skip
+                                        limit_pct_per_min, definition)  # fmt: skip
             ax.bar(x - 0.4 + (i + 1.5) * width, grid, width, label=f"grid, {strategy_label(name)}")
         step = max(1, days.size // 16)
         ax.set_xticks(x[::step], [str(d)[:10] for d in utc_datetimes(days[::step])], fontsize="small")
         ax.set_ylabel("violations / day")
-        ax.set_title(f"Ramp violations per day (paper definition, {limit_pct_per_min:g} %/min of "
+        ax.set_title(f"Ramp violations per day ({definition} definition, {limit_pct_per_min:g} %/min of "
                      f"{nameplate_w:g} W, {dt:g} s samples)")  # fmt: skip
         ax.grid(axis="y", alpha=0.3)
         ax.legend(loc="upper right", fontsize="small", ncol=min(4, len(names) + 1))
@@ -256,7 +269,7 @@ def plot_ramps(
                 "load_w": np.asarray(r.load_w, dtype=np.float64)[sel],
                 "battery_cmd_w": np.asarray(r.battery_cmd_w, dtype=np.float64)[sel],
             }
-            draw_event(ax, window, at, name, col == 0, dt, nameplate_w, limit_pct_per_min)
+            draw_event(ax, window, at, name, col == 0, dt, nameplate_w, limit_pct_per_min, definition)
         row += 1
     return save_figure(fig, path)
 
@@ -270,15 +283,17 @@ def draw_event(
     dt: float,
     nameplate_w: float,
     limit_pct_per_min: float,
+    definition: str = DEFAULT_DEFINITION,
 ) -> None:
     """One run's steps around a ramp event: PV, PV + battery (delivered), the grid exchange with its
-    violating samples marked, and the grid exchange the command aimed at (``load - pv - command``)."""
+    violating samples (under `definition`) marked, and the grid exchange the command aimed at
+    (``load - pv - command``)."""
     tt = utc_datetimes(window["t_utc"])
     pv = np.asarray(window["pv_w"], dtype=np.float64)
     bat = np.asarray(window["battery_w"], dtype=np.float64)
     grid = np.asarray(window["grid_w"], dtype=np.float64)
     aimed = np.asarray(window["load_w"], dtype=np.float64) - pv - np.asarray(window["battery_cmd_w"])
-    hit = ramp_violations(grid, dt, nameplate_w, limit_pct_per_min)
+    hit = _violations(grid, dt, nameplate_w, limit_pct_per_min, definition)
     ax.plot(tt, pv / 1000.0, lw=0.9, color="tab:orange", label="PV")
     ax.plot(tt, (pv + bat) / 1000.0, lw=0.9, color="tab:blue", label="PV + battery")
     ax.plot(tt, aimed / 1000.0, lw=0.9, ls="--", color="0.55", label="grid, commanded")
@@ -352,6 +367,7 @@ def write_plots(
     nameplate_w: float | None = None,
     limit_pct_per_min: float = 10.0,
     formats: Sequence[str] = ("png",),
+    definition: str = DEFAULT_DEFINITION,
 ) -> dict[str, Path]:
     """Write soc.png (Fig. 7), ramps.png and kpis.png (Fig. 8) into ``out_dir``.
 
@@ -367,6 +383,8 @@ def write_plots(
         Ramp-rate limit [%/min of the nameplate].
     formats : sequence of {"png", "pdf", "svg"}
         The files written of each plot.
+    definition : str
+        The violation definition of ramps.png.
 
     Returns
     -------
@@ -378,7 +396,11 @@ def write_plots(
     for fmt in formats:
         files[f"soc_{fmt}"] = plot_soc(results, out / f"soc.{fmt}")
         files[f"ramps_{fmt}"] = plot_ramps(
-            results, out / f"ramps.{fmt}", nameplate_w=nameplate_w, limit_pct_per_min=limit_pct_per_min
+            results,
+            out / f"ramps.{fmt}",
+            nameplate_w=nameplate_w,
+            limit_pct_per_min=limit_pct_per_min,
+            definition=definition,
         )
         files[f"kpis_{fmt}"] = plot_kpis(results, out / f"kpis.{fmt}")
     return files
@@ -496,7 +518,7 @@ def plot_daily_ramps(
     dt: float,
     nameplate_w: float,
     limit_pct_per_min: float,
-    definition: str = "paper",
+    definition: str = DEFAULT_DEFINITION,
 ) -> Path:
     """Ramp violations per day (raw PV and each run's grid exchange), then the worst PV ramp events
     zoomed, one row an event and one column a run (`draw_event`)."""
@@ -531,7 +553,7 @@ def plot_daily_ramps(
             columns = {"t_utc": w.t_utc, "pv_w": w.pv_w, "battery_w": w.battery_w, "grid_w": w.grid_w,
                        "load_w": w.load_w, "battery_cmd_w": w.battery_cmd_w}  # fmt: skip
             draw_event(fig.add_subplot(grid_spec[row, col]), columns, at, name, col == 0, dt, nameplate_w,
-                       limit_pct_per_min)  # fmt: skip
+                       limit_pct_per_min, definition)  # fmt: skip
     return save_figure(fig, path)
 
 
@@ -544,7 +566,7 @@ def write_daily_plots(
     dt: float,
     nameplate_w: float,
     limit_pct_per_min: float,
-    definition: str = "paper",
+    definition: str = DEFAULT_DEFINITION,
     formats: Sequence[str] = ("png",),
     progress: Any = None,
 ) -> dict[str, Path]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from controller.kpi import KPI_NAMES
+from controller.ramps import CAUSES
 from simulator.report.results import IDEAL, PAPER_TABLE4, RAMP_METHOD_NAMES, STRATEGY_LABELS, KpiResults
 
 _ENERGY_ROWS = ("E_load", "E_pv", "E_from_grid", "E_to_grid", "E_to_battery", "E_from_battery")
@@ -37,6 +38,30 @@ RAMP_ROWS = (
     ("infeasible", "raw, beyond power"),
     ("commanded", "raw, commanded"),
 )
+# The rows of every definition's counts (kpis["ramps"]["series"][name][key]), `w`: the window.
+EVERY_DEFINITION_ROWS = (
+    ("per_sample", "per sample"),
+    ("interval_average", "{w} averages"),
+    ("interval_average_worst", "{w} averages, worst start"),
+    ("sliding_samples", "sliding {w}, samples"),
+    ("sliding_events", "sliding {w}, events"),
+    ("largest_step_w", "largest step [W]"),
+)
+
+
+def _every_definition(series: dict[str, Any] | None, key: str) -> str:
+    """A cell of the every-definition block: the grid's count, the raw PV's in brackets."""
+    if not series or "grid" not in series:
+        return "n/a"
+
+    def one(entry: dict[str, Any]) -> str:
+        if key.startswith("sliding_"):
+            value = entry["sliding_window"][key.removeprefix("sliding_")]
+        else:
+            value = entry[key]
+        return "n/a" if value is None else f"{value:.0f}" if key == "largest_step_w" else str(value)
+
+    return f"{one(series['grid'])} ({one(series['pv'])})" if "pv" in series else one(series["grid"])
 
 
 def format_kpi_table(results: KpiResults) -> str:
@@ -84,22 +109,47 @@ def format_kpi_table(results: KpiResults) -> str:
     rows.append([*row, ""])
     rows.append([""] * len(head))
     rows.append(["ramp violations"] + [""] * (len(head) - 1))
+    definitions = {str((r.kpis.get("ramps") or {}).get("definition")) for r in results.values()}
+    rows[-1][0] = f"ramp violations ({', '.join(sorted(definitions))})"
     for key, label in RAMP_ROWS:
-        row = [label]
+        row = [label + (" (paper def.)" if key == "commanded" else "")]
         for name in names:
             value = (results[name].kpis.get("ramps") or {}).get(key)
             row += ["n/a" if value is None else str(value), ""]
         rows.append([*row, ""])
+    windows = {((r.kpis.get("ramps") or {}).get("series") or {}).get("grid", {}).get("window_s")
+               for r in results.values()} - {None}  # fmt: skip
+    if windows:
+        w = f"{min(windows):g} s"
+        rows.append([""] * len(head))
+        rows.append(["grid exchange (raw PV)"] + [""] * (len(head) - 1))
+        for key, label in EVERY_DEFINITION_ROWS:
+            row = [label.format(w=w)]
+            for name in names:
+                row += [_every_definition((results[name].kpis.get("ramps") or {}).get("series"), key), ""]
+            rows.append([*row, ""])
+    if any((r.kpis.get("ramps") or {}).get("causes") for r in results.values()):
+        rows.append([""] * len(head))
+        rows.append(["grid, sliding, by cause"] + [""] * (len(head) - 1))
+        for cause in CAUSES:
+            row = [f"{cause} (samples/events)"]
+            for name in names:
+                causes = (results[name].kpis.get("ramps") or {}).get("causes")
+                cell = "n/a" if not causes else f"{causes['samples'][cause]} / {causes['events'][cause]}"
+                row += [cell, ""]
+            rows.append([*row, ""])
     widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
     lines = ["  ".join(_cells(r, widths)).rstrip() for r in rows]
     lines.insert(1, "-" * max(len(line) for line in lines))
     lines.append("")
     lines.append(_ramp_note(results))
     lines.append(
-        "CRR = raw-PV violations the grid exchange did not see / raw-PV violations (the outcome); "
-        "CRR_commanded = those the controller commanded away (the paper's count, beside its Table 4 CRR). "
-        "Rows 'raw, ...' count raw-PV violations: not seen at the grid, beyond the battery's available "
-        "power, commanded away."
+        "CRR = raw-PV violations the grid exchange did not see / raw-PV violations (the outcome, on the "
+        "definition above); CRR_commanded = those the controller commanded away, on the paper's definition "
+        "(per sample; the paper's count, beside its Table 4 CRR). Rows 'raw, ...' count raw-PV violations: "
+        "not seen at the grid, beyond the battery's available power, commanded away. 'grid exchange (raw "
+        "PV)': every definition's count; the worst start is the worst of every start of the intervals. "
+        "By cause: each sliding-window violation of the grid (docs/kpis.md)."
     )
     responses = sorted({str(r.meta.get("response")) for r in results.values() if r.meta.get("response")})
     if responses:

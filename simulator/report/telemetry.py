@@ -357,11 +357,7 @@ def _add_flows(a: EnergyFlows, b: EnergyFlows) -> EnergyFlows:
 
 
 def _counts(ramps: dict[str, Any] | None) -> RampCounts | None:
-    if not ramps:
-        return None
-    keys = ("definition", "original", "controlled", "grid_violations", "output_violations", "infeasible",
-            "commanded", "limit_pct_per_min", "nameplate_w", "dt_s", "window_s")  # fmt: skip
-    return RampCounts(**{k: ramps[k] for k in keys})
+    return RampCounts.from_dict(ramps) if ramps else None
 
 
 def _daily_row(date: dt.date, data: dict[str, npt.NDArray[Any]], r: dict[str, Any]) -> dict[str, Any]:

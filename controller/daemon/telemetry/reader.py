@@ -32,7 +32,7 @@ T_MIN_UTC: Final = 0.0  # 1970-01-01T00:00Z: a t_utc outside [T_MIN_UTC, T_MAX_U
 T_MAX_UTC: Final = 7_258_118_400.0  # 2200-01-01T00:00Z
 POSITIVE_META: Final = ("nameplate_w", "ramp_limit_pct_per_min", "control_period_s", "capacity_wh",
                         "charge_power_max_w", "discharge_power_max_w")  # fmt: skip
-NON_NEGATIVE_META: Final = ("standby_w",)
+NON_NEGATIVE_META: Final = ("standby_w", "soc_min", "soc_max", "inverter_time_constant_s")
 
 
 class Checked(NamedTuple):

@@ -110,6 +110,9 @@ def config_meta(config: Config) -> dict[str, str]:
         "charge_power_max_w": repr(config.battery.charge_power_max_w),
         "discharge_power_max_w": repr(config.battery.discharge_power_max_w),
         "standby_w": repr(config.battery.standby_w),
+        "soc_min": repr(config.battery.soc_min),
+        "soc_max": repr(config.battery.soc_max),
+        "inverter_time_constant_s": repr(config.plant.response_time_constant_s),
         "ramp_method": config.setpoints.ramp_control.method,
         "retention_days": repr(config.telemetry.retention_days),
     }
