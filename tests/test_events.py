@@ -3,6 +3,7 @@ the daily summary, whose energies and KPIs are those of `vrfb-ems kpi` over the 
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 from dataclasses import dataclass
 from typing import Any
@@ -15,6 +16,7 @@ from config import Config
 from controller import core
 from controller.daemon.events import EventLog
 from controller.daemon.record import CycleRecord
+from controller.ramps import Loop, SlidingWatch
 from controller.telemetry_kpis import telemetry_kpis
 from tests.test_page import DAY0, synthetic_day
 
@@ -105,7 +107,7 @@ def day_arrays(records: list[CycleRecord]) -> dict[str, np.ndarray]:
             [np.nan if getattr(r, name) is None else getattr(r, name) for r in records], dtype=float
         )
 
-    data = {n: col(n) for n in ("t_utc", "pv_w", "load_w", "grid_w", "battery_w", "soc")}
+    data = {n: col(n) for n in ("t_utc", "pv_w", "load_w", "grid_w", "battery_w", "soc", "battery_cmd_w")}
     data["mode"] = np.array([r.mode for r in records], dtype=object)
     data["strategy"] = np.array([r.strategy for r in records], dtype=object)
     data["ramp_controlled"] = np.array([r.ramp_controlled for r in records])
@@ -143,6 +145,44 @@ def test_the_daily_summary_holds_the_days_energy_and_kpis_as_vrfb_ems_kpi_comput
     assert summary["modes_min"] == {"night-charge": 180.0, "scm": 1260.0}
     assert summary["soc"]["start"] == pytest.approx(0.3, abs=1e-3)
     assert summary["from_utc"] == "2018-01-02T00:00:00Z" and summary["to_utc"] == "2018-01-03T00:00:00Z"
+
+
+def watched(records: list[CycleRecord], config: Config) -> list[CycleRecord]:
+    """The records with the sliding-window verdict the control loop gives each (`SlidingWatch`)."""
+    watch, loop = SlidingWatch(), Loop.from_config(config)
+    out = []
+    for r in records:
+        got = watch.update(r.t_utc, r.grid_w, r.battery_w, r.battery_cmd_w, r.soc, r.p_charge_avail_w,
+                           r.p_discharge_avail_w, nameplate_w=config.site.pv.nameplate_w,
+                           limit_pct_per_min=config.setpoints.ramp_limit_pct_per_min, loop=loop)  # fmt: skip
+        out.append(dataclasses.replace(r, grid_sliding_cause=got.cause, grid_sliding_event=got.new_event))
+    return out
+
+
+def test_the_daily_summary_counts_the_grids_sliding_window_violations_as_vrfb_ems_kpi_does() -> None:
+    """The night charge starts and ends at 2700 W in one step (no ramp control in this day's records):
+    two events, the controller's; their samples per cause are those `vrfb-ems kpi` counts on the rows."""
+    config = Config()
+    records = watched(synthetic_day(), config)
+    log = EventLog(config)
+    with capture_logs() as logs:
+        for r in records:
+            log.cycle(r, None)
+        log.close()
+    [summary] = events(logs, "daily_summary")
+    got = summary["ramps"]["grid_sliding"]
+    expected = telemetry_kpis(day_arrays(records), {"nameplate_w": "6740.0"})["ramps"]
+    assert got["samples_by_cause"] == expected["causes"]["samples"]
+    assert got["events_by_cause"] == expected["causes"]["events"]
+    assert (got["samples"], got["events"]) == (
+        expected["series"]["grid"]["sliding_window"]["samples"],
+        expected["series"]["grid"]["sliding_window"]["events"],
+    )
+    assert got["events"] == got["events_by_cause"]["controller"] == 2 and got["samples"] >= 60
+    ramp_events = events(logs, "grid_ramp_event")
+    assert [e["started_utc"][11:16] for e in ramp_events] == ["02:00", "05:00"]
+    assert [e["cause"] for e in ramp_events] == ["controller", "controller"]
+    assert sum(e["samples"] for e in ramp_events) == got["samples"]
 
 
 def test_the_day_is_the_sites_local_day(tmp_path: Any) -> None:

@@ -19,6 +19,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from config import Config
 from config.schema import Observability, Strategy
+from controller import ramps
 from controller.daemon.forecast import ForecastDecision
 from controller.daemon.loop import ControlLoop
 from controller.daemon.metrics import (
@@ -170,6 +171,32 @@ def test_the_loop_counts_the_ramps_of_the_metered_grid_exchange(
     grid.fail, grid.power_w = False, 5000.0
     asyncio.run(loop.run(asyncio.Event(), max_cycles=loop.stats.cycles + 1))
     assert value(scrape(server), "vrfb_ems_ramp_violations_total", series="grid") == 2
+
+
+def test_the_loop_counts_the_grids_sliding_window_violations_by_cause(
+    served: tuple[Metrics, Health, Clock, MetricsServer],
+) -> None:
+    """The metered grid exchange steps by 1000 W and stays: the 30 cycles of the next 60 s each differ
+    from the reading 60 s earlier by more than 674 W, one event. The inverter keeps 0 W whatever it is
+    told: not the loop's delay, the controller's side (a device that does not do what it was told)."""
+    metrics, health, clock, server = served
+    base = Config()
+    config = base.model_copy(update={
+        "daemon": base.daemon.model_copy(update={"stale_after_s": 1e9}),
+        "setpoints": base.setpoints.model_copy(update={"strategy": Strategy.SCM}),
+    })  # fmt: skip
+    fake = FakeClock()
+    pv, grid = FakeMeter(fake, 1000.0), FakeMeter(fake, 500.0)
+    inv = FakeInverter(fake, soc=0.3, follow=False)
+    loop = ControlLoop(config, pv_meter=pv, grid_meter=grid, inverter=inv, clock=fake,
+                       sinks=[MetricsSink(metrics, health)])  # fmt: skip
+    asyncio.run(loop.run(asyncio.Event(), max_cycles=35))
+    grid.power_w = 1500.0
+    asyncio.run(loop.run(asyncio.Event(), max_cycles=75))
+    s = scrape(server)
+    by_cause = {c: value(s, "vrfb_ems_grid_ramp_violations_sliding_total", cause=c) for c in ramps.CAUSES}
+    assert by_cause == {"delay": 0, "soc-limit": 0, "power-limit": 0, "controller": 30}
+    assert value(s, "vrfb_ems_grid_ramp_events_sliding_total") == 1
 
 
 def test_forecast_decision_and_telemetry_state_are_exported(

@@ -21,7 +21,7 @@ from controller.daemon.metrics import Health, Metrics, MetricsServer, MetricsSin
 from controller.daemon.page import MAX_POINTS, DayCurves, LiveView, make_page
 from controller.daemon.record import CycleRecord
 from controller.daemon.telemetry import TelemetryWriter
-from controller.ramps import RampWatch
+from controller.ramps import Loop, RampWatch, SlidingWatch
 
 DAY0 = dt.datetime(2018, 1, 2, tzinfo=dt.UTC).timestamp()  # Lisbon is on UTC in January
 ROWS = 43_200  # a day at 2 s
@@ -117,6 +117,14 @@ def test_today_is_a_bounded_downsample_of_a_day_of_2s_rows(day_db: tuple[Path, l
     grid_hits = [watch.update(r.t_utc, r.grid_w, cfg.site.pv.nameplate_w, cfg.setpoints.ramp_limit_pct_per_min, 6.0)
                  for r in records]  # fmt: skip
     assert sum(doc["grid_ramps"]) == sum(grid_hits) > 0, "the loop's own count of the grid's ramps"
+    sliding, limits = SlidingWatch(), Loop.from_config(cfg)
+    over_60s = [sliding.update(r.t_utc, r.grid_w, r.battery_w, r.battery_cmd_w, r.soc, None, None,
+                               nameplate_w=cfg.site.pv.nameplate_w,
+                               limit_pct_per_min=cfg.setpoints.ramp_limit_pct_per_min, loop=limits).cause
+                for r in records]  # fmt: skip
+    hits = [b for b, n in enumerate(doc["grid_sliding"]) if n]
+    assert sum(doc["grid_sliding"]) == sum(c is not None for c in over_60s) > 0, "the loop's, over any 60 s"
+    assert (hits[0], hits[-1]) == (60, 150), "the night charge's start and end, 02:00 and 05:00"
     charging = [b for b, flag in enumerate(doc["night_charge"]) if flag]
     assert (charging[0], charging[-1]) == (60, 149), "02:00 .. 05:00 in 2-minute buckets"
     assert doc["faulty"][360] == 60 * 0 + sum(1 for r in records[360 * 60 : 361 * 60] if r.faults)

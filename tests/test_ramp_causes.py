@@ -119,11 +119,11 @@ def test_an_inverter_that_does_not_follow_is_no_delay() -> None:
 
 
 def test_the_delay_lasts_one_period_plus_three_time_constants() -> None:
-    share = LOOP.lag_share(np.arange(5) * DT)
+    share = [LOOP.lag_share(k * DT) for k in range(5)]
     np.testing.assert_allclose(share, [1.0, math.exp(-2.0), math.exp(-4.0), 0.0, 0.0])
     assert LOOP.horizon_s == DT + 3 * TAU
     instant = ramps.Loop(0.2, 0.7, time_constant_s=0.0)
-    np.testing.assert_array_equal(instant.lag_share([0.0, 2.0]), [1.0, 0.0])
+    assert (instant.lag_share(0.0), instant.lag_share(2.0)) == (1.0, 0.0)
 
 
 @pytest.mark.parametrize("cuts", [[], [100], [99, 100, 101, 129, 130, 131], list(range(7, N, 13))])
@@ -155,3 +155,42 @@ def test_counts_add_up_and_read_back() -> None:
     tally = ramps.EventTally(gap=3)
     assert [tally.add(p, c) for p, c in ((0, 2), (1, 1), (2, 1), (9, 3))] == [None, None, None, 1]
     assert tally.close() == 3 and tally.events.tolist() == [0, 1, 0, 1]
+
+
+def test_the_daemons_watch_counts_what_the_offline_count_does() -> None:
+    """Cycle by cycle, `SlidingWatch` (the daemon's) gives each violation the cause `count_ramps` gives
+    it over the whole series, and groups them into the same events."""
+    rng = np.random.default_rng(11)
+    n = 6000
+    net = (
+        2000.0 + np.cumsum(rng.normal(0.0, 20.0, n)) + np.where(rng.random(n) < 0.01, 1.0, 0.0).cumsum() * 900
+    )
+    net = np.where((np.arange(n) // 700) % 3 == 1, net + 2500.0, net)  # steps beyond the power, at times
+    command = np.clip(net, -5000.0, 3000.0)
+    command[rng.random(n) < 0.002] += 3000.0  # the controller's own steps
+    battery = inverter(command)
+    battery[(np.arange(n) // 500) % 7 == 3] = -STANDBY  # an inverter that stops following, at times
+    soc = np.clip(0.45 + 0.3 * np.sin(np.arange(n) / 500.0), 0.15, 0.75)  # both ends of the window
+    discharge = np.full(n, 3000.0)
+    offline = ramps.count_ramps(
+        np.zeros(n), DT, PN, LIMIT, grid_w=net - battery, battery_w=battery, load_w=net,
+        charge_avail_w=np.full(n, 5000.0), discharge_avail_w=discharge, standby_w=STANDBY,
+        battery_cmd_w=command, soc=soc, loop=LOOP,
+    )  # fmt: skip
+    assert offline.causes is not None and min(offline.causes.samples.values()) > 0, offline.causes
+    watch, tally = ramps.SlidingWatch(), ramps.EventTally(gap=60.0 - 0.25 * DT)
+    samples = dict.fromkeys(ramps.CAUSES, 0)
+    events = 0
+    t0 = 1.5e9
+    for k in range(n):
+        got = watch.update(t0 + DT * k + rng.uniform(-0.05, 0.05), float(net[k] - battery[k]), float(battery[k]),
+                           float(command[k]), float(soc[k]), 5000.0, float(discharge[k]), nameplate_w=PN,
+                           limit_pct_per_min=LIMIT, loop=LOOP)  # fmt: skip
+        if got.cause is not None:
+            samples[got.cause] += 1
+            events += got.new_event
+            tally.add(t0 + DT * k, ramps.CAUSES.index(got.cause))
+    tally.close()
+    assert samples == offline.causes.samples
+    assert events == sum(offline.causes.events.values())
+    assert dict(zip(ramps.CAUSES, tally.events.tolist(), strict=True)) == offline.causes.events

@@ -5,9 +5,14 @@
   ``window-ended``, ``daemon-stopped``);
 - ``mode_changed``: a mode that has held for `MODE_DEBOUNCE_S` (a ramp held for a few cycles is not news:
   it is counted in ``brief_changes`` of the next line and in the daily summary);
+- ``grid_ramp_event``: when an event of sliding-window violations of the metered grid exchange ends (60 s
+  without one, the day's end or the stop): when it started and last violated, its samples per cause and
+  its cause (`controller.ramps.causes`: the cause of most of its samples);
 - ``daily_summary``: at each local midnight, and at the stop for the day so far: energy per flow [kWh] and
   the paper's KPIs (`controller.kpi`, integrated as `vrfb-ems kpi` integrates telemetry:
-  `controller.daemon.energy`), ramp violations, faults, modes, SOC range, overruns.
+  `controller.daemon.energy`), ramp violations (the grid's sliding-window ones per cause, in samples and
+  events; an event is counted in the day it ends, and a day's end ends it), faults, modes, SOC range,
+  overruns.
 
 In-memory work only; the energy flows of a day are integrated in chunks of `CHUNK_STEPS` with
 `controller.kpi.energy_flows`, so a day costs a few floats of memory whatever the period.
@@ -29,6 +34,8 @@ from config.schema import Config
 from controller import core
 from controller.daemon.energy import FLOWS, EnergyIntegrator
 from controller.kpi import FLOW_NAMES, TOTAL_NAMES, EnergyFlows, energy_flows, kpis
+from controller.ramps import CAUSES, DEFAULT_WINDOW_S, main_cause
+from controller.ramps.watch import TIME_TOLERANCE
 from controller.timeutil import iso_utc
 
 if TYPE_CHECKING:
@@ -68,6 +75,8 @@ class _Day:
     faults: Counter[str] = field(default_factory=Counter)
     fault_episodes: Counter[str] = field(default_factory=Counter)
     ramps: Counter[str] = field(default_factory=Counter)
+    sliding: Counter[str] = field(default_factory=Counter)  # the grid's sliding-window violations per cause
+    sliding_events: Counter[str] = field(default_factory=Counter)  # ... their events per cause
     chunk: tuple[array[float], ...] = field(default_factory=lambda: tuple(array("d") for _ in range(4)))
     totals: dict[str, float] = field(default_factory=lambda: dict.fromkeys(TOTAL_NAMES, 0.0))
     flows: dict[str, float] = field(default_factory=lambda: dict.fromkeys(FLOW_NAMES, 0.0))
@@ -117,6 +126,15 @@ class _Day:
 
 
 @dataclass
+class _GridEvent:
+    """An event of sliding-window violations of the grid exchange, still open."""
+
+    started_utc: float
+    last_utc: float
+    samples: Counter[str] = field(default_factory=Counter)
+
+
+@dataclass
 class _NightCharge:
     """The night charge running: how it started, what it has charged so far."""
 
@@ -156,6 +174,7 @@ class EventLog:
         self._candidate: tuple[str, float] | None = None  # a new mode and since when
         self._brief = 0
         self._faults: frozenset[str] = frozenset()
+        self._grid_event: _GridEvent | None = None
 
     def apply_config(self, config: Config) -> None:
         self._config = config
@@ -173,6 +192,7 @@ class EventLog:
             self._summary(complete=True)
         if self._day is None:
             self._day = _Day(date, record.t_utc)
+        self._grid_ramps(self._day, record)
         self._count(self._day, record)
         self._modes(record)
         if decision is not None:
@@ -188,6 +208,40 @@ class EventLog:
         if self._night is not None:
             self._night_charge_ended(held, "daemon-stopped")
         self._summary(complete=False)
+
+    # -- the grid's sliding-window violations
+
+    def _grid_ramps(self, day: _Day, r: CycleRecord) -> None:
+        event = self._grid_event
+        if event is not None and (r.grid_sliding_event or self._event_over(event, r.t_utc)):
+            self._end_grid_event(day)
+        if r.grid_sliding_cause is None:
+            return
+        day.sliding[r.grid_sliding_cause] += 1
+        if self._grid_event is None:
+            self._grid_event = _GridEvent(r.t_utc, r.t_utc)
+        self._grid_event.last_utc = r.t_utc
+        self._grid_event.samples[r.grid_sliding_cause] += 1
+
+    def _event_over(self, event: _GridEvent, t_utc: float) -> bool:
+        """A window without a violation has passed (the watch's rule for a new event)."""
+        tolerance = TIME_TOLERANCE * self._steps.period_s
+        return t_utc - event.last_utc >= DEFAULT_WINDOW_S - tolerance
+
+    def _end_grid_event(self, day: _Day) -> None:
+        event, self._grid_event = self._grid_event, None
+        if event is None:
+            return
+        cause = CAUSES[main_cause([event.samples[c] for c in CAUSES])]
+        day.sliding_events[cause] += 1
+        self._log.info(
+            "grid_ramp_event",
+            started_utc=iso_utc(event.started_utc, "seconds"),
+            last_utc=iso_utc(event.last_utc, "seconds"),
+            samples=sum(event.samples.values()),
+            cause=cause,
+            samples_by_cause={c: event.samples[c] for c in CAUSES if event.samples[c]},
+        )
 
     # -- steps and days
 
@@ -235,6 +289,7 @@ class EventLog:
         day = self._day
         if day is None:
             return
+        self._end_grid_event(day)  # an event is counted in its day: the day's end ends it
         self._day = None
         flows = day.energy()
         result = kpis(flows)
@@ -259,6 +314,12 @@ class EventLog:
                 "commanded": day.ramps["commanded"],
                 "unseen_at_grid": day.ramps["unseen_at_grid"],
                 "crr": round(day.ramps["unseen_at_grid"] / raw, 4) if raw else None,
+                "grid_sliding": {
+                    "samples": sum(day.sliding.values()),
+                    "events": sum(day.sliding_events.values()),
+                    "samples_by_cause": {c: day.sliding[c] for c in CAUSES},
+                    "events_by_cause": {c: day.sliding_events[c] for c in CAUSES},
+                },
             },
             night_charge_kwh=round(day.night_charge_kwh, 3),
             soc={

@@ -39,7 +39,7 @@ from controller.decision import (
     core_setpoints,
     decide,
 )
-from controller.ramps import RampWatch
+from controller.ramps import Loop, RampWatch, SlidingWatch
 from controller.timeutil import night_date, seconds_of_day, utc_offset_s
 from drivers.protocols import BatteryInverter, PowerMeter
 
@@ -127,6 +127,8 @@ class ControlLoop:
         self._clock_failing = False
         self._foreign_logged = False
         self._grid_ramps = RampWatch()
+        self._grid_sliding = SlidingWatch()
+        self._limits = Loop.from_config(config)  # what bounds the battery: the causes of grid violations
 
     # --- configuration ---------------------------------------------------------------------------
     def apply_config(self, config: Config) -> None:
@@ -136,6 +138,7 @@ class ControlLoop:
         self.sp = core_setpoints(config)
         self._decision_s = seconds_of_day(config.setpoints.night_charge.decision_time)
         self._readings.apply_config(config)
+        self._limits = Loop.from_config(config)
         self.inverter.limits = CommandLimits.from_battery(config.battery)
         self.inverter.soc_max_age_s = config.daemon.stale_after_s
         for group in self._groups():
@@ -272,6 +275,11 @@ class ControlLoop:
             t_utc, grid_w, self.config.site.pv.nameplate_w, sp.ramp_limit_pct_per_min,
             core.GAP_PERIODS * sp.control_period_s,
         )  # fmt: skip
+        sliding = self._grid_sliding.update(
+            t_utc, grid_w, battery_w, None if self._shadow else command, soc, p_ch, p_dis,
+            nameplate_w=self.config.site.pv.nameplate_w, limit_pct_per_min=sp.ramp_limit_pct_per_min,
+            loop=self._limits,
+        )  # fmt: skip
         record = CycleRecord(
             t_utc=t_utc,
             pv_w=pv_w,
@@ -292,6 +300,8 @@ class ControlLoop:
             overrun=lateness_s > self.period_s,
             strategy=sp.strategy.value,
             grid_ramp_violation=grid_violation,
+            grid_sliding_cause=sliding.cause,
+            grid_sliding_event=sliding.new_event,
             unit_cmd_w=unit_cmd_w,
         )
         for sink in self.sinks:

@@ -78,6 +78,17 @@ class CycleRecord:
         False,
         stored=False,
     )
+    grid_sliding_cause: str | None = column(
+        Kind.TEXT,
+        "the metered grid exchange differs from its reading 60 s earlier by the limit or more (any 60 s, "
+        "as a utility's meter reads it): the cause (delay, soc-limit, power-limit, controller); None when "
+        "it does not",
+        None,
+        stored=False,
+    )
+    grid_sliding_event: bool = column(
+        Kind.FLAG, "... and that violation starts an event (none in the 60 s before it)", False, stored=False
+    )
 
 
 def fields() -> tuple[dataclasses.Field[Any], ...]:

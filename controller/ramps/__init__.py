@@ -35,7 +35,7 @@ Modules: `definitions` (rates, masks, averages), `series` (every definition of o
 `watch` (live).
 """
 
-from controller.ramps.causes import CAUSES, CauseCounter, CauseCounts, EventTally, Loop
+from controller.ramps.causes import CAUSES, CauseCounter, CauseCounts, EventTally, Loop, main_cause
 from controller.ramps.counter import (
     COMMANDED,
     CONTROLLED,
@@ -65,7 +65,7 @@ from controller.ramps.definitions import (
     window_samples,
 )
 from controller.ramps.series import SERIES, SeriesCounter, SeriesRamps, series_ramps
-from controller.ramps.watch import RampWatch
+from controller.ramps.watch import RampWatch, Sliding, SlidingWatch
 
 __all__ = [
     "CAUSES",
@@ -94,11 +94,14 @@ __all__ = [
     "RampWatch",
     "SeriesCounter",
     "SeriesRamps",
+    "Sliding",
+    "SlidingWatch",
     "count_ramps",
     "count_violations",
     "effective_window",
     "infeasible_violations",
     "interval_averages",
+    "main_cause",
     "moving_average",
     "ramp_rates",
     "series_ramps",

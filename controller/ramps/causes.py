@@ -112,13 +112,15 @@ class Loop:
         """How long after a command changes the inverter may still lag it [s]."""
         return self.period_s + DELAY_TIME_CONSTANTS * self.time_constant_s
 
-    def lag_share(self, age_s: npt.ArrayLike) -> FloatArray:
+    def lag_share(self, age_s: float) -> float:
         """The share of a command's change, `age_s` seconds ago, an inverter may not have delivered yet
-        (0..1; 1 at the sample it is given at, 0 beyond `horizon_s`)."""
-        age = np.asarray(age_s, dtype=np.float64)
+        (0..1; 1 at the sample it is given at, ``exp(-age / tau)`` after, 0 beyond `horizon_s`)."""
+        if age_s > self.horizon_s + 1e-9:
+            return 0.0
         tau = self.time_constant_s
-        share = np.exp(-np.maximum(age, 0.0) / tau) if tau > 0 else (age <= 0.0).astype(np.float64)
-        return np.asarray(np.where(age <= self.horizon_s + 1e-9, share, 0.0), dtype=np.float64)
+        if tau > 0:
+            return math.exp(-max(age_s, 0.0) / tau)
+        return 1.0 if age_s <= 0.0 else 0.0
 
 
 def register_soc(soc: npt.ArrayLike, resolution: float) -> FloatArray:
@@ -223,6 +225,12 @@ class CauseCounts:
         return cls({c: int(d["samples"][c]) for c in CAUSES}, {c: int(d["events"][c]) for c in CAUSES})
 
 
+def main_cause(samples: npt.ArrayLike) -> int:
+    """An event's cause: the one of most of its samples (`samples`: a count per cause, in `CAUSES`
+    order); a tie goes to the first."""
+    return int(np.argmax(np.asarray(samples)))
+
+
 class EventTally:
     """Violations grouped into events as they come: a violation less than `gap` after the previous one
     (in samples, or seconds) is in its event; an event's cause is the cause of most of its samples.
@@ -253,7 +261,7 @@ class EventTally:
         """End the open event; its cause (None when none was open)."""
         if not self._open.any():
             return None
-        cause = int(np.argmax(self._open))  # the first of the most frequent
+        cause = main_cause(self._open)
         self.events[cause] += 1
         self._open[:] = 0
         self._last = None
@@ -261,7 +269,7 @@ class EventTally:
 
     def open_cause(self) -> int | None:
         """The cause of the open event so far (None when none is open)."""
-        return int(np.argmax(self._open)) if self._open.any() else None
+        return main_cause(self._open) if self._open.any() else None
 
 
 class CauseCounter:
@@ -290,7 +298,7 @@ class CauseCounter:
         self.lag = window_samples(window_s, dt_s)
         self.limit_w = limit_pct_per_min / 100.0 * nameplate_w * (self.lag * dt_s) / 60.0
         reach = math.floor(loop.horizon_s / dt_s + 1e-9)
-        self._weights = loop.lag_share(np.arange(reach + 1) * dt_s)
+        self._weights = np.array([loop.lag_share(j * dt_s) for j in range(reach + 1)])
         self._tail: dict[str, FloatArray] = {}  # the last samples: grid, net, deviation, expected, command
         self._samples = np.zeros(len(CAUSES), dtype=np.int64)
         self._tally = EventTally(self.lag)

@@ -24,6 +24,7 @@ from prometheus_client.registry import Collector
 
 from controller.daemon.energy import FLOWS, EnergyIntegrator
 from controller.decision import Mode, Reason
+from controller.ramps import CAUSES
 
 if TYPE_CHECKING:
     from config.schema import Config
@@ -246,6 +247,23 @@ class Metrics:
             namespace=ns,
             registry=r,
         )
+        self.grid_sliding = Counter(
+            "grid_ramp_violations_sliding",
+            "cycles whose metered grid exchange differs from its reading 60 s earlier by the ramp limit or "
+            "more (any 60 s, as a utility's meter reads it), by cause: delay (the loop's measure-then-act "
+            "and the inverter's lag), soc-limit, power-limit, controller",
+            ["cause"],
+            namespace=ns,
+            registry=r,
+        )
+        for cause in CAUSES:
+            self.grid_sliding.labels(cause)
+        self.grid_sliding_events = Counter(
+            "grid_ramp_events_sliding",
+            "events of those violations (violations less than 60 s apart are one event)",
+            namespace=ns,
+            registry=r,
+        )
         self.ramp_violations_unseen_at_grid = Counter(
             "ramp_violations_unseen_at_grid",
             "raw-PV violations at which the metered grid exchange stayed within the limit (outcome CRR)",
@@ -346,6 +364,10 @@ class Metrics:
             self.ramp_violations.labels("grid").inc()
         if row.ramp_controlled:
             self.ramp_violations_commanded.inc()
+        if row.grid_sliding_cause is not None:
+            self.grid_sliding.labels(row.grid_sliding_cause).inc()
+            if row.grid_sliding_event:
+                self.grid_sliding_events.inc()
         self.set_devices_up(row.faults)
         for flow, joules in self._energy.add(row.t_utc, row.pv_w, row.load_w, row.battery_w).items():
             if joules > 0:

@@ -1,12 +1,13 @@
 """Today's curves for the live page, from the telemetry database, downsampled in SQLite (I/O, threads).
 
 A day of 2 s rows is 43,200 rows; the page gets at most `MAX_POINTS` buckets of it (2 minutes each at
-2 s): the mean, minimum and maximum of each series, the raw-PV and grid ramp violations and whether the
-night charge ran. SQLite aggregates the rows (the GIL is released while it steps), so a request costs the
-control loop almost nothing; completed buckets are cached and only the newest ones are read again, so a
-page polling every few seconds reads a few rows per request. One request at a time reads the database
-(the others wait for its result, `READ_TIMEOUT_S` at most) over a read-only connection: telemetry in WAL
-mode never blocks the writer for a reader.
+2 s): the mean, minimum and maximum of each series, the raw-PV and grid ramp violations (the grid's cycle
+to cycle, and over any 60 s: against the row nearest 60 s earlier, as `controller.ramps.SlidingWatch`
+compares) and whether the night charge ran. SQLite aggregates the rows (the GIL is released while it
+steps), so a request costs the control loop almost nothing; completed buckets are cached and only the
+newest ones are read again, so a page polling every few seconds reads a few rows per request. One
+request at a time reads the database (the others wait for its result, `READ_TIMEOUT_S` at most) over a
+read-only connection: telemetry in WAL mode never blocks the writer for a reader.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ from typing import Any, Final
 from config.schema import Config
 from controller.core import GAP_PERIODS
 from controller.daemon.forecast.nights import night_window
+from controller.ramps import DEFAULT_WINDOW_S
+from controller.ramps.watch import TIME_TOLERANCE
 from controller.timeutil import iso_utc, local_instant
 
 MAX_POINTS: Final = 720  # buckets a day at most: 2 min at a 2 s period
@@ -31,16 +34,23 @@ READ_TIMEOUT_S: Final = 5.0  # a request waits this long for another one's read,
 REFRESH_ALL_S: Final = 300.0  # every bucket is read again this often (rows written late, a retention pass)
 _COLUMNS: Final = (
     "rows", "soc", "soc_min", "soc_max", "pv", "pv_min", "pv_max", "delivered", "grid", "grid_min",
-    "grid_max", "battery", "pv_ramps", "grid_ramps", "night_charge", "faulty",
+    "grid_max", "battery", "pv_ramps", "grid_ramps", "grid_sliding", "night_charge", "faulty",
 )  # fmt: skip
 _ROUND: Final = {"soc": 4, "soc_min": 4, "soc_max": 4}  # the powers to whole watts
 
-# The rows from :lo on (a few earlier ones too, for the grid's slope to the previous row), per bucket.
-_SQL: Final = """
+# The rows from :lo on (a few earlier ones too, for the grid's slope to the previous row; and the row
+# nearest 60 s earlier, within a quarter period, for the sliding window), per bucket.
+_EARLIER: Final = """(SELECT v FROM (SELECT c.{column} AS v, MIN(ABS(c.t_utc - (o.t_utc - :window_s)))
+     FROM cycles c WHERE c.t_utc BETWEEN o.t_utc - :window_s - :tol_s AND o.t_utc - :window_s + :tol_s))"""
+_SQL: Final = f"""
 WITH w AS (
     SELECT t_utc, soc, pv_w, grid_w, battery_w, mode, faults, ramp_violation,
            LAG(grid_w) OVER (ORDER BY t_utc) AS grid_prev, LAG(t_utc) OVER (ORDER BY t_utc) AS t_prev
     FROM cycles WHERE t_utc >= :lo - :lead_s AND t_utc < :hi
+), s AS (
+    SELECT o.*, {_EARLIER.format(column="grid_w")} AS grid_window,
+           {_EARLIER.format(column="t_utc")} AS t_window
+    FROM w AS o WHERE o.t_utc >= :lo
 )
 SELECT CAST((t_utc - :day0) / :bucket_s AS INTEGER) AS b,
        COUNT(*), AVG(soc), MIN(soc), MAX(soc), AVG(pv_w), MIN(pv_w), MAX(pv_w), AVG(pv_w + battery_w),
@@ -49,8 +59,11 @@ SELECT CAST((t_utc - :day0) / :bucket_s AS INTEGER) AS b,
                      AND t_utc - t_prev <= :max_step_s
                      AND ABS(grid_w - grid_prev) * 6000.0 / (:nameplate_w * (t_utc - t_prev)) >= :limit
                 THEN 1 ELSE 0 END),
+       SUM(CASE WHEN grid_window IS NOT NULL AND grid_w IS NOT NULL
+                     AND ABS(grid_w - grid_window) * 6000.0 / (:nameplate_w * (t_utc - t_window)) >= :limit
+                THEN 1 ELSE 0 END),
        MAX(mode = 'night-charge'), SUM(faults != '')
-FROM w WHERE t_utc >= :lo GROUP BY b ORDER BY b
+FROM s GROUP BY b ORDER BY b
 """
 
 
@@ -150,6 +163,8 @@ class DayCurves:
             "max_step_s": GAP_PERIODS * period,
             "nameplate_w": cfg.site.pv.nameplate_w,
             "limit": cfg.setpoints.ramp_limit_pct_per_min,
+            "window_s": DEFAULT_WINDOW_S,
+            "tol_s": TIME_TOLERANCE * period,
         }
         rows = self._connection().execute(_SQL, params).fetchall()
         self.reads += 1

@@ -217,6 +217,7 @@ def _record_json(r: CycleRecord) -> dict[str, Any]:
         "overrun": r.overrun,
         "ramp_violation": r.ramp_violation,
         "grid_ramp_violation": r.grid_ramp_violation,
+        "grid_sliding_cause": r.grid_sliding_cause,
         "forecast_cloudy": r.forecast_cloudy,
     }
 

@@ -275,19 +275,23 @@ function drawPower(d) {
   line(f, d.t, kw(d.pv), "pv");
   line(f, d.t, kw(d.delivered), "delivered");
   line(f, d.t, kw(d.grid), "gridline");
-  let pvRamps = 0, gridRamps = 0;
+  let pvRamps = 0, gridRamps = 0, gridSliding = 0;
   const w = Math.max(f.X(d.from_utc + d.bucket_s) - f.X(d.from_utc), 2);
   d.t.forEach((t, i) => {
     pvRamps += d.pv_ramps[i] || 0;
     gridRamps += d.grid_ramps[i] || 0;
+    gridSliding += d.grid_sliding[i] || 0;
     if (d.pv_ramps[i]) el(svg, "rect", { class: "pvramp", x: f.X(t), y: f.m.t, width: w, height: 7 });
     if (d.grid_ramps[i]) el(svg, "rect", { class: "gridramp", x: f.X(t), y: f.m.t + 9, width: w, height: 7 });
+    if (d.grid_sliding[i]) el(svg, "rect", { class: "gridsliding", x: f.X(t), y: f.m.t + 18, width: w, height: 7 });
   });
   nowLine(f);
   svg.dataset.points = String(d.t.length);
   svg.dataset.pvRamps = String(pvRamps);
   svg.dataset.gridRamps = String(gridRamps);
-  setText("ramp-counts", "today: " + pvRamps + " raw-PV ramp violations, " + gridRamps + " at the grid");
+  svg.dataset.gridSliding = String(gridSliding);
+  setText("ramp-counts", "today: " + pvRamps + " raw-PV ramp violations, " + gridRamps +
+    " at the grid cycle to cycle, " + gridSliding + " at the grid over any 60 s (what a utility counts)");
 }
 
 function drawToday() {
