@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from config import load_config
+from controller import ramps
 from simulator import report
 from simulator.engine import Response
 from simulator.engine import simulate as simulate_whole
@@ -46,7 +47,9 @@ def _close(a: Any, b: Any, path: str = "") -> None:
         assert a == b, (path, a, b)
 
 
-def _whole_document(cfg: Any, profiles: Any, forecast: Any, definition: str = "paper") -> dict[str, Any]:
+def _whole_document(
+    cfg: Any, profiles: Any, forecast: Any, definition: str = ramps.DEFAULT_DEFINITION
+) -> dict[str, Any]:
     """kpis.json as the whole-array code makes it (what `vrfb-ems simulate` did before streaming)."""
     runs = cases(parse_strategies("scm,scm-rr,scm-rr-wf"), parse_methods(None, cfg), cfg)
     results = {}
@@ -94,19 +97,20 @@ def test_streamed_kpis_equal_the_whole_array_kpis_on_payerne_with_the_oracle(
     threads: int | None, tmp_path: Path
 ) -> None:
     """Nine days of Payerne's 1-min irradiance (pvlib, oracle forecast), three ramp definitions' worth of
-    chunk edges: the sliding-window definition, chunks of 50,001 steps; the oracle's clear sky on its
+    chunk edges: the paper's definition for the outcome (every definition in the series' counts), chunks
+    of 50,001 steps; the oracle's clear sky on its
     thread while the PV is scanned (threads None) and after it (threads 1, as a sweep runs a case)."""
     cfg = load_config(PAYERNE_CONFIG)
     span = {"start": dt_utc("2016-06-03"), "end": dt_utc("2016-06-12")}
     profiles = build_profiles(cfg.site, 2.0, **PAYERNE_ARGS, **span)
     forecast = load_forecast("oracle", cfg, profiles, demo=False)
-    want = _whole_document(cfg, profiles, forecast, "sliding-window")
+    want = _whole_document(cfg, profiles, forecast, "paper")
     runs = cases(parse_strategies("scm,scm-rr,scm-rr-wf"), parse_methods(None, cfg), cfg)
     with open_profiles(cfg.site, 2.0, **PAYERNE_ARGS, **span) as source:
         acc, _ = pv_pass(source, cfg, oracle=True, events=False, chunk_steps=50_001)
         assert acc is not None and oracle_forecast(acc).cloudy == forecast.cloudy
         streamed = simulate_streaming(
-            source, runs, None, tmp_path, config=cfg, definition="sliding-window", chunk_steps=50_001,
+            source, runs, None, tmp_path, config=cfg, definition="paper", chunk_steps=50_001,
             outputs=Outputs(timeseries="parquet", columns=("soc", "mode"), plots=False), threads=threads,
         )  # fmt: skip
     got = report.kpis_document(streamed.runs)
