@@ -148,6 +148,8 @@ def test_local_pool_and_dask_cluster_give_the_same_rows_and_record_the_failed_ca
     assert [r["status"] for r in local] == ["ok"] * 5 + ["failed"]
     assert "ProfileError" in str(local[5]["error"]) and "missing.csv" in str(local[5]["error"])
     assert local[0]["SCR"] is not None and local[0]["ramps_original"] > 0
+    causes = ("ramps_grid_delay", "ramps_grid_soc_limit", "ramps_grid_power_limit", "ramps_grid_controller")
+    assert sum(local[0][c] for c in causes) == local[0]["ramps_grid_sliding_samples"]
     assert local[0]["soc_end"] != local[2]["soc_end"]  # the battery size matters
     assert (tmp_path / "local" / "results.csv").read_text().count("\n") == 7
     assert (tmp_path / "local" / "sweep-battery_capacity_wh.png").read_bytes()[:4] == b"\x89PNG"
