@@ -359,9 +359,8 @@ def _profile_args(p: argparse.ArgumentParser) -> None:
         "--ramp-definition",
         choices=["sliding-window", "paper", "interval-average"],
         default="sliding-window",
-        help="how the outcome's violating ramps (CRR, ...) are counted: sliding-window (any 60 s, as a "
-        "utility's meter reads it), paper (Eq. 1 per sample), interval-average (60 s averages) "
-        "(default: sliding-window; kpis.json holds every definition's counts either way)",
+        help="how the outcome's ramps (CRR, ...) are counted: sliding-window (any 60 s, a utility's view; "
+        "the default), paper (Eq. 1 per sample), interval-average (60 s averages); kpis.json has all",
     )
     p.add_argument(
         "--out", metavar="DIR", required=True, type=cliargs.folder, help="output folder (required)"

@@ -303,7 +303,7 @@ def run_case(spec: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _simulate_case(spec: Mapping[str, Any]) -> dict[str, Any]:
-    from controller.ramps import CAUSES, DEFAULT_DEFINITION
+    from controller.ramps import DEFAULT_DEFINITION, grid_columns
     from simulator.engine import Response
     from simulator.profiles import demo_weather_path
     from simulator.runs import cases, file_forecast, open_inputs, parse_strategies
@@ -346,15 +346,7 @@ def _simulate_case(spec: Mapping[str, Any]) -> dict[str, Any]:
         row[f"{name}_kwh"] = None if wh is None else wh / 1000.0
     counts = k.get("ramps") or {}
     row.update({f"ramps_{n}": counts.get(n) for n in RAMP_COLUMNS})
-    grid = (counts.get("series") or {}).get("grid") or {}
-    sliding = grid.get("sliding_window") or {}
-    row["ramps_grid_sliding_samples"], row["ramps_grid_sliding_events"] = (
-        sliding.get("samples"),
-        sliding.get("events"),
-    )
-    row["ramps_grid_interval_worst"] = grid.get("interval_average_worst")
-    causes = (counts.get("causes") or {}).get("samples") or {}
-    row.update({f"ramps_grid_{c.replace('-', '_')}": causes.get(c) for c in CAUSES})
+    row.update(grid_columns(counts))
     row["soc_end"] = k["meta"]["soc_end"]
     row["steps"] = streamed.steps
     row["engine_s"] = round(entry.engine_s, 3)

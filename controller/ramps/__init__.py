@@ -47,7 +47,7 @@ from controller.ramps.counter import (
     Available,
     RampCounter,
 )
-from controller.ramps.counts import RampCounts, count_ramps, infeasible_violations
+from controller.ramps.counts import RampCounts, count_ramps, grid_columns, infeasible_violations
 from controller.ramps.definitions import (
     DEFAULT_DEFINITION,
     DEFAULT_WINDOW_S,
@@ -99,6 +99,7 @@ __all__ = [
     "count_ramps",
     "count_violations",
     "effective_window",
+    "grid_columns",
     "infeasible_violations",
     "interval_averages",
     "main_cause",

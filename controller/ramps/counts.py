@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from controller.ramps.causes import CauseCounter, CauseCounts, Loop
+from controller.ramps.causes import CAUSES, CauseCounter, CauseCounts, Loop
 from controller.ramps.definitions import (
     _DESCRIPTIONS,
     DEFAULT_DEFINITION,
@@ -342,3 +342,18 @@ def count_ramps(
         series=by_series,
         causes=causes,
     )
+
+
+def grid_columns(ramps: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The grid's counts over any 60 s of a kpis.json ``"ramps"`` entry as flat columns (a sweep's rows):
+    ``ramps_grid_sliding_samples``, ``..._events``, ``ramps_grid_interval_worst`` and per cause
+    ``ramps_grid_delay``, ``..._soc_limit``, ``..._power_limit``, ``..._controller`` (None: not counted)."""
+    grid = ((ramps or {}).get("series") or {}).get("grid") or {}
+    sliding = grid.get("sliding_window") or {}
+    causes = ((ramps or {}).get("causes") or {}).get("samples") or {}
+    return {
+        "ramps_grid_sliding_samples": sliding.get("samples"),
+        "ramps_grid_sliding_events": sliding.get("events"),
+        "ramps_grid_interval_worst": grid.get("interval_average_worst"),
+        **{f"ramps_grid_{c.replace('-', '_')}": causes.get(c) for c in CAUSES},
+    }
