@@ -294,12 +294,13 @@ def format_kpis(result: Mapping[str, Any], db: str) -> str:
         f"{'n/a' if err is None else f'{100.0 * err:.2g} %'}"
     )
     if r:
+        paper = ((r.get("series") or {}).get("pv") or {}).get("per_sample", "n/a")
         lines.append(
             f"ramps ({r['definition']}: {r['description']}; limit {r['limit_pct_per_min']:g} %/min of "
             f"{r['nameplate_w']:g} W, in {r['unit']}): raw PV {r['original']}, metered grid exchange "
             f"{r['grid_violations']}, PV + battery {r['output_violations']}; of the raw PV violations "
-            f"{r['controlled']} not seen at the grid, {r['infeasible']} beyond the battery's power, "
-            f"{r['commanded']} commanded away (on the paper's definition)"
+            f"{r['controlled']} not seen at the grid, {r['infeasible']} beyond the battery's power; on the "
+            f"paper's definition (per sample) {r['commanded']} of {paper} commanded away"
         )
         lines.extend(every_definition_lines(r))
     if len(m["strategies"]) > 1:
