@@ -324,6 +324,11 @@ def every_definition_lines(r: Mapping[str, Any]) -> list[str]:
             f"samples in {s['sliding_window']['events']} events, largest step "
             f"{'n/a' if step is None else f'{step:.0f} W'}"
         )
+        if name == "grid" and s.get("max_w") is not None:
+            low = s.get("min_w")
+            export = "n/a" if low is None else f"{max(-low, 0.0):.0f} W"
+            peak = max(s["max_w"], 0.0)
+            lines.append(f"metered grid exchange, peaks: import {peak:.0f} W, export {export}")
     causes = r.get("causes")
     if causes:
         parts = ", ".join(

@@ -75,6 +75,30 @@ def test_stepped_night_charge_follows_the_simulation(tmp_path: Path) -> None:
     assert "night-charge" in modes
 
 
+def test_an_import_cap_holds_at_the_plant_meter_through_a_night_charge(tmp_path: Path) -> None:
+    """The night charge at `auto` throttles to the contract's import cap minus the load, at the plant's
+    own meter (its truth log), as in the simulation; the peaks are reported beside the counts."""
+    config = tmp_path / "site.yaml"
+    cap_w = 2_500.0  # under the load (about 1.3 kW at night) plus what `auto` asks for
+    config.write_text(
+        f"setpoints:\n  night_charge:\n    power_w: auto\n  grid:\n    import_limit_w: {cap_w}\n",
+        encoding="utf-8",
+    )
+    start = dt.datetime(2018, 1, 3, 1, 50, tzinfo=dt.UTC)  # the cloudy 3 January: the night charge runs
+    out = tmp_path / "cap"
+    result = run_hil(HilSpec(str(config), "stepped", Strategy.SCM_RR_WF, start, 0.5, out))
+
+    assert result["verdict"] == {"pass": True, "problems": []}
+    modes = set(read_cycles(out / "telemetry.sqlite", columns=["mode"])["mode"])
+    assert "night-charge" in modes
+    truth = result["grid_peaks_plant_truth"]
+    assert truth is not None and cap_w - 400.0 < truth["import_w"] <= cap_w, truth  # charging, under the cap
+    assert result["grid_peaks_hil"]["import_w"] == pytest.approx(truth["import_w"], abs=1.0)
+    assert result["grid_peaks_sim"]["import_w"] <= cap_w
+    lines = (out / "hil_vs_sim.json").read_text(encoding="utf-8")
+    assert '"grid_peaks_plant_truth"' in lines
+
+
 def test_hil_command_writes_the_run_folder(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = subprocess.run(

@@ -30,10 +30,10 @@ def by_hand_series() -> np.ndarray:
 #   differences 220, 110, -330, 220, -220 reach 100 W: 5.
 # - from sample 1: 0, 0, 330, 330, 220, 0, 0, 0, 0, 110, 110, 0, 0: 330, -110, -220, 110, -110: 5.
 # - from sample 2: 0, 110, 330, 330, 110, 0, 0, 0, 0, 220, 0, 0: 110, 220, -220, -110, 220, -220: 6, the worst.
-# - the largest step: 330 W.
+# - the largest step: 330 W; the extremes 330 W and 0 W.
 BY_HAND = ramps.SeriesRamps(
     per_sample=4, interval_average=5, interval_average_worst=6, sliding_window=10, sliding_events=3,
-    largest_step_w=330.0, window_s=60.0,
+    largest_step_w=330.0, window_s=60.0, max_w=330.0, min_w=0.0,
 )  # fmt: skip
 
 
@@ -51,6 +51,23 @@ def test_a_series_cut_into_chunks_anywhere_gives_the_same_counts() -> None:
         sliding = np.concatenate([m.sliding_window for m in masks])
         assert np.flatnonzero(sliding).tolist() == [7, 8, 9, 15, 16, 17, 30, 31, 33, 34], cuts
         assert np.flatnonzero(np.concatenate([m.per_sample for m in masks])).tolist() == [7, 15, 30, 32]
+
+
+def test_the_extremes_are_the_peak_import_and_export_whole_in_chunks_and_summed() -> None:
+    x = np.array([120.0, np.nan, 4_010.5, -2_500.0, np.nan, 300.0, -40.0])  # grid: + import, - export
+    whole = ramps.series_ramps(x, DT, PN, LIMIT)
+    assert (whole.max_w, whole.min_w) == (4_010.5, -2_500.0)
+    for cut in range(1, x.size):
+        counter = ramps.SeriesCounter(DT, PN, LIMIT)
+        counter.add(x[:cut])
+        counter.add(x[cut:])
+        assert (counter.counts().max_w, counter.counts().min_w) == (4_010.5, -2_500.0), cut
+    first, second = ramps.series_ramps(x[:3], DT, PN, LIMIT), ramps.series_ramps(x[3:], DT, PN, LIMIT)
+    assert ((first + second).max_w, (first + second).min_w) == (4_010.5, -2_500.0)
+    assert ramps.SeriesRamps.from_dict(whole.as_dict()) == whole
+    empty = ramps.series_ramps(np.full(4, np.nan), DT, PN, LIMIT)
+    assert (empty.max_w, empty.min_w) == (None, None)
+    assert empty.as_dict()["max_w"] is None
 
 
 def test_a_change_of_exactly_the_limit_violates() -> None:
@@ -84,6 +101,7 @@ def plain_counts(x: list[float], lag: int, limit_w: float, step_limit_w: float) 
         per_sample=per_sample, interval_average=per_start[0], interval_average_worst=max(per_start),
         sliding_window=len(bad), sliding_events=events,
         largest_step_w=max(abs(b - a) for a, b in itertools.pairwise(x)), window_s=lag * 2.0,
+        max_w=max(x), min_w=min(x),
     )  # fmt: skip
 
 

@@ -11,7 +11,9 @@ arithmetic of `controller.ramps.definitions` (so each count equals that definiti
 - ``sliding_window``: ``|x(t) - x(t - window)| >= limit`` at every sample ("sliding-window"), as samples
   and as events: runs of violating samples, where violations less than one window apart are one event
   (a utility reads "any 60 s": one cloud edge is one event however many samples straddle it);
-- ``largest_step_w``: the largest change between two consecutive samples [W].
+- ``largest_step_w``: the largest change between two consecutive samples [W];
+- ``max_w``, ``min_w``: the series' extremes [W] (for the grid exchange: the peak import, and the peak
+  export as a negative value).
 
 A chunk's comparisons reach back at most two windows, so the counter carries the last ``2 window / dt - 1``
 samples, one count per possible start of the intervals, and the last violation's index: a year at 2 s is
@@ -57,8 +59,11 @@ class SeriesRamps:
         The largest change between consecutive samples [W]; None without two consecutive valid samples.
     window_s : float
         The window of the windowed definitions [s].
+    max_w, min_w : float or None
+        The largest and the smallest value [W]; None without a valid sample.
 
-    Two periods counted alike add up (`__add__`): the counts add, the largest step is the larger. The sum
+    Two periods counted alike add up (`__add__`): the counts add, the largest step and the extremes are
+    the larger (the smaller). The sum
     of two periods' worst starts is each period's own worst, at most one more than one start for the two
     would give per period boundary: an upper bound.
     """
@@ -70,11 +75,15 @@ class SeriesRamps:
     sliding_events: int
     largest_step_w: float | None
     window_s: float = DEFAULT_WINDOW_S
+    max_w: float | None = None
+    min_w: float | None = None
 
     def __add__(self, other: SeriesRamps) -> SeriesRamps:
         if self.window_s != other.window_s:
             raise ValueError("only counts of one window add up")
         steps = [s for s in (self.largest_step_w, other.largest_step_w) if s is not None]
+        tops = [s for s in (self.max_w, other.max_w) if s is not None]
+        lows = [s for s in (self.min_w, other.min_w) if s is not None]
         return SeriesRamps(
             per_sample=self.per_sample + other.per_sample,
             interval_average=self.interval_average + other.interval_average,
@@ -83,6 +92,8 @@ class SeriesRamps:
             sliding_events=self.sliding_events + other.sliding_events,
             largest_step_w=max(steps) if steps else None,
             window_s=self.window_s,
+            max_w=max(tops) if tops else None,
+            min_w=min(lows) if lows else None,
         )
 
     def as_dict(self) -> dict[str, Any]:
@@ -94,6 +105,8 @@ class SeriesRamps:
             "sliding_window": {"samples": self.sliding_window, "events": self.sliding_events},
             "largest_step_w": None if self.largest_step_w is None else round(self.largest_step_w, 1),
             "window_s": float(self.window_s),
+            "max_w": None if self.max_w is None else round(self.max_w, 1),
+            "min_w": None if self.min_w is None else round(self.min_w, 1),
         }
 
     @classmethod
@@ -108,6 +121,8 @@ class SeriesRamps:
             sliding_events=int(sliding["events"]),
             largest_step_w=None if d.get("largest_step_w") is None else float(d["largest_step_w"]),
             window_s=float(d.get("window_s", DEFAULT_WINDOW_S)),
+            max_w=None if d.get("max_w") is None else float(d["max_w"]),
+            min_w=None if d.get("min_w") is None else float(d["min_w"]),
         )
 
 
@@ -149,11 +164,18 @@ class SeriesCounter:
         self._per_sample = self._sliding = self._events = 0
         self._last_bad: int | None = None  # the index of the last sliding-window violation
         self._largest: float | None = None
+        self._max: float | None = None
+        self._min: float | None = None
 
     def add(self, x: npt.ArrayLike) -> Masks:
         """Count the next chunk; returns its per-sample masks."""
         chunk = _floats(x)
         n, lag = chunk.size, self.lag
+        finite = chunk[np.isfinite(chunk)]
+        if finite.size:
+            top, low = float(finite.max()), float(finite.min())
+            self._max = top if self._max is None else max(self._max, top)
+            self._min = low if self._min is None else min(self._min, low)
         ext = np.concatenate((self._tail, chunk)) if self._tail.size else chunk
         o = ext.size - n  # the chunk's first sample in `ext`
         g0 = self._seen - o  # the series index of ext[0]
@@ -226,6 +248,8 @@ class SeriesCounter:
             sliding_events=self._events,
             largest_step_w=self._largest,
             window_s=self.window_s,
+            max_w=self._max,
+            min_w=self._min,
         )
 
 

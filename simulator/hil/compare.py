@@ -225,6 +225,9 @@ def hil_vs_sim(
         "grid_sliding_events_hil": events_hil,
         "grid_sliding_events_sim": events_sim,
         "grid_sliding_events_agree": counts_agree(events_hil, events_sim),
+        "grid_peaks_hil": _grid_peaks(hil_kpis[OUTCOME_DEFINITION]),
+        "grid_peaks_sim": _grid_peaks(sim_kpis[OUTCOME_DEFINITION]),
+        "grid_peaks_plant_truth": _truth_peaks(truth),
         "grid_causes_hil": (hil_kpis[OUTCOME_DEFINITION].get("ramps") or {}).get("causes"),
         "grid_causes_sim": (sim_kpis[OUTCOME_DEFINITION].get("ramps") or {}).get("causes"),
         "crr_hil": crr_hil,
@@ -239,6 +242,24 @@ def hil_vs_sim(
             summary.get("energy_j"), hil_kpis[OUTCOME_DEFINITION].get("energy_wh") or {}
         ),
     }
+
+
+def _grid_peaks(k: dict[str, Any]) -> dict[str, float | None] | None:
+    """The grid's peak import and peak export [W] (export as a positive figure) of a kpis.json entry."""
+    grid = (((k.get("ramps") or {}).get("series")) or {}).get("grid")
+    if not grid or grid.get("max_w") is None:
+        return None
+    low = grid.get("min_w")
+    export = None if low is None else max(-float(low), 0.0)
+    return {"import_w": max(float(grid["max_w"]), 0.0), "export_w": export}
+
+
+def _truth_peaks(truth: dict[str, np.ndarray] | None) -> dict[str, float | None] | None:
+    """The same from the plant's truth log (the exchange the plant's own meter saw), where it has one."""
+    if truth is None or "grid_w" not in truth or not np.isfinite(truth["grid_w"]).any():
+        return None
+    g = truth["grid_w"][np.isfinite(truth["grid_w"])]
+    return {"import_w": round(max(float(g.max()), 0.0), 1), "export_w": round(max(-float(g.min()), 0.0), 1)}
 
 
 def _sliding_events(k: dict[str, Any]) -> int | None:
@@ -377,12 +398,25 @@ def format_result(r: dict[str, Any]) -> str:
             f"{_num(sim['paper'])}, 60 s interval averages {_num(hil['interval-average'])} vs "
             f"{_num(sim['interval-average'])}",
             _causes_line(r),
+            _peaks_line(r),
             f"fallback: {r.get('fallback_cycles', 0)} of {r['cycles']} cycles",
             f"CRR (raw-PV violations the grid did not see): HIL {pct(r['crr_hil'])}, "
             f"simulation {pct(r['crr_sim'])}",
             *_unit_lines(r),
             _energy_line(r),
         ]
+    )
+
+
+def _peaks_line(r: dict[str, Any]) -> str:
+    def one(p: dict[str, float | None] | None, key: str) -> str:
+        return "n/a" if not p else _num(p.get(key), " W", 0)
+
+    hil, sim, truth = r.get("grid_peaks_hil"), r.get("grid_peaks_sim"), r.get("grid_peaks_plant_truth")
+    return (
+        f"grid peaks, HIL vs simulation (plant meter): import {one(hil, 'import_w')} vs "
+        f"{one(sim, 'import_w')} ({one(truth, 'import_w')}), export {one(hil, 'export_w')} vs "
+        f"{one(sim, 'export_w')} ({one(truth, 'export_w')})"
     )
 
 

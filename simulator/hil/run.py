@@ -358,5 +358,6 @@ def read_truth(path: Path) -> dict[str, np.ndarray] | None:
         rows = list(csv.DictReader(f))
     if not rows:
         return None
-    wanted = ["t_utc", "soc", *(c for c in rows[0] if ":" in c)]  # and each unit's columns
+    wanted = ["t_utc", "soc", *(c for c in ("grid_w",) if c in rows[0]), *(c for c in rows[0] if ":" in c)]
+    # the metered grid exchange, and each unit's columns
     return {c: np.array([float(r[c]) if r[c] != "" else np.nan for r in rows]) for c in wanted}

@@ -46,6 +46,7 @@ EVERY_DEFINITION_ROWS = (
     ("sliding_samples", "sliding {w}, samples"),
     ("sliding_events", "sliding {w}, events"),
     ("largest_step_w", "largest step [W]"),
+    ("max_w", "peak (import) [W]"),
 )
 
 
@@ -59,7 +60,7 @@ def _every_definition(series: dict[str, Any] | None, key: str) -> str:
             value = entry["sliding_window"][key.removeprefix("sliding_")]
         else:
             value = entry[key]
-        return "n/a" if value is None else f"{value:.0f}" if key == "largest_step_w" else str(value)
+        return "n/a" if value is None else f"{value:.0f}" if key.endswith("_w") else str(value)
 
     return f"{one(series['grid'])} ({one(series['pv'])})" if "pv" in series else one(series["grid"])
 
