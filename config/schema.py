@@ -17,6 +17,8 @@ from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationInfo, field_validator, model_validator
 
+from config.tariff import Tariff
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
@@ -725,6 +727,7 @@ class Config(_Strict):
     observability: Observability = Observability()
     daemon: Daemon = Daemon()
     plant: Plant = Plant()
+    tariff: Tariff | None = Field(None, description="grid supply periods and prices; null = no cost computed")
 
     @model_validator(mode="after")
     def _setpoints_within_the_battery(self) -> Config:
