@@ -134,6 +134,28 @@ def no_usable_rows(result: Mapping[str, Any], db: str) -> str | None:
     )
 
 
+def telemetry_cost(
+    t_utc: FloatArray, grid_w: FloatArray, no_battery_w: FloatArray, dt_s: FloatArray, meta: Mapping[str, str]
+) -> dict[str, Any] | None:
+    """The ``cost`` entry of the rows under the tariff the daemon recorded in ``meta`` (`config_meta`):
+    None when it recorded none; ``{"error": ...}`` when the entry cannot be read (the KPIs go on)."""
+    text = meta.get("tariff")
+    if not text:
+        return None
+    from pydantic import ValidationError
+
+    from config.tariff import Tariff
+    from controller.tariff import cost_of
+
+    try:
+        tariff = Tariff.model_validate_json(text)
+    except (ValidationError, ValueError) as exc:
+        first = exc.errors()[0]["msg"] if isinstance(exc, ValidationError) else str(exc)
+        return {"error": f"the tariff recorded with the telemetry cannot be read: {first[:120]}"}
+    tz = meta.get("timezone") or "Europe/Lisbon"
+    return cost_of(tariff, tz, t_utc, grid_w, dt_s, no_battery_w=no_battery_w)
+
+
 def telemetry_kpis(
     data: Mapping[str, npt.NDArray[Any]],
     meta: Mapping[str, str],
@@ -210,6 +232,9 @@ def telemetry_kpis(
     if soc_start is not None and soc_end is not None and capacity is not None:
         stored = (soc_end - soc_start) * capacity
     result = compute_kpis(pv, load, bat, dt_s, ramps=counts, stored_energy_change_wh=stored)
+    cost = telemetry_cost(t, grid, np.asarray(load, np.float64) - np.asarray(pv, np.float64), dt_s, meta)
+    if cost is not None:
+        result["cost"] = cost
     strategies = sorted({str(s) for s in data.get("strategy", np.array([], dtype=object)) if s})
     gap_rows = np.flatnonzero(gap)
     result["meta"] = {
@@ -282,6 +307,10 @@ def format_kpis(result: Mapping[str, Any], db: str) -> str:
             f"{r['controlled']} not seen at the grid, {r['infeasible']} beyond the battery's power, "
             f"{r['commanded']} commanded away"
         )
+    if "cost" in result:
+        from controller.tariff.cost import cost_lines
+
+        lines += cost_lines(result["cost"])
     if len(m["strategies"]) > 1:
         lines.append(f"note: the window spans several strategies ({', '.join(m['strategies'])})")
     return "\n".join(lines)

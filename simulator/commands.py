@@ -465,6 +465,10 @@ def simulate(args: argparse.Namespace) -> int:
             )  # fmt: skip
             report.write_kpis_json(streamed.runs, out / "kpis.json")
     print(report.format_table(streamed.runs))
+    from simulator.report.cost import format_cost_table
+
+    if (cost := format_cost_table(streamed.runs)) is not None:
+        print("\n" + cost)
     weather_source = next(iter(streamed.runs.values())).meta.get("weather_source")
     print(
         f"\n{streamed.steps:,} steps of {streamed.period_s:g} s x {len(runs)} runs "

@@ -11,6 +11,7 @@ from config import Config, Strategy, load_config
 from controller import ramps
 from controller.errors import UserError
 from controller.kpi import compute_kpis
+from controller.tariff import cost_of
 from controller.timeutil import parse_instant
 from simulator.engine import CloudyDays, RunResult, battery_model, nights_charged
 from simulator.profiles import (
@@ -193,6 +194,11 @@ def evaluate(result: RunResult, cfg: Config, definition: str) -> dict[str, Any]:
         ramps=counts,
         stored_energy_change_wh=result.stored_energy_delta_wh,
     )
+    if cfg.tariff is not None:  # the metered grid series, and the same load and PV with no battery
+        dt_s, no_battery = result.meta["period_s"], result.load_w - result.pv_w
+        k["cost"] = cost_of(
+            cfg.tariff, cfg.site.timezone, result.t_utc, result.grid_w, dt_s, no_battery_w=no_battery
+        )
     k["meta"] = dict(result.meta)
     k["meta"]["nights_charged"] = [d.isoformat() for d in nights_charged(result, cfg.site.tz)]
     k["meta"]["soc_end"] = round(result.soc_end, 5)

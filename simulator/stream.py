@@ -33,6 +33,7 @@ import numpy.typing as npt
 
 from config import Config, Strategy
 from controller import core, kpi, ramps
+from controller.tariff import CostAccumulator, TariffCalendar
 from controller.timeutil import EPOCH, local_days
 from simulator.engine import CloudyDays, Response, RunResult, StepOutputs, StrategyRun
 from simulator.profiles.oracle import OracleAccumulator
@@ -169,6 +170,9 @@ class _Run:
             definition=definition, standby_w=config.battery.standby_w,
         )  # fmt: skip
         self.soc = daily.SocRange()
+        self.cost = (
+            None if config.tariff is None else CostAccumulator(TariffCalendar(config.tariff, source.tz))
+        )
         self.nights: set[int] = set()
         self.parts: list[StepOutputs] | None = [] if keep_steps else None
 
@@ -188,6 +192,8 @@ class _Run:
             ramp_controlled=(out.flags & core.FLAG_RAMP_CONTROLLED) != 0, bucket=bucket,
         )  # fmt: skip
         self.soc.add(out.soc, bucket)
+        if self.cost is not None:  # the metered grid series, and the same load and PV with no battery
+            self.cost.add(t, grid, self.run.dt_s, no_battery_w=load - pv)
         charging = out.mode == core.MODE_NIGHT_CHARGE
         if charging.any():
             self.nights.update(int(d) for d in np.unique(local_days(t[charging], tz)))
@@ -202,6 +208,8 @@ class _Run:
         nights = sorted(self.nights)
         k["meta"]["nights_charged"] = [(EPOCH + dt.timedelta(days=d)).isoformat() for d in nights]
         k["meta"]["soc_end"] = round(self.run.soc, 5)
+        if self.cost is not None:
+            k["cost"] = self.cost.result()
         meta["forecast_detail"] = {str(key): v for key, v in forecast.detail.items()}
         return StreamedRun(self.name, self.strategy, k, meta, self.run.engine_s)
 

@@ -120,7 +120,9 @@ def test_a_bad_tariff_is_refused_at_its_line(
     assert str(err).startswith(f"{path}:{line}: {field}: ")
 
 
-def test_check_config_and_simulate_refuse_it_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_check_config_and_simulate_refuse_it_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     path = write(tmp_path, BAD[0][1])
     assert main(["check-config", str(path)]) == 1
     out = capsys.readouterr()
@@ -138,9 +140,10 @@ def _write(path: Path, text: str) -> None:
 
 def test_a_running_daemon_refuses_a_bad_tariff_and_keeps_its_configuration(tmp_path: Path) -> None:
     path = tmp_path / "site.yaml"
-    good = default_config_path().read_text(encoding="utf-8") + TRI_WEEKLY.read_text(encoding="utf-8").split(
-        "version: 1", 1
-    )[1]
+    good = (
+        default_config_path().read_text(encoding="utf-8")
+        + TRI_WEEKLY.read_text(encoding="utf-8").split("version: 1", 1)[1]
+    )
     _write(path, good)
     running = load_config(path)
     watcher = ConfigWatcher(path, running, settle_s=0.0)

@@ -34,6 +34,7 @@ from controller.daemon.telemetry import COLUMNS, check_telemetry, next_cycle_tim
 from controller.decision import Mode
 from controller.kpi import EnergyFlows, kpis
 from controller.ramps import RampCounts
+from controller.tariff.cost import add_costs
 from controller.telemetry_kpis import format_kpis, no_usable_rows, telemetry_kpis
 from controller.timeutil import local_instant, zone
 from simulator.report.results import F64
@@ -262,6 +263,7 @@ def _by_day(
     db: str | Path, window: Window, meta: dict[str, str], folder: Path, export: str, files: dict[str, Path]
 ) -> tuple[dict[str, Any], list[dict[str, Any]], TelemetryResult]:
     daily: list[dict[str, Any]] = []
+    cost: dict[str, Any] | None = None  # the days' costs added up (controller.tariff.cost)
     flows: EnergyFlows | None = None
     counts: RampCounts | None = None
     parts: list[dict[str, npt.NDArray[Any]]] = []
@@ -292,6 +294,8 @@ def _by_day(
             day_counts = _counts(r.get("ramps"))
             if day_counts is not None:
                 counts = day_counts if counts is None else counts + day_counts
+            if "cost" in r:
+                cost = r["cost"] if cost is None else add_costs(cost, r["cost"])
             daily.append(_daily_row(date, data, r))
             parts.append(_envelope(data))
     finally:
@@ -300,6 +304,8 @@ def _by_day(
     if flows is None:
         raise ReportError(f"{db}: no cycles in the window")
     result = kpis(flows, counts)
+    if cost is not None:
+        result["cost"] = cost
     result["meta"] = {
         "source": "telemetry",
         "from_utc": first,
@@ -381,6 +387,8 @@ def _daily_row(date: dt.date, data: dict[str, npt.NDArray[Any]], r: dict[str, An
             float(np.count_nonzero(data["mode"] == "night-charge")) * m["dt_nominal_s"] / 60, 1
         ),
     )
+    if "total_eur" in (r.get("cost") or {}):  # a tariff recorded with the rows
+        row["cost_eur"] = round(float(r["cost"]["total_eur"]), 4)
     return row
 
 

@@ -112,4 +112,6 @@ def config_meta(config: Config) -> dict[str, str]:
         "standby_w": repr(config.battery.standby_w),
         "ramp_method": config.setpoints.ramp_control.method,
         "retention_days": repr(config.telemetry.retention_days),
+        # the tariff the rows are priced with (vrfb-ems kpi, report): "" = none configured
+        "tariff": "" if config.tariff is None else config.tariff.model_dump_json(by_alias=True),
     }

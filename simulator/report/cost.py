@@ -1,0 +1,70 @@
+"""The cost block of a report: each result's ``cost`` entry (`controller.tariff.cost`) as a text table
+(pure: results in, text out). Printed under the KPI table by `vrfb-ems simulate`; None when no result has a
+cost (no tariff configured)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from simulator.report.results import KpiResults
+from simulator.report.table import strategy_label
+
+ROWS = (
+    ("total_eur", "energy cost"),
+    ("import_eur", "  import"),
+    ("export_eur", "  export revenue"),
+    ("no_battery_eur", "no battery"),
+    ("savings_eur", "saved by the battery"),
+    ("standing_eur", "standing charge (apart)"),
+)
+
+
+def format_cost_table(results: KpiResults) -> str | None:
+    """The cost of every result [EUR], in rows; None when none has a ``cost`` entry."""
+    costs: dict[str, Mapping[str, Any]] = {
+        name: r.kpis["cost"] for name, r in results.items() if r.kpis.get("cost") is not None
+    }
+    if not costs:
+        return None
+    return cost_table({strategy_label(name): c for name, c in costs.items()})
+
+
+def cost_table(costs: Mapping[str, Mapping[str, Any]]) -> str:
+    """Columns: label -> a ``cost`` entry; rows: the totals, then the energy cost of each period."""
+    first = next(iter(costs.values()))
+    periods: list[str] = []
+    for c in costs.values():
+        periods += [p for p in c.get("by_period") or {} if p not in periods]
+    rows = [[f"cost [{first.get('currency', 'EUR')}]", *costs]]
+    for key, label in ROWS:
+        rows.append([label, *(_eur(c.get(key)) for c in costs.values())])
+    for p in periods:
+        cells = [_eur((c.get("by_period") or {}).get(p, {}).get("total_eur")) for c in costs.values()]
+        rows.append([f"  in {p}", *cells])
+    rows.append(["import [kWh]", *(_kwh(c.get("import_kwh")) for c in costs.values())])
+    rows.append(["export [kWh]", *(_kwh(c.get("export_kwh")) for c in costs.values())])
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(_cells(r, widths)).rstrip() for r in rows]
+    lines.insert(1, "-" * max(len(line) for line in lines))
+    unpriced = sum(int(c.get("steps_unpriced") or 0) for c in costs.values())
+    lines.append("")
+    lines.append(
+        f"tariff {first.get('tariff')}: energy cost = import cost - export revenue, from the metered grid "
+        "power and the tariff's periods; no battery = the same load and PV without it (docs/tariffs.md)"
+    )
+    if unpriced:
+        lines.append(f"note: {unpriced} steps fall before the tariff's first schedule: not priced")
+    return "\n".join(lines)
+
+
+def _cells(row: list[str], widths: list[int]) -> list[str]:
+    return [c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths, strict=True))]
+
+
+def _eur(x: Any) -> str:
+    return "n/a" if x is None else f"{float(x):.2f}"
+
+
+def _kwh(x: Any) -> str:
+    return "n/a" if x is None else f"{float(x):.1f}"
