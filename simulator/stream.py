@@ -41,6 +41,7 @@ from simulator.profiles.source import ProfileSource
 from simulator.progress import QUIET, Progress
 from simulator.report import daily
 from simulator.report.timeseries import TIMESERIES_COLUMNS, TimeseriesFile, WriterThread, resampled
+from simulator.runs import loop_of
 
 F64 = npt.NDArray[np.float64]
 
@@ -168,6 +169,7 @@ class _Run:
         self.ramps = ramps.RampCounter(
             dt_s, config.site.pv.nameplate_w, config.setpoints.ramp_limit_pct_per_min,
             definition=definition, standby_w=config.battery.standby_w,
+            loop=loop_of(config, self.run.response),
         )  # fmt: skip
         self.soc = daily.SocRange()
         self.cost = (
@@ -190,6 +192,7 @@ class _Run:
         self.ramps.add(
             pv, grid_w=grid, battery_w=out.battery_w, load_w=load, available=available,
             ramp_controlled=(out.flags & core.FLAG_RAMP_CONTROLLED) != 0, bucket=bucket,
+            battery_cmd_w=out.battery_cmd_w, soc=out.soc,
         )  # fmt: skip
         self.soc.add(out.soc, bucket)
         if self.cost is not None:  # the metered grid series, and the same load and PV with no battery
@@ -235,7 +238,7 @@ def simulate_streaming(
     *,
     config: Config,
     response: Response | None = None,
-    definition: str = "paper",
+    definition: str = ramps.DEFAULT_DEFINITION,
     outputs: Outputs | None = None,
     progress: Progress = QUIET,
     chunk_steps: int = CHUNK_STEPS,
@@ -432,7 +435,8 @@ def _plots(
                 progress=bar.update,
             )  # fmt: skip
         steps = {name: _whole(r, source, results[name]) for name, r in state.items()}
-        files = plots.write_plots(steps, out, nameplate_w=nameplate, limit_pct_per_min=limit, formats=formats)
+        files = plots.write_plots(steps, out, nameplate_w=nameplate, limit_pct_per_min=limit, formats=formats,
+                                  definition=definition)  # fmt: skip
         bar.update(3 * len(formats))
         return files
 

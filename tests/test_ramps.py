@@ -90,7 +90,7 @@ def test_paper_definition_agrees_with_the_core_flags() -> None:
         controlled[k] = bool(flags & core.FLAG_RAMP_CONTROLLED)
     mask = ramps.violations(pv, DT, float(sp[0].nameplate_w), float(sp[0].ramp_limit_pct_per_min))
     np.testing.assert_array_equal(mask, violation)
-    counts = ramps.count_ramps(pv, DT, PN, LIMIT, ramp_controlled=controlled)
+    counts = ramps.count_ramps(pv, DT, PN, LIMIT, definition="paper", ramp_controlled=controlled)
     assert counts.original == int(violation.sum()) > 0
     assert counts.commanded == int(controlled.sum()) > 0
 
@@ -149,7 +149,7 @@ def test_commanded_counts_the_flags_at_raw_violations() -> None:
     p = three_steps()
     flags = np.zeros(20, dtype=bool)
     flags[[5, 15, 17]] = True  # 17 is not a violation of the raw PV: not counted
-    c = ramps.count_ramps(p, DT, PN, LIMIT, ramp_controlled=flags)
+    c = ramps.count_ramps(p, DT, PN, LIMIT, definition="paper", ramp_controlled=flags)
     assert (c.definition, c.original, c.commanded) == ("paper", 3, 2)
     assert c.crr_commanded == pytest.approx(2 / 3)
     assert c.controlled is None and c.crr is None  # no grid series: the outcome cannot be counted
@@ -169,7 +169,8 @@ def test_crr_counts_what_the_grid_saw_not_what_was_commanded() -> None:
     grid = 3000.0 - pv - battery
     flags = np.zeros(20, dtype=bool)
     flags[[5, 10, 15]] = True  # "commanded" at every raw violation
-    c = ramps.count_ramps(pv, DT, PN, LIMIT, grid_w=grid, battery_w=battery, ramp_controlled=flags)
+    c = ramps.count_ramps(pv, DT, PN, LIMIT, definition="paper", grid_w=grid, battery_w=battery,
+                          ramp_controlled=flags)  # fmt: skip
     assert (c.original, c.commanded, c.controlled) == (3, 3, 1)
     assert c.crr == pytest.approx(1 / 3) and c.crr_commanded == 1.0
     np.testing.assert_array_equal(np.flatnonzero(ramps.violations(grid, DT, PN, LIMIT)), [10, 11, 15])
@@ -224,8 +225,8 @@ def test_a_violation_beyond_the_available_power_is_infeasible(definition: str) -
 
 def test_counts_of_two_periods_add_up() -> None:
     pv = three_steps()
-    a = ramps.count_ramps(pv[:12], DT, PN, LIMIT, grid_w=1000.0 - pv[:12])
-    b = ramps.count_ramps(pv[12:], DT, PN, LIMIT, grid_w=1000.0 - pv[12:])
+    a = ramps.count_ramps(pv[:12], DT, PN, LIMIT, definition="paper", grid_w=1000.0 - pv[:12])
+    b = ramps.count_ramps(pv[12:], DT, PN, LIMIT, definition="paper", grid_w=1000.0 - pv[12:])
     total = a + b
     assert (total.original, total.grid_violations, total.controlled) == (3, 3, 0)
     assert total.commanded is None  # not counted in either
@@ -286,8 +287,14 @@ def _random_series(n: int, seed: int) -> dict[str, np.ndarray]:
     grid = load - pv - battery
     weak = np.repeat(rng.random(n // 100 + 1) < 0.5, 100)[:n]  # stretches where the battery has little
     ch, dis = (rng.uniform(0, 5000, n) * np.where(weak, 0.01, 1.0) for _ in range(2))
+    command = battery + 30.0 + np.where(rng.random(n) < 0.3, rng.normal(0, 300, n), 0.0)
+    command[rng.random(n) < 0.01] = np.nan
+    soc = np.clip(0.45 + np.cumsum(rng.normal(0.0, 0.004, n)), 0.1, 0.8)  # reaches both ends of the window
     return {"pv": pv, "load": load, "battery": battery, "grid": grid, "ch": ch, "dis": dis,
-            "flags": rng.random(n) < 0.5}  # fmt: skip
+            "flags": rng.random(n) < 0.5, "cmd": command, "soc": soc}  # fmt: skip
+
+
+LOOP = ramps.Loop(soc_min=0.2, soc_max=0.7, standby_w=30.0, discharge_max_w=4000.0, soc_resolution=0.01)
 
 
 def _chunked(s: dict[str, np.ndarray], cuts: list[int], counter: ramps.RampCounter) -> ramps.RampCounts:
@@ -296,7 +303,7 @@ def _chunked(s: dict[str, np.ndarray], cuts: list[int], counter: ramps.RampCount
         ch, dis = s["ch"][a:b], s["dis"][a:b]
         counter.add(s["pv"][a:b], grid_w=s["grid"][a:b], battery_w=s["battery"][a:b], load_w=s["load"][a:b],
                     available=lambda at, ch=ch, dis=dis: (ch[at], dis[at]), ramp_controlled=s["flags"][a:b],
-                    bucket=np.arange(a, b) // 997)  # fmt: skip
+                    bucket=np.arange(a, b) // 997, battery_cmd_w=s["cmd"][a:b], soc=s["soc"][a:b])  # fmt: skip
     return counter.counts()
 
 
@@ -307,12 +314,14 @@ def test_counting_in_chunks_gives_the_whole_series_counts_exactly(definition: st
     whole = ramps.count_ramps(
         s["pv"], DT, PN, LIMIT, definition=definition, window_s=window_s, grid_w=s["grid"],
         battery_w=s["battery"], load_w=s["load"], charge_avail_w=s["ch"], discharge_avail_w=s["dis"],
-        standby_w=30.0, ramp_controlled=s["flags"],
+        standby_w=30.0, ramp_controlled=s["flags"], battery_cmd_w=s["cmd"], soc=s["soc"], loop=LOOP,
     )  # fmt: skip
     assert whole.original > 20 and whole.infeasible and whole.controlled and whole.output_violations
+    assert whole.causes is not None and all(n > 0 for n in whole.causes.samples.values()), whole.causes
     rng = np.random.default_rng(1)
     for cuts in ([], [1], [5, 6, 7, 19_999], sorted(rng.choice(20_000, 80, replace=False).tolist())):
-        counter = ramps.RampCounter(DT, PN, LIMIT, definition=definition, window_s=window_s, standby_w=30.0)
+        counter = ramps.RampCounter(DT, PN, LIMIT, definition=definition, window_s=window_s, standby_w=30.0,
+                                    loop=LOOP)  # fmt: skip
         assert _chunked(s, cuts, counter) == whole, cuts
         per_bucket = counter.bucket_counts()
         assert per_bucket[:, ramps.ORIGINAL].sum() == whole.original and len(per_bucket) >= 20_000 // 997

@@ -18,6 +18,7 @@ loopback, compared with the offline simulation of the same window and strategy.
 
 from simulator.hil.compare import (
     HIL_RAMP_DEFINITIONS,
+    OUTCOME_DEFINITION,
     RunRecord,
     Simulated,
     counts_agree,
@@ -42,6 +43,7 @@ from simulator.ipma_standin import IpmaServer, ipma_daily_document
 __all__ = [
     "DEFAULT_START",
     "HIL_RAMP_DEFINITIONS",
+    "OUTCOME_DEFINITION",
     "START_TIMEOUT_S",
     "HilError",
     "HilSpec",
