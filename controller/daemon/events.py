@@ -13,7 +13,7 @@
   the paper's KPIs (`controller.kpi`, integrated as `vrfb-ems kpi` integrates telemetry:
   `controller.daemon.energy`), ramp violations (the grid's sliding-window ones per cause, in samples and
   events; an event is counted in the day it ends, and a day's end ends it), faults, modes, SOC range,
-  overruns.
+  overruns, and with a tariff configured the day's cost (``cost``: `controller.tariff.cost.cost_summary`).
 
 In-memory work only; the energy flows of a day are integrated in chunks of `CHUNK_STEPS` with
 `controller.kpi.energy_flows`, so a day costs a few floats of memory whatever the period.
@@ -38,6 +38,8 @@ from controller.daemon.forecast.nights import night_window
 from controller.kpi import FLOW_NAMES, TOTAL_NAMES, EnergyFlows, energy_flows, kpis
 from controller.ramps import CAUSES, DEFAULT_WINDOW_S, main_cause
 from controller.ramps.watch import TIME_TOLERANCE
+from controller.tariff import CodeCache, CostAccumulator, TariffCalendar
+from controller.tariff.cost import cost_summary
 from controller.timeutil import iso_utc, night_date, seconds_of_day, utc_offset_s
 
 if TYPE_CHECKING:
@@ -85,6 +87,7 @@ class _Day:
     steps: int = 0
     steps_missing: int = 0
     night_charge_kwh: float = 0.0
+    cost: CostAccumulator | None = None  # under the configured tariff (controller.tariff.cost)
 
     def add_step(self, pv: float | None, load: float | None, bat: float | None, seconds: float) -> None:
         if not (_finite(pv) and _finite(load) and _finite(bat)):
@@ -168,6 +171,8 @@ class EventLog:
         self._debounce_s = mode_debounce_s
         self._config = config
         self._steps = EnergyIntegrator(config.setpoints.control_period_s)
+        tariff = config.tariff
+        self._codes = None if tariff is None else CodeCache(TariffCalendar(tariff, config.site.timezone))
         self._held: CycleRecord | None = None  # the last record: its step ends at the next one
         self._first_utc: float | None = None  # this run's first cycle
         self._day: _Day | None = None
@@ -195,7 +200,8 @@ class EventLog:
         if self._day is not None and date != self._day.date:
             self._summary(complete=True)
         if self._day is None:
-            self._day = _Day(date, record.t_utc)
+            cost = None if self._codes is None else CostAccumulator(self._codes.calendar)
+            self._day = _Day(date, record.t_utc, cost=cost)
         self._grid_ramps(self._day, record)
         self._count(self._day, record)
         self._modes(record)
@@ -256,6 +262,9 @@ class EventLog:
         """The step of record `r`, `seconds` long, into its day (and into the night charge running)."""
         if self._day is not None:
             self._day.add_step(r.pv_w, r.load_w, r.battery_w, seconds)
+            if self._day.cost is not None and self._codes is not None:
+                net = r.load_w - r.pv_w if _finite(r.load_w) and _finite(r.pv_w) else None  # type: ignore[operator]
+                self._day.cost.add_step(self._codes.code(r.t_utc), r.grid_w, seconds, net)
         night, bat, grid = self._night, r.battery_w, r.grid_w
         if night is not None and bat is not None and math.isfinite(bat):
             night.charged_wh += max(-bat, 0.0) * seconds / 3600.0
@@ -335,6 +344,7 @@ class EventLog:
             modes_min={m: round(n * period / 60.0, 1) for m, n in sorted(day.modes.items())},
             faults=faults,
             overruns=day.overruns,
+            **({} if day.cost is None else {"cost": cost_summary(day.cost.result())}),
         )  # fmt: skip
 
     # -- modes

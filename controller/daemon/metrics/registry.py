@@ -28,6 +28,7 @@ from controller.ramps import CAUSES
 
 if TYPE_CHECKING:
     from config.schema import Config
+    from controller.daemon.cost import CostMeter
     from controller.daemon.forecast import ForecastDecision
     from controller.daemon.metrics.health import Health
     from controller.daemon.record import CycleRecord
@@ -172,6 +173,7 @@ class Metrics:
         r = self.registry = registry if registry is not None else CollectorRegistry(auto_describe=True)
         ns = NAMESPACE
         self._energy = EnergyIntegrator(period_s)
+        self._cost: CostMeter | None = None  # bind_cost
         self.cycle_seconds = Histogram(
             "cycle_duration_seconds",
             "duration of one control cycle: read, decide, write",
@@ -391,6 +393,8 @@ class Metrics:
         for flow, joules in self._energy.finish().items():
             if joules > 0:
                 self.energy.labels(flow).inc(joules)
+        if self._cost is not None:
+            self._cost.finish()
 
     def energy_totals_j(self) -> dict[str, float]:
         """The energy counters as a scrape shows them: flow -> joules."""
@@ -461,6 +465,14 @@ class Metrics:
     def bind_telemetry(self, stats: TelemetryStats) -> None:
         """Export the writer's queue length, dropped and written rows, read at scrape time."""
         self._telemetry.source = stats
+
+    def bind_cost(self, meter: CostMeter) -> None:
+        """Export the cost under the tariff (``vrfb_ems_cost_eur_total``), read at scrape time; its last
+        step is counted by `finish_energy`."""
+        from controller.daemon.cost import CostCollector
+
+        self._cost = meter
+        self.registry.register(CostCollector(meter))
 
     def bind_health(self, health: Health) -> None:
         """Export the age of the last cycle, read at scrape time."""

@@ -43,7 +43,14 @@ class Page:
 
 def make_page(config: Config, telemetry_db: str | Path, decisions: Decisions, metrics: Metrics,
               health: Health, config_path: str | None = None) -> Page:  # fmt: skip
-    """The page of a daemon: the decision in force goes to the metrics' forecast gauges too."""
-    view = LiveView(config, decisions, on_forecast=metrics.set_forecast, config_path=config_path)
+    """The page of a daemon: the decision in force goes to the metrics' forecast gauges too, and the cost
+    under the configured tariff (`controller.daemon.cost`) to /metrics."""
+    cost = None
+    if config.tariff is not None:
+        from controller.daemon.cost import CostMeter
+
+        cost = CostMeter(config)
+        metrics.bind_cost(cost)
+    view = LiveView(config, decisions, on_forecast=metrics.set_forecast, config_path=config_path, cost=cost)
     curves = DayCurves(telemetry_db, config)
     return Page(view, curves, PageRoutes(view, curves, health))

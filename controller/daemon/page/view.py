@@ -25,6 +25,7 @@ from controller.daemon.metrics.registry import DEVICES, device_error_kinds
 from controller.timeutil import iso_utc, night_date, seconds_of_day, utc_offset_s
 
 if TYPE_CHECKING:
+    from controller.daemon.cost import CostMeter
     from controller.daemon.forecast import ForecastDecision
     from controller.daemon.record import CycleRecord
     from controller.decision import Decision
@@ -92,6 +93,7 @@ class LiveView:
         devices: Iterable[str] = DEVICES,
         wall_clock: Callable[[], float] = time.time,
         config_path: str | None = None,
+        cost: CostMeter | None = None,
     ) -> None:
         # which daemon this is: `vrfb-ems status` names it, so it never reports another instance silently
         self.identity = {
@@ -100,6 +102,7 @@ class LiveView:
             "data_dir": str(Path(config.daemon.data_dir).resolve()),
         }
         self._decisions = decisions
+        self._cost = cost  # today's cost under the tariff; fed here, each cycle
         self._on_forecast = on_forecast
         self._wall_clock = wall_clock
         self.started_utc = wall_clock()
@@ -115,8 +118,12 @@ class LiveView:
             self._s.config = config
             self._s.config_version += 1
         self._decision_s = seconds_of_day(config.setpoints.night_charge.decision_time)
+        if self._cost is not None:
+            self._cost.apply_config(config)
 
     def cycle(self, record: CycleRecord, decision: Decision | None) -> None:
+        if self._cost is not None:
+            self._cost.cycle(record)
         s = self._s
         cfg = s.config
         t_local = record.t_utc + utc_offset_s(record.t_utc, cfg.site.tz)
@@ -182,6 +189,7 @@ class LiveView:
                 for name, (kinds, since, faulty) in devices.items()
             },
             "forecast": _forecast_json(cfg, night, decision),
+            "cost": None if self._cost is None else self._cost.today(),  # None: no tariff configured
         }
         return doc
 

@@ -106,7 +106,28 @@ function showNow(s) {
   }
   showDevices(s.devices);
   showForecast(s.forecast, s.strategy);
+  showCost(s.cost);
   setText("updated", "updated " + new Date().toLocaleTimeString());
+}
+
+// Today's energy cost under the configured tariff (import cost - export revenue), the period in force.
+function showCost(c) {
+  const el = $("cost");
+  if (!c) {
+    setText("cost", "-");
+    setText("cost-sub", "no tariff configured");
+    el.dataset.value = "";
+    return;
+  }
+  const money = (x) => (x === null || x === undefined ? "n/a" : x.toFixed(2) + " " + c.currency);
+  setText("cost", money(c.total_eur));
+  el.dataset.value = c.total_eur === undefined ? "" : String(c.total_eur);
+  const price = c.import_price_now === null ? "" : " " + c.import_price_now.toFixed(4) + " " + c.currency + "/kWh";
+  const now = c.period_now ? "now " + c.period_now + price : "no tariff period now";
+  const saved = c.no_battery_eur === undefined ? "" : " · no battery " + money(c.no_battery_eur);
+  setText("cost-sub", now + saved);
+  $("cost-sub").title = c.tariff + (c.by_period ? "\n" + Object.entries(c.by_period)
+    .map(([p, v]) => p + ": " + money(v)).join("\n") : "");
 }
 
 function showDevices(devices) {
