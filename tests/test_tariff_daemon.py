@@ -5,6 +5,7 @@ log fed with records, the telemetry writer, the Prometheus text parser."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from structlog.testing import capture_logs
 
 from config import Config, load_config
+from controller.daemon.cost import CostMeter
 from controller.daemon.events import EventLog
 from controller.daemon.metrics import Health, Metrics, MetricsSink
 from controller.daemon.page import make_page
@@ -119,3 +121,38 @@ def test_without_a_tariff_the_daemon_shows_no_cost(tmp_path: Path) -> None:
     assert not any(name.startswith(("vrfb_ems_cost", "vrfb_ems_tariff")) for name, _ in samples(metrics))
     assert now["cost"] is None
     assert summaries and all("cost" not in s for s in summaries)
+
+
+def test_a_restart_neither_loses_nor_doubles_the_days_cost(tmp_path: Path) -> None:
+    """Stopped 30 s after midnight and started again 2 min later on the same telemetry file: the page's
+    cost today is that of all of today's rows, as `vrfb-ems kpi` prices them; /metrics counts this run's."""
+    config = load_config(BI_DAILY)
+    db = tmp_path / "telemetry.sqlite"
+    records = cycles()
+    midnight = T_2150 + 7800.0  # 2018-01-03 00:00 local
+    cut = next(k for k, r in enumerate(records) if r.t_utc >= midnight + 30.0)
+    later = [dataclasses.replace(r, t_utc=r.t_utc + 120.0) for r in records[cut:]]
+    run(config, records[:cut], db)
+    metrics, now, _ = run(config, later, db)
+    meta = {**config_meta(config), "schema_version": "1"}
+    today = telemetry_kpis(read_cycles(db, start=midnight), meta)["cost"]
+    assert now["cost"]["day"] == "2018-01-03"
+    assert now["cost"]["total_eur"] == pytest.approx(today["total_eur"], abs=1e-4)
+    assert now["cost"]["no_battery_eur"] == pytest.approx(today["no_battery_eur"], abs=1e-4)
+    this_run = telemetry_kpis(read_cycles(db, start=later[0].t_utc), meta)["cost"]
+    counted = samples(metrics)[("vrfb_ems_cost_eur_total", (("direction", "import"), ("period", "vazio")))]
+    assert counted == pytest.approx(this_run["by_period"]["vazio"]["import_eur"], rel=1e-9)
+    earlier = telemetry_kpis(read_cycles(db, start=midnight, end=later[0].t_utc), meta)["cost"]
+    assert earlier["total_eur"] > 0  # the earlier run's part of today: the page has it, the counters not
+    assert today["total_eur"] == pytest.approx(earlier["total_eur"] + this_run["total_eur"], rel=1e-9)
+
+
+def test_an_unreadable_telemetry_file_starts_today_with_this_run(tmp_path: Path) -> None:
+    db = tmp_path / "telemetry.sqlite"
+    db.write_bytes(b"not a database" * 100)
+    meter = CostMeter(load_config(BI_DAILY), db)
+    with capture_logs() as logs:
+        for r in cycles()[:20]:
+            meter.cycle(r)
+    assert [e["event"] for e in logs] == ["cost_resume_failed"]
+    assert meter.today()["total_eur"] > 0

@@ -7,26 +7,38 @@ computes from the same rows. It keeps the totals since the start (/metrics: `Cos
 by the site's local day (the live page). A record with a missing grid power adds nothing (the same load
 and PV with no battery, ``load - pv``, neither). The control loop feeds it through the live page's
 `LiveView`; HTTP threads read it under a lock held only to copy a few numbers.
+
+A restart neither loses nor doubles the day's cost: at its first record the meter prices the telemetry
+rows of the same local day before it (`CostMeter.resume`, SQLite, read-only), the same rows `vrfb-ems kpi`
+prices, so today's cost is that of the whole day's telemetry. The counters on /metrics are this run's
+(a Prometheus counter starts again at a restart; ``rate`` and ``increase`` take that into account).
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import math
+import sqlite3
 import threading
 from collections.abc import Iterator
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
+import numpy as np
+import structlog
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
 
 from controller.daemon.energy import EnergyIntegrator
 from controller.tariff import UNPRICED, CodeCache, CostAccumulator, TariffCalendar
 from controller.tariff.cost import cost_summary
+from controller.telemetry_kpis import GAP_MIN_S
 
 if TYPE_CHECKING:
     from config.schema import Config
     from controller.daemon.record import CycleRecord
+
+log = structlog.get_logger("vrfb_ems.cost")
 
 NAMESPACE: Final = "vrfb_ems"
 DIRECTIONS: Final = ("import", "export")
@@ -43,9 +55,12 @@ class CostMeter:
     ----------
     config : Config
         Its ``tariff`` (not None), the site's time zone and the control period.
+    telemetry_db : str or Path, optional
+        The daemon's telemetry file: today's rows before the first record are priced at that record
+        (`resume`); None: today starts with this run.
     """
 
-    def __init__(self, config: Config) -> None:
+    def __init__(self, config: Config, telemetry_db: str | Path | None = None) -> None:
         assert config.tariff is not None
         self.calendar = TariffCalendar(config.tariff, config.site.timezone)
         self._zone = config.site.tz
@@ -56,6 +71,8 @@ class CostMeter:
         self._day: tuple[dt.date, CostAccumulator] | None = None
         self._held: tuple[float, float | None, float | None] | None = None  # t_utc, grid, load - pv
         self._now: tuple[int, float] | None = None  # the code in force, at the latest record
+        self._resume_from = None if telemetry_db is None else Path(telemetry_db)
+        self._held_resumed = False  # the held record is an earlier run's: its step is today's, not this run's
 
     def apply_config(self, config: Config) -> None:
         """A live edit: the control period (the step counted across a gap). The tariff needs a restart."""
@@ -63,9 +80,13 @@ class CostMeter:
 
     def cycle(self, record: CycleRecord) -> None:
         """Take one record: the step the previous record began ends here."""
+        if self._resume_from is not None:
+            db, self._resume_from = self._resume_from, None
+            self.resume(db, record.t_utc)
         held = self._held
         if held is not None:
-            self._count(held, self._steps.step_s(held[0], record.t_utc))
+            self._count(held, self._steps.step_s(held[0], record.t_utc), total=not self._held_resumed)
+            self._held_resumed = False
         net = None
         if _finite(record.load_w) and _finite(record.pv_w):
             net = float(record.load_w) - float(record.pv_w)  # type: ignore[arg-type]  # finite: checked
@@ -74,20 +95,59 @@ class CostMeter:
         with self._lock:
             self._now = (code, record.t_utc)
 
+    def resume(self, db: str | Path, before_utc: float) -> int:
+        """Today's cost so far from the telemetry rows of the local day of `before_utc` that precede it
+        (an earlier run's), each row's step as `vrfb-ems kpi` counts it; the last row's step ends at the
+        next record. The number of rows; 0 with none or no readable file (logged: ``cost_resume_failed``),
+        and today then starts with this run."""
+        from controller.daemon.telemetry import read_cycles
+        from controller.daemon.telemetry.db import TelemetryError
+
+        date = dt.datetime.fromtimestamp(before_utc, dt.UTC).astimezone(self._zone).date()
+        midnight = dt.datetime.combine(date, dt.time(0), tzinfo=self._zone).timestamp()
+        try:
+            rows = read_cycles(db, midnight, before_utc, columns=("grid_w", "load_w", "pv_w"))
+        except (TelemetryError, sqlite3.Error, OSError, ValueError) as exc:
+            if Path(db).exists():
+                log.warning(
+                    "cost_resume_failed", db=str(db), error=str(exc), detail="today's cost starts now"
+                )
+            return 0
+        t = rows["t_utc"]
+        if t.size == 0:
+            return 0
+        period = self._steps.period_s
+        diffs = np.diff(t)
+        gap = diffs > max(3.0 * period, GAP_MIN_S)
+        dt_s = np.where(diffs < 0, 0.0, np.where(gap, period, diffs))  # `EnergyIntegrator.step_s`
+        net = rows["load_w"] - rows["pv_w"]
+        acc = CostAccumulator(self.calendar)
+        acc.add(t[:-1], rows["grid_w"][:-1], dt_s, no_battery_w=net[:-1])
+        last_grid, last_net = float(rows["grid_w"][-1]), float(net[-1])
+        with self._lock:
+            self._day = (date, acc)
+        self._held = (float(t[-1]), last_grid if math.isfinite(last_grid) else None,
+                      last_net if math.isfinite(last_net) else None)  # fmt: skip
+        self._held_resumed = True
+        log.info("cost_resumed", db=str(db), rows=int(t.size), day=date.isoformat())
+        return int(t.size)
+
     def finish(self) -> None:
         """The run ends: the last record's step, one nominal period."""
         held, self._held = self._held, None
         if held is not None:
             self._count(held, self._steps.period_s)
 
-    def _count(self, held: tuple[float, float | None, float | None], seconds: float) -> None:
+    def _count(
+        self, held: tuple[float, float | None, float | None], seconds: float, total: bool = True
+    ) -> None:
         t_utc, grid, net = held
         code = self._codes.code(t_utc)
         date = dt.datetime.fromtimestamp(t_utc, dt.UTC).astimezone(self._zone).date()
         with self._lock:
             if self._day is None or self._day[0] != date:
                 self._day = (date, CostAccumulator(self.calendar))
-            for acc in (self._total, self._day[1]):
+            for acc in (self._total, self._day[1]) if total else (self._day[1],):
                 acc.add_step(code, grid, seconds, net)
 
     # -- the readers' side (HTTP threads)

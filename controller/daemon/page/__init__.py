@@ -49,7 +49,7 @@ def make_page(config: Config, telemetry_db: str | Path, decisions: Decisions, me
     if config.tariff is not None:
         from controller.daemon.cost import CostMeter
 
-        cost = CostMeter(config)
+        cost = CostMeter(config, telemetry_db)
         metrics.bind_cost(cost)
     view = LiveView(config, decisions, on_forecast=metrics.set_forecast, config_path=config_path, cost=cost)
     curves = DayCurves(telemetry_db, config)
