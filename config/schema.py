@@ -17,6 +17,7 @@ from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationInfo, field_validator, model_validator
 
+from config.rules import RuleError as RuleError  # raised by the models here; config_watch reads it
 from config.tariff import Tariff
 
 
@@ -32,17 +33,6 @@ class _Strict(BaseModel):
             if annotation in (int, float) or set(typing.get_args(annotation)) & {int, float}:
                 raise ValueError(f"expected a number, got {str(value).lower()}")
         return value
-
-
-class RuleError(ValueError):
-    """Cross-field rules a model breaks: (field path relative to that model, reason) pairs.
-
-    The loader reports each pair as its own issue at that field, with its line.
-    """
-
-    def __init__(self, broken: list[tuple[str, str]]) -> None:
-        self.broken = broken
-        super().__init__("; ".join(f"{field}: {reason}" for field, reason in broken))
 
 
 class Strategy(enum.StrEnum):

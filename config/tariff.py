@@ -22,7 +22,8 @@ from typing import Annotated, Any, Final, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
-from config import erse
+import config.erse as erse
+from config.rules import RuleError
 
 MAX_PRICE_EUR_PER_KWH: Final = 5.0
 """The highest plausible energy price [EUR/kWh]: above it a value is in another unit (cents, EUR/MWh)."""
@@ -70,8 +71,6 @@ class _Model(BaseModel):
 
 
 def _rule_error(broken: list[tuple[str, str]]) -> ValueError:
-    from config.schema import RuleError  # imported at use: config.schema imports this module
-
     return RuleError(broken)
 
 
