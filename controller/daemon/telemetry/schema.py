@@ -115,4 +115,6 @@ def config_meta(config: Config) -> dict[str, str]:
         "inverter_time_constant_s": repr(config.plant.response_time_constant_s),
         "ramp_method": config.setpoints.ramp_control.method,
         "retention_days": repr(config.telemetry.retention_days),
+        # the tariff the rows are priced with (vrfb-ems kpi, report): "" = none configured
+        "tariff": "" if config.tariff is None else config.tariff.model_dump_json(by_alias=True),
     }
