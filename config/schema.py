@@ -378,6 +378,10 @@ class InverterUnit(DeviceEndpoint):
         return charge, discharge
 
 
+# The PV inverter's endpoint is a DeviceEndpoint of its own module (this one is long enough), imported here,
+# after DeviceEndpoint, for the Devices model below.
+from config.curtailment import PvInverter  # noqa: E402
+
 # role: (the singular field, the list field, the name of the one device, the prefix of a unit's name)
 DEVICE_ROLES: dict[str, tuple[str, str, str]] = {
     "pv_meter": ("pv_meters", "pv-meter", "pv-meter"),
@@ -417,6 +421,9 @@ class Devices(_Strict):
         "redistribute",
         description="a faulty inverter unit is taken out and the others carry what they can "
         "(redistribute), or the whole battery takes setpoints.fallback_power_w (fallback)",
+    )
+    pv_inverter: PvInverter | None = Field(
+        None, description="a PV inverter the controller may curtail (config/curtailment.py); null = none"
     )
     split: Literal["available-power", "per-phase"] = Field(
         "available-power",
@@ -489,10 +496,13 @@ class Devices(_Strict):
             raise RuleError(broken)
         return self
 
-    def _all_units(self) -> list[tuple[str, str, MeterUnit | InverterUnit]]:
-        """(role, field path, unit) of every unit, in the order of the file."""
+    def _all_units(self) -> list[tuple[str, str, MeterUnit | InverterUnit | PvInverter]]:
+        """(role, field path, unit) of every unit, in the order of the file (the PV inverter last)."""
         units = self._units
-        return [(role, self.unit_field(role, i), u) for role in units for i, u in enumerate(units[role])]
+        out: list[tuple[str, str, MeterUnit | InverterUnit | PvInverter]] = [
+            (role, self.unit_field(role, i), u) for role in units for i, u in enumerate(units[role])
+        ]
+        return out + ([("pv_inverter", "pv_inverter", self.pv_inverter)] if self.pv_inverter else [])
 
     def _unique_names(self) -> list[tuple[str, str]]:
         seen: dict[str, str] = {}
