@@ -35,7 +35,10 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+from controller.curtail import FLAG_CURTAILED, lowest_exchange, no_limit, pv_limit
 from controller.jit import njit
+from controller.limiter_history import hist_at as _hist_at
+from controller.limiter_history import hist_push as _hist_push
 
 # --- strategies and ramp-control methods (controller.decision maps the config's names to these) ----------
 STRATEGY_SCM = 0
@@ -68,6 +71,7 @@ REASON_SOC_TAPER = 10  # the limiter tapers the command at the ramp limit, the S
 FLAG_RAMP_VIOLATION = 1  # raw PV slope to the previous sample >= the limit (paper Eq. 1)
 FLAG_RAMP_CONTROLLED = 2  # ... and the command, fully delivered, keeps the ramp rule (the paper's count)
 FLAG_CLIPPED = 4  # the command was reduced by the SOC window or a power limit
+FLAG_PV_CURTAILED = FLAG_CURTAILED  # the PV was limited to hold the exchange (controller.curtail)
 
 # --- night-charge state machine -----------------------------------------------------------------------
 NIGHT_WAITING = 0  # this night's decision is not made yet
@@ -118,6 +122,9 @@ SETPOINTS = np.dtype(
         # for a SOC up to a step below what it reads
         ("hist_commanded", np.int64),  # 1: the limiter's history is the exchange as commanded, a - cmd (a
         # simulation whose battery delivers each command within its step); 0: as metered (the real loop)
+        ("curtail", np.int64),  # 1: a curtailable PV inverter is configured (controller.curtail)
+        ("pv_rated_w", np.float64),  # its rated power [W]: a limit at or above it is none
+        ("pv_held_tol_w", np.float64),  # the PV within this of the last limit is held at it [W]
     ],
     align=True,
 )
@@ -147,6 +154,7 @@ STATE = np.dtype(
         ("soc_est_read", np.float64),  # the register's reading it started from
         ("soc_est_t", np.float64),  # t_local_s of the estimate
         ("soc_est_known", np.int64),  # 1 once a step of the register placed it (0: within half a step)
+        ("pv_limit_w", np.float64),  # the PV power limit of the last cycle [W] (NaN = none)
     ],
     align=True,
 )
@@ -175,6 +183,7 @@ def new_state() -> Record:
     s["soc_est"] = np.nan
     s["soc_est_read"] = np.nan
     s["soc_est_t"] = np.nan
+    s["pv_limit_w"] = np.nan
     return state
 
 
@@ -305,7 +314,7 @@ def step(
     setpoints: Record,
     state: Record,
     ring: FloatArray,
-) -> tuple[float, int, int, int]:
+) -> tuple[float, int, int, int, float]:
     """One control decision.
 
     Parameters
@@ -327,7 +336,8 @@ def step(
 
     Returns
     -------
-    (battery command [W] + = discharge, MODE_*, REASON_*, FLAG_* bits)
+    (battery command [W] + = discharge, MODE_*, REASON_*, FLAG_* bits, PV power limit [W], NaN = none:
+    always NaN unless ``setpoints.curtail``; `controller.curtail`)
     """
     sp = setpoints[0]
     st = state[0]
@@ -364,7 +374,7 @@ def step(
     if soc != soc:  # nothing is known of the SOC window: the fallback, within the power limits
         st.grid_ref_w = np.nan
         cmd, _ = _clip(sp.fallback_w, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
-        return cmd, MODE_FALLBACK, REASON_MISSING_SOC, flags
+        return cmd, MODE_FALLBACK, REASON_MISSING_SOC, flags, no_limit(st)
 
     if night:
         power = sp.night_power_w if sp.night_power_w == sp.night_power_w else st.night_power_w
@@ -376,14 +386,20 @@ def step(
             st.grid_ref_w = np.nan
             if reason != REASON_NONE:
                 flags |= FLAG_CLIPPED
-            return base, mode, reason, flags
+            limit = no_limit(st)
+            if pv_ok and load_w == load_w:
+                limit = pv_limit(pv_w, load_w - pv_w, base, np.nan, np.nan, soc, p_charge_avail_w, sp, st)
+            return base, mode, reason, flags, limit
     elif not pv_ok or load_w != load_w:
         st.grid_ref_w = np.nan
         cmd, reason = _clip(sp.fallback_w, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
-        return cmd, MODE_FALLBACK, REASON_MISSING_PV if not pv_ok else REASON_MISSING_LOAD, flags
+        missing = REASON_MISSING_PV if not pv_ok else REASON_MISSING_LOAD
+        return cmd, MODE_FALLBACK, missing, flags, no_limit(st)
     else:
-        if ramp_control and not limiter:
-            return _paper(pv_w, load_w, soc, p_charge_avail_w, p_discharge_avail_w, ma, flags, sp)
+        if ramp_control and not limiter:  # curtailment serves the limiter and the caps, not the paper
+            cmd, mode, reason, flags = _paper(pv_w, load_w, soc, p_charge_avail_w, p_discharge_avail_w, ma,
+                                              flags, sp)  # fmt: skip
+            return cmd, mode, reason, flags, no_limit(st)
         lo, hi = soc_min, soc_max
         if limiter:  # SCM leaves the reserve at each end of the window to the limiter
             lo, hi = soc_min + sp.soc_reserve, soc_max - sp.soc_reserve
@@ -394,7 +410,8 @@ def step(
         if not limiter:
             if reason != REASON_NONE:
                 flags |= FLAG_CLIPPED
-            return base, mode, reason, flags
+            limit = pv_limit(pv_w, load_w - pv_w, base, np.nan, np.nan, soc, p_charge_avail_w, sp, st)
+            return base, mode, reason, flags, limit
 
     # The limiter: what it bounds (the grid exchange, or minus the PV + battery output) is x = a - battery;
     # x follows the base command's at no more than the limiter's slope, and within the limiter's band of
@@ -421,9 +438,10 @@ def step(
     else:
         ref = target
     before = _hist_at(t_local_s + sp.period_s - sp.window_s, st, ring, sp.period_s)
+    band_w = per_min_w * sp.window_s / 60.0
     if before == before:
-        band_w = per_min_w * sp.window_s / 60.0
         ref = min(max(ref, before - band_w), before + band_w)
+    lowest = lowest_exchange(ref, slope_w, before, band_w)  # the least the PV may leave it (curtailment)
     cmd = base
     if ref != target:
         cmd, held = _clip(a - ref, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
@@ -438,15 +456,21 @@ def step(
     if capped != cmd:  # the caps come first: the contract's power over its ramp
         cmd, reason = capped, cap_reason
         ref = a - cmd
+    x_cmd = a - cmd
+    limit = pv_limit(pv_w, load_w - pv_w, cmd, x_cmd, lowest, soc, p_charge_avail_w, sp, st)
+    if limit < pv_w:  # (never for NaN) the PV is cut: the reference is the exchange the cut leaves
+        x_cmd += pv_w - limit
+        ref = x_cmd
+        flags |= FLAG_CURTAILED
     if sp.hist_commanded != 0:
-        _hist_push(t_local_s, a - cmd, st, ring)
+        _hist_push(t_local_s, x_cmd, st, ring)
     if reason != REASON_NONE:
         flags |= FLAG_CLIPPED
-    if flags & FLAG_RAMP_VIOLATION and (mode != MODE_RAMP or reason == REASON_NONE):
+    if flags & FLAG_RAMP_VIOLATION and (mode != MODE_RAMP or reason == REASON_NONE or flags & FLAG_CURTAILED):
         flags |= FLAG_RAMP_CONTROLLED  # the grid exchange commanded moves within the limit
     st.grid_ref_w = ref
     st.grid_ref_t = t_local_s
-    return cmd, mode, reason, flags
+    return cmd, mode, reason, flags, limit
 
 
 @njit(cache=True, inline="always")
@@ -527,40 +551,6 @@ def _taper(cmd: float, soc: float, rate_w_per_s: float, sp: Record, st: Record) 
         if -cmd > most:
             return -most, True
     return cmd, False
-
-
-@njit(cache=True, inline="always")
-def _hist_push(t: float, x: float, st: Record, ring: FloatArray) -> None:
-    """Append (t, x) to the limiter's history: the ring as (time, value) pairs, the oldest overwritten."""
-    slots = len(ring) // 2
-    head = st.hist_head
-    ring[2 * head] = t
-    ring[2 * head + 1] = x
-    st.hist_head = head + 1 if head + 1 < slots else 0
-    if st.hist_count < slots:
-        st.hist_count += 1
-
-
-@njit(cache=True, inline="always")
-def _hist_at(t_want: float, st: Record, ring: FloatArray, period_s: float) -> float:
-    """The value of the history at `t_want` (the entry within half a period of it), NaN when none."""
-    n = st.hist_count
-    slots = len(ring) // 2
-    if n == 0 or slots == 0:
-        return np.nan
-    newest = st.hist_head - 1 if st.hist_head > 0 else slots - 1
-    back = int(math.floor((ring[2 * newest] - t_want) / period_s + 0.5))  # noqa: RUF046 - an int in numba too
-    best = np.nan
-    best_gap = 0.5 * period_s + 1e-6
-    for k in (back - 1, back, back + 1):  # the estimate, and its neighbours after an irregular step
-        if 0 <= k < n:
-            j = newest - k
-            if j < 0:
-                j += slots
-            gap = abs(ring[2 * j] - t_want)
-            if gap <= best_gap:
-                best, best_gap = ring[2 * j + 1], gap
-    return float(best)
 
 
 @njit(cache=True, inline="always")

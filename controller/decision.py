@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from config.curtailment import PvInverter
 from config.schema import Battery, Config, Setpoints, Site, Strategy
 from controller import core
 from controller.jit import COMPILED
@@ -155,6 +156,8 @@ class Decision:
     ramp_controlled: bool
     clipped: bool
     state: CoreState  # the successor state
+    pv_limit_w: float | None = None  # the PV power limit [W] (controller.curtail); None = no limit
+    curtailed: bool = False  # the limit holds the exchange this cycle (below the PV measured)
 
     @property
     def night_phase(self) -> NightPhase:
@@ -173,8 +176,11 @@ class Decision:
         return ref if math.isfinite(ref) else None
 
 
-def setpoint_record(setpoints: Setpoints, battery: Battery, site: Site) -> core.Record:
-    """Flatten the validated configuration into the core's setpoint record."""
+def setpoint_record(
+    setpoints: Setpoints, battery: Battery, site: Site, pv_inverter: PvInverter | None = None
+) -> core.Record:
+    """Flatten the validated configuration into the core's setpoint record; with `pv_inverter`
+    (`devices.pv_inverter`) the core may curtail the PV."""
     sp = core.new_setpoints()
     r = sp[0]
     nc = setpoints.night_charge
@@ -211,11 +217,15 @@ def setpoint_record(setpoints: Setpoints, battery: Battery, site: Site) -> core.
     dc_wh_per_soc = battery.capacity_wh / battery.capacity_soc_span
     r["taper_dis_wh_per_soc"] = dc_wh_per_soc * battery.dc_round_trip_efficiency * battery.ac_dc_efficiency
     r["taper_ch_wh_per_soc"] = dc_wh_per_soc
+    if pv_inverter is not None:
+        r["curtail"] = 1
+        r["pv_rated_w"] = pv_inverter.rated_w(site.pv.nameplate_w)
+        r["pv_held_tol_w"] = pv_inverter.tolerance(site.pv.nameplate_w)
     return sp
 
 
 def config_setpoint_record(config: Config) -> core.Record:
-    return setpoint_record(config.setpoints, config.battery, config.site)
+    return setpoint_record(config.setpoints, config.battery, config.site, config.devices.pv_inverter)
 
 
 def core_setpoints(config: Config) -> Any:
@@ -242,7 +252,7 @@ def decide(
         sp = plain(sp)
     successor = state.copy()
     m = measurements
-    cmd, mode, reason, flags = core.step(
+    cmd, mode, reason, flags, limit = core.step(
         _nan(m.pv_w),
         _nan(m.load_w),
         _nan(m.soc),
@@ -263,4 +273,6 @@ def decide(
         ramp_controlled=bool(flags & core.FLAG_RAMP_CONTROLLED),
         clipped=bool(flags & core.FLAG_CLIPPED),
         state=successor,
+        pv_limit_w=float(limit) if math.isfinite(limit) else None,
+        curtailed=bool(flags & core.FLAG_PV_CURTAILED),
     )

@@ -83,7 +83,7 @@ def test_paper_definition_agrees_with_the_core_flags() -> None:
     violation = np.zeros(pv.size, dtype=bool)
     controlled = np.zeros(pv.size, dtype=bool)
     for k, p in enumerate(pv):
-        _, _, _, flags = core.step(
+        _, _, _, flags, _ = core.step(
             p, 1500.0, 0.45, np.nan, np.nan, np.nan, -1, t0 + DT * k, sp, state.record, state.ring
         )
         violation[k] = bool(flags & core.FLAG_RAMP_VIOLATION)
