@@ -632,3 +632,30 @@ class EnergyAccumulator:
             steps=used,
             steps_missing=missing,
         )
+
+
+# --- curtailment -------------------------------------------------------------------------------------------
+
+
+class CurtailedEnergy:
+    """The PV a curtailable PV inverter held back, summed over chunks of steps: `add` each chunk's available
+    and delivered PV [W]; `kpis` gives ``curtailed_wh`` and ``curtailed_pct_of_pv`` (of the PV available)."""
+
+    def __init__(self, dt_s: float) -> None:
+        self.dt_s = float(dt_s)
+        self._available: list[float] = []
+        self._curtailed: list[float] = []
+
+    def add(self, available_w: npt.ArrayLike, delivered_w: npt.ArrayLike) -> None:
+        available = _floats(available_w, "available_w")
+        delivered = _floats(delivered_w, "delivered_w")
+        hours = self.dt_s / 3600.0
+        self._available.append(math.fsum(np.maximum(available, 0.0)) * hours)
+        self._curtailed.append(math.fsum(np.maximum(available - delivered, 0.0)) * hours)
+
+    def kpis(self) -> dict[str, float | None]:
+        available, curtailed = math.fsum(self._available), math.fsum(self._curtailed)
+        return {
+            "curtailed_wh": curtailed,
+            "curtailed_pct_of_pv": None if available <= 0.0 else 100.0 * curtailed / available,
+        }

@@ -24,7 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from config.schema import Config, Strategy
-from controller import core
+from controller import core, curtail, limiter_history
 from controller.decision import CoreState, setpoint_record
 from controller.timeutil import EPOCH, OFFSET_STEP_S, local_days, night_calendar, offset_calendar
 from drivers.devices import soc_register_resolution
@@ -73,9 +73,15 @@ def _simulate(
     out_soc: F64,
     out_mode: npt.NDArray[np.int8],
     out_flags: npt.NDArray[np.int8],
+    pv_limit: F64,
+    out_pv: F64,
 ) -> tuple[float, float, float]:
     """Steps `start` .. `stop` of the arrays; (soc, p_inverter, metered) in and out carry the battery
-    across calls, so any split of a run into calls gives the same steps."""
+    across calls, so any split of a run into calls gives the same steps.
+
+    A curtailable PV inverter (`pv_limit` of 3: its limit in force [W, inf = none], its rated power [W] and
+    its lag over a step; empty: none) delivers min(the profile's PV, the limit): the meters read that at the
+    start of the step, into `out_pv`, and the new limit follows with the lag (`_pv_inverter`)."""
     offset_first, offset_table = offsets
     night_first, night_table = nights
     decision_s = sp[0].night_decision_s
@@ -89,10 +95,13 @@ def _simulate(
         if lagged:
             metered = vrfb.idle_or(p_inverter) - standby
         seen = k + 1 if lookahead and k + 1 < len(pv_w) else k  # the oracle sees the coming sample
-        cmd, mode, _reason, flags = core.step(
-            pv_w[seen], load_w[seen], _quantised(soc, soc_per_unit), p_charge, p_discharge, metered, cloudy,
+        pv_seen = pv_w[seen] if len(pv_limit) == 0 else min(pv_w[seen], pv_limit[0])
+        cmd, mode, _reason, flags, limit = core.step(
+            pv_seen, load_w[seen], _quantised(soc, soc_per_unit), p_charge, p_discharge, metered, cloudy,
             t_local, sp, state, ring,
         )  # fmt: skip
+        if len(pv_limit) != 0:
+            out_pv[k] = _pv_inverter(pv_w[k], limit, lagged, pv_limit)
         out_soc[k] = soc
         if lagged:
             # The meters read at the start of the step, before the command; over the step the inverter
@@ -109,6 +118,30 @@ def _simulate(
         out_mode[k] = mode
         out_flags[k] = flags
     return soc, p_inverter, metered
+
+
+@numba.njit(cache=True, inline="always")
+def _pv_inverter(available: float, limit: float, lagged: bool, inverter: F64) -> float:
+    """The PV delivered over a step, and the inverter's limit in force after it (`inverter`: the limit in
+    force [W, inf = none], the rated power [W], the lag's factor over a step). Lagged: the meters read the
+    PV at the start of the step, within the limit in force, and the limit then moves toward the new one
+    (released: toward the rated power, then none) with a first-order lag, starting from the output. Ideal:
+    the new limit applies over the step it is given in."""
+    in_force, rated, lag_end = inverter[0], inverter[1], inverter[2]
+    if not lagged:
+        inverter[0] = limit if limit == limit else math.inf
+        return min(available, inverter[0])
+    delivered = min(available, in_force)
+    target = limit if limit == limit else rated
+    if in_force == math.inf:
+        if limit != limit:
+            return delivered
+        in_force = delivered  # a new limit: the output moves from where it is
+    in_force = target + (in_force - target) * lag_end
+    if limit != limit and in_force >= rated - 0.5:
+        in_force = math.inf  # released: the inverter has its whole power again
+    inverter[0] = in_force
+    return delivered
 
 
 def drop_stale_cache(folder: Path, stem: str, sources: Iterable[Path]) -> bool:
@@ -139,7 +172,7 @@ if _cache_folder is not None:  # None: numba's JIT disabled
     drop_stale_cache(
         Path(_cache_folder),
         Path(__file__).stem,
-        [Path(str(m.__file__)) for m in (core, vrfb, sys.modules[__name__])],
+        [Path(str(m.__file__)) for m in (core, curtail, limiter_history, vrfb, sys.modules[__name__])],
     )
 
 
@@ -197,7 +230,7 @@ class RunResult:
 
     strategy: Strategy
     t_utc: F64
-    pv_w: F64
+    pv_w: F64  # the PV delivered: the profile's, less what a PV inverter was limited to
     load_w: F64
     battery_cmd_w: F64
     battery_w: F64
@@ -208,6 +241,12 @@ class RunResult:
     stored_energy_delta_wh: float
     kpis: dict[str, Any] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
+    pv_available_w: F64 | None = None  # the profile's PV, where a PV inverter curtailed it (else None)
+
+    @property
+    def pv_raw_w(self) -> F64:
+        """The PV the sky gave: the profile's, whatever a PV inverter delivered of it."""
+        return self.pv_w if self.pv_available_w is None else self.pv_available_w
 
     @property
     def grid_w(self) -> F64:
@@ -237,12 +276,14 @@ class StepOutputs:
     soc: F64  # at the start of each step
     mode: npt.NDArray[np.int8]
     flags: npt.NDArray[np.int8]
+    pv_w: F64 | None = None  # the PV delivered, where a PV inverter may curtail (None: the profile's)
 
     @classmethod
-    def empty(cls, n: int) -> StepOutputs:
+    def empty(cls, n: int, *, curtail: bool = False) -> StepOutputs:
         return cls(
-            np.empty(n), np.empty(n), np.empty(n), np.empty(n, dtype=np.int8), np.empty(n, dtype=np.int8)
-        )
+            np.empty(n), np.empty(n), np.empty(n), np.empty(n, dtype=np.int8), np.empty(n, dtype=np.int8),
+            np.empty(n) if curtail else None,
+        )  # fmt: skip
 
     def __len__(self) -> int:
         return len(self.soc)
@@ -250,8 +291,13 @@ class StepOutputs:
     def head(self, n: int) -> StepOutputs:
         """The first `n` steps (views)."""
         return StepOutputs(
-            self.battery_cmd_w[:n], self.battery_w[:n], self.soc[:n], self.mode[:n], self.flags[:n]
-        )
+            self.battery_cmd_w[:n], self.battery_w[:n], self.soc[:n], self.mode[:n], self.flags[:n],
+            None if self.pv_w is None else self.pv_w[:n],
+        )  # fmt: skip
+
+    def delivered_pv(self, pv_w: F64) -> F64:
+        """The PV delivered over these steps, given the profile's `pv_w` (the same steps)."""
+        return pv_w if self.pv_w is None else self.pv_w
 
 
 class StrategyRun:
@@ -293,7 +339,8 @@ class StrategyRun:
         self.response = Response.for_site(config) if response is None else response
         self.strategy = strategy
         setpoints = config.setpoints.model_copy(update={"strategy": strategy, "control_period_s": period_s})
-        self._sp = setpoint_record(setpoints, config.battery, config.site)
+        pv_inverter = config.devices.pv_inverter
+        self._sp = setpoint_record(setpoints, config.battery, config.site, pv_inverter)
         # the limiter's history holds what this run's meters read: the command itself when the battery
         # delivers it within its step (ideal), the power metered at the start of the step otherwise
         self._sp[0]["hist_commanded"] = int(self.response.kind == "ideal")
@@ -313,6 +360,13 @@ class StrategyRun:
         self._lag_end = math.exp(-self.dt_s / tau) if tau > 0 else 0.0
         self._lag_mean = tau / self.dt_s * (1.0 - self._lag_end) if tau > 0 else 0.0
         self._per_unit = 1.0 / self.response.soc_resolution if self.response.soc_resolution > 0 else 0.0
+        # the PV inverter: its limit in force (none), its rated power, its lag's factor over a step
+        self.curtail = pv_inverter is not None
+        self._pv_inverter = np.empty(0)
+        if pv_inverter is not None:
+            tau_pv = pv_inverter.response_time_constant_s
+            lag = math.exp(-self.dt_s / tau_pv) if tau_pv > 0 else 0.0
+            self._pv_inverter = np.array([math.inf, float(self._sp[0].pv_rated_w), lag])
         self.steps = 0
         self.engine_s = 0.0  # CPU time of the compiled loop [s] (its thread's: not another's share)
 
@@ -330,14 +384,19 @@ class StrategyRun:
         n = len(t_utc)
         stop = n if stop is None else stop
         if out is None:
-            out = StepOutputs.empty(n)
+            out = StepOutputs.empty(n, curtail=self.curtail)
+        if self.curtail and (out.pv_w is None or len(out.pv_w) < stop):
+            raise ValueError(
+                "a run with a PV inverter needs outputs with pv_w: StepOutputs.empty(curtail=True)"
+            )
+        out_pv = out.pv_w if self.curtail and out.pv_w is not None else np.empty(0)
         t0 = time.thread_time()
         self.soc, self._p_inverter, self._metered = _simulate(
             pv_w, load_w, t_utc, self._offsets, self._nights, self._sp, self._state.record, self._state.ring,
             self.model.tables, self.soc, self._p_inverter, self._metered, self.response.kind != "ideal",
             self.response.kind == "oracle", self._lag_mean, self._lag_end, self._per_unit, self.dt_s,
             start, stop,
-            out.battery_cmd_w, out.battery_w, out.soc, out.mode, out.flags,
+            out.battery_cmd_w, out.battery_w, out.soc, out.mode, out.flags, self._pv_inverter, out_pv,
         )  # fmt: skip
         self.engine_s += time.thread_time() - t0
         self.steps += stop - start
@@ -381,7 +440,7 @@ def simulate(
                       response=response)  # fmt: skip
     pv = np.ascontiguousarray(profiles.pv_w, dtype=np.float64)
     load = np.ascontiguousarray(profiles.load_w, dtype=np.float64)
-    out = StepOutputs.empty(n)
+    out = StepOutputs.empty(n, curtail=run.curtail)
     for start in range(0, n, CHUNK_STEPS):
         stop = min(n, start + CHUNK_STEPS)
         run.advance(t_utc, pv, load, out, start, stop)
@@ -390,7 +449,7 @@ def simulate(
     return RunResult(
         strategy=strategy,
         t_utc=profiles.t_utc,
-        pv_w=pv,
+        pv_w=out.delivered_pv(pv),
         load_w=load,
         battery_cmd_w=out.battery_cmd_w,
         battery_w=out.battery_w,
@@ -400,6 +459,7 @@ def simulate(
         soc_end=float(run.soc),
         stored_energy_delta_wh=run.stored_energy_delta_wh,
         meta=run.meta(config, profiles.pv_source, profiles.load_source, forecast.source),
+        pv_available_w=None if out.pv_w is None else pv,
     )
 
 

@@ -10,7 +10,7 @@ from typing import Any
 from config import Config, Strategy, load_config
 from controller import ramps
 from controller.errors import UserError
-from controller.kpi import compute_kpis
+from controller.kpi import CurtailedEnergy, compute_kpis
 from controller.timeutil import parse_instant
 from simulator.engine import CloudyDays, RunResult, battery_model, nights_charged
 from simulator.profiles import (
@@ -172,7 +172,7 @@ def evaluate(result: RunResult, cfg: Config, definition: str) -> dict[str, Any]:
     model = battery_model(VrfbParams.from_battery(cfg.battery))
     charge_avail, discharge_avail = model.available_power_series(result.soc)
     counts = ramps.count_ramps(
-        result.pv_w,
+        result.pv_raw_w,  # the raw PV's ramps are the sky's, whatever a PV inverter delivered
         result.meta["period_s"],
         cfg.site.pv.nameplate_w,
         sp.ramp_limit_pct_per_min,
@@ -193,6 +193,10 @@ def evaluate(result: RunResult, cfg: Config, definition: str) -> dict[str, Any]:
         ramps=counts,
         stored_energy_change_wh=result.stored_energy_delta_wh,
     )
+    if result.pv_available_w is not None:  # a PV inverter that may curtail
+        curtailed = CurtailedEnergy(result.meta["period_s"])
+        curtailed.add(result.pv_available_w, result.pv_w)
+        k.update(curtailed.kpis())
     k["meta"] = dict(result.meta)
     k["meta"]["nights_charged"] = [d.isoformat() for d in nights_charged(result, cfg.site.tz)]
     k["meta"]["soc_end"] = round(result.soc_end, 5)

@@ -164,6 +164,7 @@ class _Run:
         self.run = StrategyRun(config, strategy, forecast, source.first_utc, source.last_utc, dt_s,
                                response=response)  # fmt: skip
         self.energy = kpi.EnergyAccumulator(dt_s)
+        self.curtailed = kpi.CurtailedEnergy(dt_s) if self.run.curtail else None
         self.ramps = ramps.RampCounter(
             dt_s, config.site.pv.nameplate_w, config.setpoints.ramp_limit_pct_per_min,
             definition=definition, standby_w=config.battery.standby_w,
@@ -175,9 +176,12 @@ class _Run:
     def add(self, pv: F64, load: F64, t: F64, bucket: npt.NDArray[np.int64], tz: str) -> StepOutputs:
         """The next chunk; `bucket`: each step's local hour of the period (the first hour's is 0)."""
         out = self.run.advance(t, pv, load)
-        grid = load - pv - out.battery_w
+        delivered = out.delivered_pv(pv)  # the profile's PV, less what a PV inverter held back
+        grid = load - delivered - out.battery_w
         # the energies per local day (a day needs no more for its plots: a decade is 3,653 rows)
-        self.energy.add(pv, load, out.battery_w, bucket=(bucket + self.hour_of_day) // 24)
+        self.energy.add(delivered, load, out.battery_w, bucket=(bucket + self.hour_of_day) // 24)
+        if self.curtailed is not None:
+            self.curtailed.add(pv, delivered)
         model, soc = self.run.model, out.soc
 
         def available(at: npt.NDArray[np.intp]) -> tuple[F64, F64]:
@@ -197,6 +201,8 @@ class _Run:
 
     def result(self, source: ProfileSource, forecast: CloudyDays) -> StreamedRun:
         k = kpi.kpis(self.energy.flows(self.run.stored_energy_delta_wh), self.ramps.counts())
+        if self.curtailed is not None:
+            k.update(self.curtailed.kpis())
         meta = self.run.meta(self.config, source.pv_source, source.load_source, forecast.source)
         k["meta"] = dict(meta)
         nights = sorted(self.nights)
@@ -390,6 +396,7 @@ def _advance(
 
 
 def _columns(t: F64, pv: F64, load: F64, o: StepOutputs) -> dict[str, npt.NDArray[Any]]:
+    pv = o.delivered_pv(pv)
     return {
         "t_utc": t, "pv_w": pv, "load_w": load, "grid_w": load - pv - o.battery_w,
         "battery_cmd_w": o.battery_cmd_w, "battery_w": o.battery_w, "soc": o.soc, "mode": o.mode,
@@ -435,9 +442,11 @@ def _whole(r: _Run, source: ProfileSource, entry: StreamedRun) -> RunResult:
     p = source.whole()
     cat = {k: np.concatenate([getattr(o, k) for o in r.parts]) if r.parts else np.zeros(0)
            for k in ("battery_cmd_w", "battery_w", "soc", "mode", "flags")}  # fmt: skip
+    pv = np.concatenate([o.pv_w for o in r.parts if o.pv_w is not None]) if r.run.curtail else p.pv_w
     return RunResult(
-        strategy=r.strategy, t_utc=p.t_utc, pv_w=p.pv_w, load_w=p.load_w, battery_cmd_w=cat["battery_cmd_w"],
+        strategy=r.strategy, t_utc=p.t_utc, pv_w=pv, load_w=p.load_w, battery_cmd_w=cat["battery_cmd_w"],
         battery_w=cat["battery_w"], soc=cat["soc"], mode=cat["mode"].astype(np.int8),
         flags=cat["flags"].astype(np.int8), soc_end=float(r.run.soc),
         stored_energy_delta_wh=r.run.stored_energy_delta_wh, kpis=entry.kpis, meta=entry.meta,
+        pv_available_w=p.pv_w if r.run.curtail else None,
     )  # fmt: skip

@@ -77,6 +77,16 @@ def format_kpi_table(results: KpiResults) -> str:
             value = results[name].kpis.get("energy_wh", {}).get(key)
             row += ["n/a" if value is None else f"{value / 1000.0:.2f}", ""]
         rows.append([*row, ""])
+    if any("curtailed_wh" in r.kpis for r in results.values()):  # a PV inverter that may curtail
+        for key, label, scale in (
+            ("curtailed_wh", "curtailed", 1e-3),
+            ("curtailed_pct_of_pv", "curtailed [%]", 1.0),
+        ):
+            row = [label]
+            for name in names:
+                value = results[name].kpis.get(key)
+                row += ["n/a" if value is None else f"{value * scale:.2f}", ""]
+            rows.append([*row, ""])
     row = ["balance err [%]"]
     for name in names:
         err = results[name].kpis.get("energy_wh", {}).get("balance_error")
@@ -101,6 +111,11 @@ def format_kpi_table(results: KpiResults) -> str:
         "Rows 'raw, ...' count raw-PV violations: not seen at the grid, beyond the battery's available "
         "power, commanded away."
     )
+    if any("curtailed_wh" in r.kpis for r in results.values()):
+        lines.append(
+            "curtailed = the PV the PV inverter was limited to hold back [kWh], and its share of "
+            "the PV available [%]; E_pv is the PV delivered; the raw-PV ramps are the available PV's."
+        )
     responses = sorted({str(r.meta.get("response")) for r in results.values() if r.meta.get("response")})
     if responses:
         lines.append("battery response: " + "; ".join(responses))
