@@ -244,6 +244,7 @@ def test_the_pv_inverter_is_optional_and_validated_like_the_other_devices() -> N
 def test_the_streamed_simulation_curtails_as_the_whole_array_one(tmp_path: Path) -> None:
     """A small battery that self-consumption fills on the demo week's sunny days: the streamed run (in chunks that split the
     days anywhere) holds back what the whole-array run does, and its time series' PV is the PV delivered."""
+    from controller.ramps import DEFAULT_DEFINITION
     from simulator.profiles import build_profiles
     from simulator.profiles.source import open_profiles
     from simulator.runs import cases, evaluate
@@ -255,7 +256,7 @@ def test_the_streamed_simulation_curtails_as_the_whole_array_one(tmp_path: Path)
     forecast = CloudyDays("none", {})
     profiles = build_profiles(cfg.site, DT)
     whole = simulate(cfg, profiles, Strategy.SCM_RR, forecast, response=Response.for_site(cfg))
-    evaluate(whole, cfg, "paper")
+    evaluate(whole, cfg, DEFAULT_DEFINITION)  # the streamed outcome's default definition
     runs = cases([Strategy.SCM_RR], ["limiter"], cfg)
     with open_profiles(cfg.site, DT) as source:
         streamed = simulate_streaming(source, runs, forecast, tmp_path, config=cfg, chunk_steps=7001,
