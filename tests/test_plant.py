@@ -82,6 +82,8 @@ def inverter_map_of(name: str) -> str:
 async def test_every_register_round_trips_through_the_plant(map_name: str) -> None:
     """Values set in the plant read back over TCP with the one codec; writable registers take writes."""
     config = make_config(inverter_map=inverter_map_of(map_name))
+    if map_name == "sunspec-pv-inverter":  # served only for a site with a curtailable PV inverter
+        config = Config.model_validate({**config.model_dump(mode="json"), "devices": {"pv_inverter": {}}})
     async with Plant(
         config, "stepped", profiles=flat_profiles(), meters_port=0, inverter_port=0, control=False
     ) as p:

@@ -124,7 +124,7 @@ def switch_fault(
     stream = out if out is not None else sys.stdout
     try:  # the kind, code and pattern here; the device by the plant, which knows what it serves
         if device.strip().lower() != "all":
-            parse_fault(kind, code, pattern, inverter=True)  # the plant picks a default code by the role
+            parse_fault(kind, code, pattern, inverter=True, pv_inverter=True)  # the plant knows the role
         else:
             FaultKind(kind.strip().lower())
     except (FaultError, ValueError) as exc:

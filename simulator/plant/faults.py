@@ -28,6 +28,7 @@ class FaultKind(enum.StrEnum):
     EXCEPTION = "exception"  # answers a Modbus exception response
     FREEZE = "freeze"  # keeps answering, but its register values stop updating
     GARBAGE = "garbage"  # answers out-of-range values and the 0x8000 / 0xFFFF error patterns
+    IGNORE_LIMIT = "ignore-limit"  # a PV inverter: takes every write of its limit, delivers all the PV
     CLEAR = "clear"  # the command that removes a fault; never an active fault
 
 
@@ -134,9 +135,12 @@ def parse_fault(
     pattern: GarbagePattern | str | None = None,
     *,
     inverter: bool,
+    pv_inverter: bool = False,
 ) -> Fault | None:
-    """Validate a fault request for a meter or an inverter; the fault, None for `clear`."""
+    """Validate a fault request for a meter, an inverter or a PV inverter; the fault, None for `clear`."""
     k = _kind(kind)
+    if k is FaultKind.IGNORE_LIMIT and not pv_inverter:
+        raise FaultError("kind 'ignore-limit' is a PV inverter's (devices.pv_inverter) only")
     if code is not None and k is not FaultKind.EXCEPTION:
         raise FaultError(f"a code goes with kind 'exception' only, not {k.value!r}")
     if pattern is not None and k is not FaultKind.GARBAGE:

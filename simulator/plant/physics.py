@@ -10,6 +10,9 @@ Per step of plant time:
 - grid power = load - PV - battery (positive = import; battery positive = discharge); a grid meter of a
   phase sees its share of the load and of the PV, and the units on its phase (`GridShare`).
 
+With a curtailable PV inverter (`simulator.plant.pv_inverter.PvInverterModel`) the PV is what it delivers:
+min(the profile's PV, its limit in force); the PV meters, the grid and the energies see that.
+
 One unit and one grid meter by default (the single-device site). Pure and synchronous: no I/O, no clock;
 the plant calls `advance(dt)`.
 """
@@ -19,7 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -27,6 +30,9 @@ import numpy.typing as npt
 from config.schema import Config
 from controller.timeutil import iso_utc
 from simulator.vrfb import VrfbModel, VrfbParams
+
+if TYPE_CHECKING:
+    from simulator.plant.pv_inverter import PvInverterModel
 
 SUBSTEP_MAX_S = 0.25  # the lag is integrated exactly per sub-step; this bounds the SOC and limit updates
 
@@ -168,6 +174,11 @@ class Snapshot:
     battery_charge_wh: float
     units: tuple[UnitSnapshot, ...] = ()  # each inverter unit
     grid_meters: tuple[MeterSnapshot, ...] = ()  # each grid meter
+    # a curtailable PV inverter (None and 0 without one): pv_w is what it delivers of pv_available_w
+    pv_available_w: float | None = None  # the profile's PV
+    pv_limit_w: float | None = None  # the limit commanded and enabled (None: none, or reverted)
+    pv_limit_in_force_w: float | None = None  # what the output follows after the lag (None: none)
+    pv_curtailed_wh: float = 0.0  # the PV held back so far
 
 
 class _Unit:
@@ -208,8 +219,10 @@ class Physics:
         *,
         units: Sequence[UnitSpec] | None = None,
         grid_meters: Sequence[GridShare] | None = None,
+        pv_inverter: PvInverterModel | None = None,
     ) -> None:
         self.config = config
+        self.pv_inverter = pv_inverter
         self.replay = Replay(profiles, start_utc)
         self.model = model if model is not None else VrfbModel(VrfbParams.from_battery(config.battery))
         self.tau_s = float(config.plant.response_time_constant_s)
@@ -231,6 +244,7 @@ class Physics:
         self._t = 0.0
         self._tick = 0
         self._e = [0.0, 0.0, 0.0, 0.0, 0.0]  # grid import, grid export, pv, battery discharge, charge [Wh]
+        self._curtailed_wh = 0.0
         self.snapshot = self._snap()
 
     @property
@@ -259,6 +273,12 @@ class Physics:
         u.reverted = False
         if timeout_s is not None and timeout_s > 0:
             u.timeout_s = float(timeout_s)
+        self.snapshot = self._snap()
+
+    def write_pv_limit(self, limit_w: float | None, revert_s: float) -> None:
+        """A limit written to the PV inverter [W] (None: none); `revert_s` its revert time (0: never)."""
+        assert self.pv_inverter is not None
+        self.pv_inverter.write(limit_w, revert_s, self._t)
         self.snapshot = self._snap()
 
     def set_discharge_floor(self, soc: float, unit: int = 0) -> None:
@@ -354,6 +374,11 @@ class Physics:
 
     def _substep(self, h: float) -> None:
         pv0, load0 = self.replay.at(self._t)
+        inv = self.pv_inverter
+        if inv is not None:
+            inv.revert_due(self._t)
+            available0, pv0 = pv0, inv.deliver(pv0)
+            inv.advance(available0, h)
         lag = -math.expm1(-h / self.tau_s) if self.tau_s > 0 else 1.0
         for u, target in zip(self._units, self._targets(self._soc), strict=True):
             if self.tau_s > 0:
@@ -375,6 +400,9 @@ class Physics:
                 u.battery_w = u.inverter_w * ratio - share
         self._t += h
         pv1, load1 = self.replay.at(self._t)
+        if inv is not None:
+            available1, pv1 = pv1, inv.deliver(pv1)
+            self._curtailed_wh += 0.5 * (available0 - pv0 + available1 - pv1) * h / 3600.0
         pv, load = 0.5 * (pv0 + pv1), 0.5 * (load0 + load1)
         grid = load - pv - self._battery_w
         wh = h / 3600.0
@@ -399,6 +427,9 @@ class Physics:
 
     def _snap(self) -> Snapshot:
         pv, load = self.replay.at(self._t)
+        available, inv = pv, self.pv_inverter
+        if inv is not None:
+            pv = inv.deliver(available)
         charge_max, discharge_max = self.model.available_power(self._soc)
         units = []
         for u in self._units:
@@ -444,6 +475,10 @@ class Physics:
             battery_charge_wh=self._e[4],
             units=tuple(units),
             grid_meters=meters,
+            pv_available_w=None if inv is None else available,
+            pv_limit_w=None if inv is None else inv.limit_w,
+            pv_limit_in_force_w=None if inv is None else inv.in_force,
+            pv_curtailed_wh=self._curtailed_wh,
         )
 
 

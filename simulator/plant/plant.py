@@ -68,6 +68,7 @@ from simulator.plant.inverter_commands import (
     SunSpecControls,
 )
 from simulator.plant.physics import GridShare, Physics, PhysicsError, ReplayedProfiles, Snapshot, UnitSpec
+from simulator.plant.pv_inverter import ServedPvInverter, model_of
 from simulator.plant.server import Framing, PlantModbusServer
 from simulator.plant.truth import TruthLog, TruthLogError
 
@@ -160,11 +161,13 @@ class _Device:
         *,
         inverter: bool = False,
         server: int = 0,
+        pv_inverter: bool = False,
     ) -> None:
         self.name = name
         self.regs = regs
         self.render = render
         self.inverter = inverter
+        self.pv_inverter = pv_inverter
         self.server = server  # index of the server that serves it (0: the meters' gateway)
         self.fault: Fault | None = None
 
@@ -237,8 +240,9 @@ class Plant:
             n = len(self._inverter_units)
             unit_specs = [UnitSpec(*u.limits_w(self.config.battery, n)) for u in self._inverter_units]
             self._grid_units = devs.meters("grid_meter")
+            pvi = model_of(devs.pv_inverter, self.config.site.pv.nameplate_w)
             self.physics = Physics(self.config, profiles, start_utc, initial_soc, units=unit_specs,
-                                   grid_meters=self._grid_shares())  # fmt: skip
+                                   grid_meters=self._grid_shares(), pv_inverter=pvi)  # fmt: skip
         except (PhysicsError, ValueError) as exc:  # ProfileError is a ValueError
             raise PlantError(str(exc)) from exc
         self._servers: list[PlantModbusServer] = []
@@ -364,6 +368,14 @@ class Plant:
             regs.image.on_client_write(self._write_hook(index, name, controls, regs))
             out[name] = _Device(name, regs, self._inverter_render(index, ctx), inverter=True, server=server)
             self._unit_controls.append((controls, regs))
+        self._pv = None if devs.pv_inverter is None else ServedPvInverter(devs.pv_inverter, self.physics)
+        if self._pv is not None:  # on the link of the meters, of an inverter, or one of its own
+            pvi, link, new = self._pv.config, _link(self._pv.config), len(self._server_ports)
+            server = 0 if link == _link(devs.meters("pv_meter")[0]) else links.get(link, new)
+            if server == len(self._server_ports):
+                self._server_ports.append(0 if 0 in self._want_ports else pvi.port)
+                self._server_framing.append(_framing(pvi))
+            out[pvi.name] = _Device(pvi.name, self._pv.regs, self._pv.render, server=server, pv_inverter=True)
         return out
 
     def _meter_render(
@@ -460,7 +472,7 @@ class Plant:
                     units = (
                         [str(u.name) for u in self._inverter_units] if len(self._inverter_units) > 1 else []
                     )
-                    self._truth = TruthLog(self.truth_path, units=units)
+                    self._truth = TruthLog(self.truth_path, units=units, pv_inverter=self._pv is not None)
                 except TruthLogError as exc:
                     raise PlantError(str(exc)) from exc
                 self._truth.append(self.physics.snapshot)
@@ -623,6 +635,8 @@ class Plant:
             self.inject(f.device, f.kind)
 
     def _after_advance(self) -> None:
+        if self._pv is not None:
+            self._pv.after_advance()
         s = self.physics.snapshot
         for index, (unit, (controls, regs)) in enumerate(zip(s.units, self._unit_controls, strict=True)):
             if unit.reverted and not self._reverted_applied[index]:
@@ -673,15 +687,19 @@ class Plant:
     ) -> None:
         """Switch a device's fault (kind `clear` removes it); device "all" applies to every device."""
         if isinstance(device, str) and device.strip().lower() == "all":
-            for name in self._devices:
-                self.inject(name, kind, code=code, pattern=pattern)
+            ignore = str(kind).strip().lower() == FaultKind.IGNORE_LIMIT  # a PV inverter's fault only
+            for name, d in self._devices.items():
+                if d.pv_inverter or not ignore:
+                    self.inject(name, kind, code=code, pattern=pattern)
             return
         name = parse_device(device, self._devices)
         d = self._devices[name]
-        fault = parse_fault(kind, code, pattern, inverter=d.inverter)
+        fault = parse_fault(kind, code, pattern, inverter=d.inverter, pv_inverter=d.pv_inverter)
         if d.fault == fault:
             return
         d.fault = fault
+        if d.pv_inverter and self.physics.pv_inverter is not None:
+            self.physics.pv_inverter.ignoring = fault is not None and fault.kind is FaultKind.IGNORE_LIMIT
         log.warning("plant: %s fault: %s", name, "cleared" if fault is None else fault)
         server = self._server_of(d)
         if (

@@ -5,7 +5,10 @@ One row per control period of plant time (per tick on the stepped clock), the in
     tick, t_utc, soc, pv_w, load_w, grid_w, battery_w, setpoint_w, setpoint_effective_w, inverter_w
 
 and, for a plant of several inverter units, each unit's own after these (the columns above are the
-battery's: the sums over the units): ``NAME:setpoint_w``, ``NAME:setpoint_effective_w``, ``NAME:battery_w``.
+battery's: the sums over the units): ``NAME:setpoint_w``, ``NAME:setpoint_effective_w``, ``NAME:battery_w``;
+for a plant with a curtailable PV inverter, last: ``pv_available_w`` (the profile's PV; pv_w is what the
+inverter delivered of it), ``pv_limit_w`` (the limit commanded, empty for none) and ``pv_curtailed_wh``
+(the PV held back so far).
 
 t_utc in UTC seconds; soc as a fraction 0..1; powers in W, battery + = discharge, grid + = import;
 setpoint_w is the last setpoint a client wrote, setpoint_effective_w what the inverter followed (0 after a
@@ -50,6 +53,7 @@ class TruthLogError(OSError):
 
 
 UNIT_COLUMNS = ("setpoint_w", "setpoint_effective_w", "battery_w")  # of each unit, NAME:column
+PV_INVERTER_COLUMNS = ("pv_available_w", "pv_limit_w", "pv_curtailed_wh")
 
 
 def unit_columns(units: Sequence[str]) -> tuple[str, ...]:
@@ -61,13 +65,17 @@ def _finite(v: float) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def _row(s: Snapshot, per_unit: bool) -> Row:
+def _row(s: Snapshot, per_unit: bool, pv_inverter: bool = False) -> Row:
     values: list[int | float | None] = [s.tick]
     for name in COLUMNS[1:]:
         values.append(_finite(float(getattr(s, name))))
     if per_unit:
         for u in s.units:
             values.extend(_finite(float(getattr(u, c))) for c in UNIT_COLUMNS)
+    if pv_inverter:
+        values.extend(
+            None if (v := getattr(s, c)) is None else _finite(float(v)) for c in PV_INVERTER_COLUMNS
+        )
     return tuple(values)
 
 
@@ -77,10 +85,11 @@ class TruthLog:
     An existing file is replaced: a truth log describes one run.
     """
 
-    def __init__(self, path: str | Path, units: Sequence[str] = ()) -> None:
+    def __init__(self, path: str | Path, units: Sequence[str] = (), *, pv_inverter: bool = False) -> None:
         self.path = Path(path)
-        self.columns = COLUMNS + unit_columns(units)
+        self.columns = COLUMNS + unit_columns(units) + (PV_INVERTER_COLUMNS if pv_inverter else ())
         self._per_unit = bool(units)
+        self._pv_inverter = pv_inverter
         self.rows = 0
         self._pending: list[Row] = []
         self._last_flush = time.monotonic()
@@ -107,7 +116,7 @@ class TruthLog:
     def append(self, snapshot: Snapshot) -> None:
         if self._closed:
             raise TruthLogError(f"the truth log {self.path} is closed")
-        self._pending.append(_row(snapshot, self._per_unit))
+        self._pending.append(_row(snapshot, self._per_unit, self._pv_inverter))
         self.rows += 1
         if len(self._pending) >= FLUSH_EVERY_ROWS or time.monotonic() - self._last_flush >= FLUSH_EVERY_S:
             self.flush()
