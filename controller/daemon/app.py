@@ -170,6 +170,29 @@ def make_devices(config: Config, monotonic: Callable[[], float] | None = None) -
     return out
 
 
+def make_curtailment(config: Config, monotonic: Callable[[], float] | None = None) -> Any:
+    """The writer of the PV inverter's limit (`controller.daemon.curtailment`), None without a
+    devices.pv_inverter (no I/O yet); DeviceMisconfigured for a map that cannot be used."""
+    endpoint = config.devices.pv_inverter
+    if endpoint is None:
+        return None
+    from controller.daemon.curtailment import Curtailment
+    from drivers.modbus import ConnectionPool
+    from drivers.pv_inverter import make_pv_inverter
+
+    kw: dict[str, Any] = {
+        "pool": ConnectionPool(),
+        "setpoint_keepalive_s": config.daemon.setpoint_keepalive_s,
+    }
+    if monotonic is not None:
+        kw["clock"] = monotonic
+    nameplate = config.site.pv.nameplate_w
+    inverter = make_pv_inverter(endpoint, nameplate_w=nameplate, **kw)
+    return Curtailment(
+        inverter, tolerance_w=endpoint.tolerance(nameplate), timeout_s=config.daemon.read_timeout_s
+    )
+
+
 def check_devices(config: Config, file: str) -> None:
     """What `run` checks before it starts, for `check-config` too: the keep-alive below the inverter's
     revert timeout, every device's register map found and valid with the registers of its role.
@@ -289,6 +312,8 @@ class Daemon:
             log.info("metrics_serving", url=server.url)
 
         pv_meter, grid_meter, inverter = self._devices()
+        # a shadow run writes nothing: the core then decides for the battery alone, as without the device
+        curtailment = None if self.options.shadow else make_curtailment(self.config, self.clock.monotonic)
         events = EventLog(cfg)
         watcher = ConfigWatcher(self.config_path, cfg) if self.config_path else None
         sinks: list[Sink] = [
@@ -332,6 +357,7 @@ class Daemon:
             sinks=sinks,
             before_cycle=before_cycle,
             on_cycle_start=cycle_start,
+            curtailment=curtailment,
         )
         live.subscribe("loop", lambda old, new: loop.apply_config(new))
         self._install_signals(watcher)
@@ -373,6 +399,8 @@ class Daemon:
                 scheduler.shutdown(wait=False)
             await self._cancel_background()
             confirmed = await self._shutdown(loop)
+            with contextlib.suppress(Exception):  # the PV inverter's limit released (logged either way)
+                await loop.release_pv_limit()
             if isinstance(inverter, ShadowInverter):
                 log.info("shadow_summary", writes_withheld=inverter.withheld, keepalives=inverter.keepalives)
             with contextlib.suppress(Exception):  # the day so far, a night charge cut short
@@ -380,9 +408,10 @@ class Daemon:
             with contextlib.suppress(Exception):  # the last step's energy
                 metrics.finish_energy()
             self._write_summary(loop, metrics.energy_totals_j(), confirmed)
-            for device in (pv_meter, grid_meter, inverter):
+            for device in (pv_meter, grid_meter, inverter, curtailment):
                 with contextlib.suppress(Exception):
-                    await device.close()
+                    if device is not None:
+                        await device.close()
             await self._close_all()  # the data folder's lock last
             log.info("daemon_stopped", cycles=loop.stats.cycles, overruns=loop.stats.overruns,
                      shutdown_confirmed=confirmed)  # fmt: skip

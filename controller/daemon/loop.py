@@ -27,6 +27,7 @@ import structlog
 from config.schema import Config
 from controller import core
 from controller.daemon.clock import Clock
+from controller.daemon.curtailment import Curtailment
 from controller.daemon.guard import Clamp, CommandLimits, GuardedInverter
 from controller.daemon.readings import ReadingValidator
 from controller.daemon.record import CycleRecord
@@ -100,8 +101,11 @@ class ControlLoop:
         sinks: list[Sink] | None = None,
         before_cycle: Callable[[], None] | None = None,
         on_cycle_start: Callable[[], Awaitable[None]] | None = None,
+        curtailment: Curtailment | None = None,
     ) -> None:
         self.pv_meter, self.grid_meter = pv_meter, grid_meter
+        # the PV inverter's limit (devices.pv_inverter): the core curtails only while this writes it
+        self.curtailment = curtailment
         # Every write to the inverter, the shutdown setpoint included, passes this one guard.
         self.inverter = GuardedInverter(
             inverter,
@@ -118,7 +122,7 @@ class ControlLoop:
         self._faults = FaultLog()
         self._readings = ReadingValidator(config)
         self.config = config
-        self.sp = _setpoints(config)
+        self.sp = _setpoints(config, curtail=self.curtailing)
         self._decision_s = seconds_of_day(config.setpoints.night_charge.decision_time)
         self.state = CoreState.fresh(config.setpoints.ring_samples)
         self.last_command_w: float = 0.0
@@ -134,7 +138,7 @@ class ControlLoop:
         """Take new setpoints at a cycle boundary; the filter restarts only if its window changed."""
         old_n = self.config.setpoints.ring_samples
         self.config = config
-        self.sp = _setpoints(config)
+        self.sp = _setpoints(config, curtail=self.curtailing)
         self._decision_s = seconds_of_day(config.setpoints.night_charge.decision_time)
         self._readings.apply_config(config)
         self._limits = Loop.from_config(config)
@@ -152,6 +156,11 @@ class ControlLoop:
         shadowed = getattr(inverter, "inner", None)  # run --shadow: the group is inside the ShadowInverter
         devices: tuple[object, ...] = (self.pv_meter, self.grid_meter, inverter, shadowed)
         return [d for d in devices if isinstance(d, UnitReport)]
+
+    @property
+    def curtailing(self) -> bool:
+        """Whether the core may limit the PV: a PV inverter is written, and curtailment has not stopped."""
+        return self.curtailment is not None and self.curtailment.active
 
     @property
     def period_s(self) -> float:
@@ -256,6 +265,12 @@ class ControlLoop:
                           action="stopped commanding the inverter until the daemon restarts")  # fmt: skip
         if clamp is not None and clamp.bit:
             faults["inverter:clamped"] = clamp.describe()
+        if self.curtailment is not None and self.curtailment.active:
+            # the limit assumed the battery's command: none while another writer commands the battery
+            limit = decision.pv_limit_w if command is not None else None
+            await self.curtailment.cycle(limit, pv_w, faults)
+            if not self.curtailment.active:  # stopped: the battery alone from the next cycle on
+                self.sp = _setpoints(self.config, curtail=False)
         unit_cmd_w = None
         for group in self._groups():  # each unit's faults by its own name (inverter-2, inverter-2:frozen)
             faults.update(group.unit_faults())
@@ -319,6 +334,18 @@ class ControlLoop:
         assert self.inverter.last is not None
         return self.inverter.last
 
+    async def release_pv_limit(self) -> bool | None:
+        """The shutdown's release of the PV inverter's limit; whether confirmed (None: no PV inverter)."""
+        if self.curtailment is None:
+            return None
+        self.curtailment.inverter.driver.retry_now()
+        released = await self.curtailment.release()
+        if released:
+            log.info("pv_limit_released", confirmed=True)
+        else:
+            log.error("pv_limit_release_unconfirmed", detail="the inverter's revert time drops the limit")
+        return released
+
     async def _guard(self, name: str, call: Awaitable[T], limit_s: float, faults: dict[str, str]) -> T | None:
         try:
             async with asyncio.timeout(limit_s):
@@ -343,11 +370,13 @@ def _retry_now(device: object) -> None:
         _retry_now(getattr(unit, "guard", None))
 
 
-def _setpoints(config: Config) -> object:
-    """The core's setpoints of `config`, with the SOC register's resolution of its inverters' map."""
-    from controller.decision import config_setpoint_record, for_core
+def _setpoints(config: Config, *, curtail: bool = False) -> object:
+    """The core's setpoints of `config`, with the SOC register's resolution of its inverters' map; with
+    `curtail` the core limits the PV (devices.pv_inverter, written by `controller.daemon.curtailment`)."""
+    from controller.decision import for_core, setpoint_record
     from drivers.devices import soc_register_resolution
 
-    record = config_setpoint_record(config)
+    pv_inverter = config.devices.pv_inverter if curtail else None
+    record = setpoint_record(config.setpoints, config.battery, config.site, pv_inverter)
     record[0]["soc_step"] = soc_register_resolution(config.devices.inverters()[0].map) or 0.0
     return for_core(record)
