@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -31,10 +31,24 @@ from config.schema import Config
 from controller.timeutil import iso_utc
 from simulator.vrfb import VrfbModel, VrfbParams
 
-if TYPE_CHECKING:
-    from simulator.plant.pv_inverter import PvInverterModel
-
 SUBSTEP_MAX_S = 0.25  # the lag is integrated exactly per sub-step; this bounds the SOC and limit updates
+
+
+class PvInverterModel(Protocol):
+    """What the physics asks of a curtailable PV inverter (`simulator.plant.pv_inverter.PvInverterModel`)."""
+
+    limit_w: float | None
+
+    @property
+    def in_force(self) -> float | None: ...
+
+    def write(self, limit_w: float | None, revert_s: float, t_s: float) -> None: ...
+
+    def revert_due(self, t_s: float) -> bool: ...
+
+    def deliver(self, available_w: float) -> float: ...
+
+    def advance(self, available_w: float, h: float) -> None: ...
 
 
 class PhysicsError(ValueError):

@@ -240,7 +240,7 @@ class Plant:
             n = len(self._inverter_units)
             unit_specs = [UnitSpec(*u.limits_w(self.config.battery, n)) for u in self._inverter_units]
             self._grid_units = devs.meters("grid_meter")
-            pvi = model_of(devs.pv_inverter, self.config.site.pv.nameplate_w)
+            self._pv_model = pvi = model_of(devs.pv_inverter, self.config.site.pv.nameplate_w)
             self.physics = Physics(self.config, profiles, start_utc, initial_soc, units=unit_specs,
                                    grid_meters=self._grid_shares(), pv_inverter=pvi)  # fmt: skip
         except (PhysicsError, ValueError) as exc:  # ProfileError is a ValueError
@@ -368,7 +368,9 @@ class Plant:
             regs.image.on_client_write(self._write_hook(index, name, controls, regs))
             out[name] = _Device(name, regs, self._inverter_render(index, ctx), inverter=True, server=server)
             self._unit_controls.append((controls, regs))
-        self._pv = None if devs.pv_inverter is None else ServedPvInverter(devs.pv_inverter, self.physics)
+        self._pv = None
+        if devs.pv_inverter is not None and self._pv_model is not None:
+            self._pv = ServedPvInverter(devs.pv_inverter, self.physics, self._pv_model)
         if self._pv is not None:  # on the link of the meters, of an inverter, or one of its own
             pvi, link, new = self._pv.config, _link(self._pv.config), len(self._server_ports)
             server = 0 if link == _link(devs.meters("pv_meter")[0]) else links.get(link, new)
@@ -698,8 +700,8 @@ class Plant:
         if d.fault == fault:
             return
         d.fault = fault
-        if d.pv_inverter and self.physics.pv_inverter is not None:
-            self.physics.pv_inverter.ignoring = fault is not None and fault.kind is FaultKind.IGNORE_LIMIT
+        if d.pv_inverter and self._pv is not None:
+            self._pv.model.ignoring = fault is not None and fault.kind is FaultKind.IGNORE_LIMIT
         log.warning("plant: %s fault: %s", name, "cleared" if fault is None else fault)
         server = self._server_of(d)
         if (

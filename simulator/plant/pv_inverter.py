@@ -149,10 +149,9 @@ class ServedPvInverter:
     """The PV inverter as the plant serves it: its registers, rendered from the physics, and the client
     writes of its limit passed to the physics."""
 
-    def __init__(self, pv_inverter: PvInverter, physics: Physics) -> None:
-        model = physics.pv_inverter
-        if model is None:
-            raise ValueError("the physics has no PV inverter")
+    def __init__(self, pv_inverter: PvInverter, physics: Physics, model: PvInverterModel) -> None:
+        if physics.pv_inverter is not model:
+            raise ValueError("the physics does not model this PV inverter")
         try:
             regmap = load_register_map(pv_inverter.map)
         except DriverError as exc:
