@@ -214,3 +214,49 @@ async def test_the_driver_writes_the_limit_in_percent_of_wmax_and_reads_it_back(
 
 async def test_without_a_pv_inverter_the_daemon_makes_no_curtailment() -> None:
     assert make_curtailment(plant_config(pv_inverter=False)) is None
+
+
+async def test_the_daemon_curtails_then_releases_the_limit_on_shutdown(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from controller.daemon.app import Daemon, RunOptions
+
+    monkeypatch.setenv("VRFB_EMS_LOCK_DIRS", str(tmp_path))
+    plant = await started(plant_config(pv_inverter=True), tmp_path / "truth.csv")
+    try:
+        doc = site(plant).model_dump(mode="json")
+        doc["plant"]["control_port"] = plant.ports.control
+        doc["observability"]["metrics_port"] = 0
+        doc["daemon"].update(data_dir=str(tmp_path / "data"), shutdown_power_w=0.0)
+        cfg = Config.model_validate(doc)
+        with capture_logs() as logs:
+            code = await Daemon(cfg, config_path=None,
+                                options=RunOptions(clock="stepped", max_cycles=RAMP_AT + 40)).run()  # fmt: skip
+        assert code == 0
+        events = [e["event"] for e in logs]
+        assert "curtailment_stopped" not in events
+        assert events.index("shutdown_setpoint_written") < events.index("pv_limit_released")
+        assert plant.state.snapshot.pv_limit_w is None, "released: 100 %, disabled"
+    finally:
+        await plant.stop()
+    rows = read_truth(tmp_path / "truth.csv")
+    assert any(not math.isnan(r["pv_limit_w"]) for r in rows), "the daemon curtailed during the ramp"
+
+
+@pytest.mark.parametrize(
+    ("pv_inverter", "field"),
+    [
+        ({"revert_s": 2.0}, "devices.pv_inverter.revert_s"),
+        ({"map": "circutor-cvm-1d"}, "devices.pv_inverter.map"),
+    ],
+)
+def test_a_pv_inverter_that_cannot_be_driven_is_refused_before_the_start(
+    pv_inverter: dict[str, Any], field: str
+) -> None:
+    from config.loader import ConfigError
+    from controller.daemon.app import check_devices
+
+    cfg = Config.model_validate({"devices": {"pv_inverter": pv_inverter}})
+    with pytest.raises(ConfigError) as err:
+        check_devices(cfg, "site.yaml")
+    assert field in str(err.value)

@@ -214,6 +214,12 @@ def check_devices(config: Config, file: str) -> None:
                 _make_unit(config, role, unit, {"pool": ConnectionPool()}, revert=False)
             except DeviceMisconfigured as exc:
                 issues.append(ConfigIssue(f"devices.{devs.unit_field(role, i)}.map", exc.message))
+    if devs.pv_inverter is not None:
+        try:
+            make_curtailment(config)
+        except DeviceMisconfigured as exc:
+            field = "revert_s" if "revert" in exc.message else "map"
+            issues.append(ConfigIssue(f"devices.pv_inverter.{field}", exc.message))
     if issues:
         first = issues[0]
         raise ConfigError(file, first.field, first.reason, more=issues[1:])
