@@ -135,11 +135,13 @@ async def test_a_clear_sky_up_ramp_at_soc_max_is_held_at_the_grid_only_by_curtai
         assert worst > 3 * LIMIT_60S_W, "the battery, full, cannot take the ramp"
         assert violations > 30
         assert s.pv_available_w is None and s.pv_curtailed_wh == 0.0
+        assert all(r.pv_limit_w is None for r in records)
         print(f"battery only: worst 60 s change {worst:.0f} W, {violations} samples at the limit")
         return
     assert worst < LIMIT_60S_W, f"{worst:.0f} W over 60 s at the grid, the limit {LIMIT_60S_W:.0f} W"
     assert violations == 0
     assert not any(r.faults for r in records[5:])
+    assert any(r.pv_limit_w is not None for r in records), "the limit written, in the telemetry"
     assert s.pv_available_w is not None and s.pv_curtailed_wh > 100.0
     assert max(r.soc or 0.0 for r in records) <= plant.config.battery.soc_max + 0.01
     # the shutdown's release: 100 %, disabled, read back; the PV then rises back to all there is

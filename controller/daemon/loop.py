@@ -317,6 +317,7 @@ class ControlLoop:
             grid_sliding_cause=sliding.cause,
             grid_sliding_event=sliding.new_event,
             unit_cmd_w=unit_cmd_w,
+            pv_limit_w=None if self.curtailment is None else self.curtailment.limit_w,
         )
         for sink in self.sinks:
             try:

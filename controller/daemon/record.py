@@ -72,6 +72,12 @@ class CycleRecord:
         None,
         added=True,
     )
+    pv_limit_w: float | None = column(
+        Kind.REAL,
+        "the PV power limit written to devices.pv_inverter this cycle [W]; NULL: none, or no such device",
+        None,
+        added=True,
+    )
     grid_ramp_violation: bool = column(
         Kind.FLAG,
         "the metered grid exchange's slope to the last cycle violated the limit",
