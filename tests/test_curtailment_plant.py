@@ -21,6 +21,7 @@ from controller.daemon.app import make_curtailment, make_devices
 from controller.daemon.curtailment import FAULT, FAULT_IGNORED
 from controller.daemon.loop import ControlLoop
 from controller.daemon.record import CycleRecord
+from drivers.modbus import ConnectionPool
 from simulator.plant import Plant
 from simulator.plant.truth import read_truth
 from simulator.profiles import Profiles
@@ -45,14 +46,18 @@ def clear_sky_up_ramp(n: int = 3600) -> Profiles:
     return Profiles(t, DT, pv, np.full(n, 800.0), "up-ramp", "flat")
 
 
-def plant_config(*, pv_inverter: bool) -> Config:
+def plant_config(*, pv_inverter: bool, gateway: bool = False) -> Config:
+    """The plant's site, the battery full; `gateway`: the PV inverter behind the meters' gateway (their
+    port, a device id of its own), else on a port of its own."""
     soc_max = Config().battery.soc_max
     doc: dict[str, Any] = {
         "battery": {"initial_soc": soc_max},  # full: the battery can take none of the ramp
         "setpoints": {"strategy": "scm-rr"},
     }
     if pv_inverter:
-        doc["devices"] = {"pv_inverter": {}}
+        meters = Config().devices.pv_meter
+        assert meters is not None
+        doc["devices"] = {"pv_inverter": {"port": meters.port, "device_id": 7} if gateway else {}}
     return Config.model_validate(doc)
 
 
@@ -81,8 +86,9 @@ class Daemon:
     def __init__(self, plant: Plant) -> None:
         cfg = site(plant)
         clock = PlantClock(plant)
-        self.devices = make_devices(cfg, clock.monotonic)
-        self.curtailment = make_curtailment(cfg, clock.monotonic)
+        pool = ConnectionPool()  # as the daemon: one connection per link, the PV inverter's included
+        self.devices = make_devices(cfg, clock.monotonic, pool=pool)
+        self.curtailment = make_curtailment(cfg, clock.monotonic, pool=pool)
         pv, grid, inverter = self.devices
         self.rec = Recorder()
         self.loop = ControlLoop(cfg, pv_meter=pv, grid_meter=grid, inverter=inverter, clock=clock,  # type: ignore[arg-type]
@@ -101,7 +107,8 @@ class Daemon:
 
 @pytest.fixture
 async def daemon_on(request: pytest.FixtureRequest, tmp_path: Path) -> AsyncIterator[tuple[Plant, Daemon]]:
-    plant = await started(plant_config(pv_inverter=request.param), tmp_path / "truth.csv")
+    pv_inverter, gateway = (request.param, False) if isinstance(request.param, bool) else (True, True)
+    plant = await started(plant_config(pv_inverter=pv_inverter, gateway=gateway), tmp_path / "truth.csv")
     daemon = Daemon(plant)
     try:
         yield plant, daemon
@@ -121,7 +128,9 @@ def grid_of(records: list[CycleRecord]) -> np.ndarray:
     return np.array([np.nan if r.grid_w is None else r.grid_w for r in records])
 
 
-@pytest.mark.parametrize("daemon_on", [False, True], indirect=True, ids=["battery-only", "curtailing"])
+@pytest.mark.parametrize(
+    "daemon_on", [False, True, "gateway"], indirect=True, ids=["battery-only", "curtailing", "gateway"]
+)
 async def test_a_clear_sky_up_ramp_at_soc_max_is_held_at_the_grid_only_by_curtailing(
     daemon_on: tuple[Plant, Daemon],
 ) -> None:
@@ -143,6 +152,8 @@ async def test_a_clear_sky_up_ramp_at_soc_max_is_held_at_the_grid_only_by_curtai
     assert not any(r.faults for r in records[5:])
     assert any(r.pv_limit_w is not None for r in records), "the limit written, in the telemetry"
     assert s.pv_available_w is not None and s.pv_curtailed_wh > 100.0
+    served = {d.name: d.port for d in plant.served()}
+    assert (served["pv-inverter"] == served["pv-meter"]) == (plant.config.devices.pv_inverter.device_id == 7)
     assert max(r.soc or 0.0 for r in records) <= plant.config.battery.soc_max + 0.01
     # the shutdown's release: 100 %, disabled, read back; the PV then rises back to all there is
     assert await daemon.loop.release_pv_limit() is True

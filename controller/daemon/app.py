@@ -133,20 +133,24 @@ def make_unit(config: Config, role: str, endpoint: Any) -> Any:
     return _make_unit(config, role, endpoint, {"pool": ConnectionPool()})
 
 
-def make_devices(config: Config, monotonic: Callable[[], float] | None = None) -> list[Any]:
+def make_devices(
+    config: Config, monotonic: Callable[[], float] | None = None, *, pool: Any = None
+) -> list[Any]:
     """The PV meter, the grid meter and the battery inverter of `config` (no I/O yet).
 
     A role given as a list (`devices.pv_meters`, ...) is a group of its units (`controller.daemon.units`):
     the loop sees one device per role either way. Devices on one link (the meters behind one gateway,
     inverters behind one gateway) share one connection pool, so one connection and one lock per link.
-    Raises DeviceMisconfigured for a map that cannot be found or used; `check_devices` lists them all.
+    `pool`: the connection pool to share (with the PV inverter's driver, `make_curtailment`); a new one by
+    default. Raises DeviceMisconfigured for a map that cannot be found or used; `check_devices` lists them
+    all.
     """
     import time
 
     from controller.daemon.units import InverterGroup, MeterGroup
     from drivers.modbus import ConnectionPool
 
-    kw: dict[str, Any] = {"pool": ConnectionPool()}
+    kw: dict[str, Any] = {"pool": pool if pool is not None else ConnectionPool()}
     if monotonic is not None:
         kw["clock"] = monotonic
     clock = monotonic if monotonic is not None else time.monotonic
@@ -170,9 +174,12 @@ def make_devices(config: Config, monotonic: Callable[[], float] | None = None) -
     return out
 
 
-def make_curtailment(config: Config, monotonic: Callable[[], float] | None = None) -> Any:
+def make_curtailment(
+    config: Config, monotonic: Callable[[], float] | None = None, *, pool: Any = None
+) -> Any:
     """The writer of the PV inverter's limit (`controller.daemon.curtailment`), None without a
-    devices.pv_inverter (no I/O yet); DeviceMisconfigured for a map that cannot be used."""
+    devices.pv_inverter (no I/O yet); DeviceMisconfigured for a map that cannot be used. `pool`: the
+    other devices' (`make_devices`), so that a PV inverter behind their gateway shares its connection."""
     endpoint = config.devices.pv_inverter
     if endpoint is None:
         return None
@@ -181,7 +188,7 @@ def make_curtailment(config: Config, monotonic: Callable[[], float] | None = Non
     from drivers.pv_inverter import make_pv_inverter
 
     kw: dict[str, Any] = {
-        "pool": ConnectionPool(),
+        "pool": pool if pool is not None else ConnectionPool(),
         "setpoint_keepalive_s": config.daemon.setpoint_keepalive_s,
     }
     if monotonic is not None:
@@ -247,6 +254,7 @@ class Daemon:
         self.clock: Clock = make_clock(config, self.options)
         self.data_dir = Path(config.daemon.data_dir)
         self._closers: list[Callable[[], object]] = []  # closed in reverse order; may return awaitables
+        self._pool: Any = None  # the devices' connection pool (`_devices`)
         self.loop: ControlLoop | None = None
         self.scheduler: JobScheduler | None = None  # the 01:30 job's (a simulated clock's: `driven`)
         self._tasks: set[asyncio.Task[object]] = set()  # background jobs (forecast), cancelled at stop
@@ -319,7 +327,9 @@ class Daemon:
 
         pv_meter, grid_meter, inverter = self._devices()
         # a shadow run writes nothing: the core then decides for the battery alone, as without the device
-        curtailment = None if self.options.shadow else make_curtailment(self.config, self.clock.monotonic)
+        curtailment = None
+        if not self.options.shadow:
+            curtailment = make_curtailment(self.config, self.clock.monotonic, pool=self._pool)
         events = EventLog(cfg)
         watcher = ConfigWatcher(self.config_path, cfg) if self.config_path else None
         sinks: list[Sink] = [
@@ -446,7 +456,10 @@ class Daemon:
     def _devices(self) -> tuple[Any, Any, Any]:
         # Request timeouts are per endpoint (devices.*.timeout_s). The keep-alive and the reconnect backoff
         # run on the loop's clock: under a simulated clock the inverter's revert timeout is simulated too.
-        pv, grid, inverter = make_devices(self.config, self.clock.monotonic)
+        from drivers.modbus import ConnectionPool
+
+        self._pool = ConnectionPool()  # one connection and one lock per link, the PV inverter's included
+        pv, grid, inverter = make_devices(self.config, self.clock.monotonic, pool=self._pool)
         if self.options.shadow:  # inside the loop's guard: every write path ends here, keep-alive included
             keepalive = self.config.daemon.setpoint_keepalive_s
             inverter = ShadowInverter(inverter, keepalive_s=keepalive, clock=self.clock.monotonic)
