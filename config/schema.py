@@ -370,6 +370,67 @@ class InverterUnit(DeviceEndpoint):
         return charge, discharge
 
 
+DEFAULT_TOLERANCE_SHARE = 0.02
+"""The default of `tolerance_w`: this share of the rated power (a SunSpec inverter's limit is accurate to
+about 1 % of WMax)."""
+
+
+class PvInverter(DeviceEndpoint):
+    """A PV inverter whose active power the controller may limit (curtailment)."""
+
+    map: str = Field(
+        "sunspec-pv-inverter",
+        description="register map: a name in config/devices (without .yaml) or a file path; any map with "
+        "the registers pv_limit_pct and pv_limit_enable (the SunSpec map's names) works",
+    )
+    port: int = Field(5022, ge=1, le=65535)
+    name: str = Field(
+        "pv-inverter",
+        pattern=UNIT_NAME_PATTERN,
+        description="its name in logs, faults and telemetry (lower case, digits, - and _)",
+    )
+    rated_power_w: float | None = Field(
+        None,
+        gt=0,
+        le=MAX_POWER_W,
+        description="WMax, the power WMaxLimPct is a percentage of [W]; null = the device's own (SunSpec "
+        "model 121 WMax) for the limit written, and site.pv.nameplate_w for the offline model",
+    )
+    revert_s: float = Field(
+        10.0,
+        ge=0,
+        le=3600,
+        description="WMaxLimPct_RvrtTms written with each limit: the inverter drops the limit by itself "
+        "when the controller stops refreshing it for this long [s]; 0 = never (not recommended); must "
+        "exceed daemon.setpoint_keepalive_s",
+    )
+    response_time_constant_s: float = Field(
+        1.0,
+        ge=0,
+        le=60,
+        description="first-order lag of the inverter's output after a new limit, in the plant and the "
+        "offline model [s]",
+    )
+    tolerance_w: float | None = Field(
+        None,
+        gt=0,
+        le=MAX_POWER_W,
+        description="the PV measured within this of the limit is held at it (the sky may give more); "
+        "more than this above it for several cycles, the inverter ignores the limit [W]; null = 2 % of "
+        "the rated power",
+    )
+
+    def rated_w(self, nameplate_w: float) -> float:
+        """The rated power the controller plans with [W]: `rated_power_w`, else the PV nameplate."""
+        return self.rated_power_w if self.rated_power_w is not None else nameplate_w
+
+    def tolerance(self, nameplate_w: float) -> float:
+        """`tolerance_w`, else its default share of the rated power [W]."""
+        if self.tolerance_w is not None:
+            return self.tolerance_w
+        return DEFAULT_TOLERANCE_SHARE * self.rated_w(nameplate_w)
+
+
 # role: (the singular field, the list field, the name of the one device, the prefix of a unit's name)
 DEVICE_ROLES: dict[str, tuple[str, str, str]] = {
     "pv_meter": ("pv_meters", "pv-meter", "pv-meter"),
@@ -409,6 +470,9 @@ class Devices(_Strict):
         "redistribute",
         description="a faulty inverter unit is taken out and the others carry what they can "
         "(redistribute), or the whole battery takes setpoints.fallback_power_w (fallback)",
+    )
+    pv_inverter: PvInverter | None = Field(
+        None, description="a PV inverter the controller may curtail (config/curtailment.py); null = none"
     )
     split: Literal["available-power", "per-phase"] = Field(
         "available-power",
@@ -481,10 +545,13 @@ class Devices(_Strict):
             raise RuleError(broken)
         return self
 
-    def _all_units(self) -> list[tuple[str, str, MeterUnit | InverterUnit]]:
-        """(role, field path, unit) of every unit, in the order of the file."""
+    def _all_units(self) -> list[tuple[str, str, MeterUnit | InverterUnit | PvInverter]]:
+        """(role, field path, unit) of every unit, in the order of the file (the PV inverter last)."""
         units = self._units
-        return [(role, self.unit_field(role, i), u) for role in units for i, u in enumerate(units[role])]
+        out: list[tuple[str, str, MeterUnit | InverterUnit | PvInverter]] = [
+            (role, self.unit_field(role, i), u) for role in units for i, u in enumerate(units[role])
+        ]
+        return out + ([("pv_inverter", "pv_inverter", self.pv_inverter)] if self.pv_inverter else [])
 
     def _unique_names(self) -> list[tuple[str, str]]:
         seen: dict[str, str] = {}

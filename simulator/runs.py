@@ -10,7 +10,7 @@ from typing import Any
 from config import Config, Strategy, load_config
 from controller import ramps
 from controller.errors import UserError
-from controller.kpi import compute_kpis
+from controller.kpi import CurtailedEnergy, compute_kpis
 from controller.tariff import cost_of
 from controller.timeutil import parse_instant
 from simulator.engine import CloudyDays, Response, RunResult, battery_model, nights_charged
@@ -185,7 +185,7 @@ def evaluate(
     model = battery_model(VrfbParams.from_battery(cfg.battery))
     charge_avail, discharge_avail = model.available_power_series(result.soc)
     counts = ramps.count_ramps(
-        result.pv_w,
+        result.pv_raw_w,  # the raw PV's ramps are the sky's, whatever a PV inverter delivered
         result.meta["period_s"],
         cfg.site.pv.nameplate_w,
         sp.ramp_limit_pct_per_min,
@@ -210,10 +210,16 @@ def evaluate(
         stored_energy_change_wh=result.stored_energy_delta_wh,
     )
     if cfg.tariff is not None:  # the metered grid series, and the same load and PV with no battery
-        dt_s, no_battery = result.meta["period_s"], result.load_w - result.pv_w
+        # with no battery there is nothing to curtail for: the reference takes all the PV available
+        pv_uncurtailed = result.pv_w if result.pv_available_w is None else result.pv_available_w
+        dt_s, no_battery = result.meta["period_s"], result.load_w - pv_uncurtailed
         k["cost"] = cost_of(
             cfg.tariff, cfg.site.timezone, result.t_utc, result.grid_w, dt_s, no_battery_w=no_battery
         )
+    if result.pv_available_w is not None:  # a PV inverter that may curtail
+        curtailed = CurtailedEnergy(result.meta["period_s"])
+        curtailed.add(result.pv_available_w, result.pv_w)
+        k.update(curtailed.kpis())
     k["meta"] = dict(result.meta)
     k["meta"]["nights_charged"] = [d.isoformat() for d in nights_charged(result, cfg.site.tz)]
     k["meta"]["soc_end"] = round(result.soc_end, 5)

@@ -133,20 +133,24 @@ def make_unit(config: Config, role: str, endpoint: Any) -> Any:
     return _make_unit(config, role, endpoint, {"pool": ConnectionPool()})
 
 
-def make_devices(config: Config, monotonic: Callable[[], float] | None = None) -> list[Any]:
+def make_devices(
+    config: Config, monotonic: Callable[[], float] | None = None, *, pool: Any = None
+) -> list[Any]:
     """The PV meter, the grid meter and the battery inverter of `config` (no I/O yet).
 
     A role given as a list (`devices.pv_meters`, ...) is a group of its units (`controller.daemon.units`):
     the loop sees one device per role either way. Devices on one link (the meters behind one gateway,
     inverters behind one gateway) share one connection pool, so one connection and one lock per link.
-    Raises DeviceMisconfigured for a map that cannot be found or used; `check_devices` lists them all.
+    `pool`: the connection pool to share (with the PV inverter's driver, `make_curtailment`); a new one by
+    default. Raises DeviceMisconfigured for a map that cannot be found or used; `check_devices` lists them
+    all.
     """
     import time
 
     from controller.daemon.units import InverterGroup, MeterGroup
     from drivers.modbus import ConnectionPool
 
-    kw: dict[str, Any] = {"pool": ConnectionPool()}
+    kw: dict[str, Any] = {"pool": pool if pool is not None else ConnectionPool()}
     if monotonic is not None:
         kw["clock"] = monotonic
     clock = monotonic if monotonic is not None else time.monotonic
@@ -170,6 +174,32 @@ def make_devices(config: Config, monotonic: Callable[[], float] | None = None) -
     return out
 
 
+def make_curtailment(
+    config: Config, monotonic: Callable[[], float] | None = None, *, pool: Any = None
+) -> Any:
+    """The writer of the PV inverter's limit (`controller.daemon.curtailment`), None without a
+    devices.pv_inverter (no I/O yet); DeviceMisconfigured for a map that cannot be used. `pool`: the
+    other devices' (`make_devices`), so that a PV inverter behind their gateway shares its connection."""
+    endpoint = config.devices.pv_inverter
+    if endpoint is None:
+        return None
+    from controller.daemon.curtailment import Curtailment
+    from drivers.modbus import ConnectionPool
+    from drivers.pv_inverter import make_pv_inverter
+
+    kw: dict[str, Any] = {
+        "pool": pool if pool is not None else ConnectionPool(),
+        "setpoint_keepalive_s": config.daemon.setpoint_keepalive_s,
+    }
+    if monotonic is not None:
+        kw["clock"] = monotonic
+    nameplate = config.site.pv.nameplate_w
+    inverter = make_pv_inverter(endpoint, nameplate_w=nameplate, **kw)
+    return Curtailment(
+        inverter, tolerance_w=endpoint.tolerance(nameplate), timeout_s=config.daemon.read_timeout_s
+    )
+
+
 def check_devices(config: Config, file: str) -> None:
     """What `run` checks before it starts, for `check-config` too: the keep-alive below the inverter's
     revert timeout, every device's register map found and valid with the registers of its role.
@@ -191,6 +221,12 @@ def check_devices(config: Config, file: str) -> None:
                 _make_unit(config, role, unit, {"pool": ConnectionPool()}, revert=False)
             except DeviceMisconfigured as exc:
                 issues.append(ConfigIssue(f"devices.{devs.unit_field(role, i)}.map", exc.message))
+    if devs.pv_inverter is not None:
+        try:
+            make_curtailment(config)
+        except DeviceMisconfigured as exc:
+            field = "revert_s" if "revert" in exc.message else "map"
+            issues.append(ConfigIssue(f"devices.pv_inverter.{field}", exc.message))
     if issues:
         first = issues[0]
         raise ConfigError(file, first.field, first.reason, more=issues[1:])
@@ -218,6 +254,7 @@ class Daemon:
         self.clock: Clock = make_clock(config, self.options)
         self.data_dir = Path(config.daemon.data_dir)
         self._closers: list[Callable[[], object]] = []  # closed in reverse order; may return awaitables
+        self._pool: Any = None  # the devices' connection pool (`_devices`)
         self.loop: ControlLoop | None = None
         self.scheduler: JobScheduler | None = None  # the 01:30 job's (a simulated clock's: `driven`)
         self._tasks: set[asyncio.Task[object]] = set()  # background jobs (forecast), cancelled at stop
@@ -289,6 +326,10 @@ class Daemon:
             log.info("metrics_serving", url=server.url)
 
         pv_meter, grid_meter, inverter = self._devices()
+        # a shadow run writes nothing: the core then decides for the battery alone, as without the device
+        curtailment = None
+        if not self.options.shadow:
+            curtailment = make_curtailment(self.config, self.clock.monotonic, pool=self._pool)
         events = EventLog(cfg)
         watcher = ConfigWatcher(self.config_path, cfg) if self.config_path else None
         sinks: list[Sink] = [
@@ -332,6 +373,7 @@ class Daemon:
             sinks=sinks,
             before_cycle=before_cycle,
             on_cycle_start=cycle_start,
+            curtailment=curtailment,
         )
         live.subscribe("loop", lambda old, new: loop.apply_config(new))
         self._install_signals(watcher)
@@ -373,6 +415,8 @@ class Daemon:
                 scheduler.shutdown(wait=False)
             await self._cancel_background()
             confirmed = await self._shutdown(loop)
+            with contextlib.suppress(Exception):  # the PV inverter's limit released (logged either way)
+                await loop.release_pv_limit()
             if isinstance(inverter, ShadowInverter):
                 log.info("shadow_summary", writes_withheld=inverter.withheld, keepalives=inverter.keepalives)
             with contextlib.suppress(Exception):  # the day so far, a night charge cut short
@@ -380,9 +424,10 @@ class Daemon:
             with contextlib.suppress(Exception):  # the last step's energy
                 metrics.finish_energy()
             self._write_summary(loop, metrics.energy_totals_j(), confirmed)
-            for device in (pv_meter, grid_meter, inverter):
+            for device in (pv_meter, grid_meter, inverter, curtailment):
                 with contextlib.suppress(Exception):
-                    await device.close()
+                    if device is not None:
+                        await device.close()
             await self._close_all()  # the data folder's lock last
             log.info("daemon_stopped", cycles=loop.stats.cycles, overruns=loop.stats.overruns,
                      shutdown_confirmed=confirmed)  # fmt: skip
@@ -411,7 +456,10 @@ class Daemon:
     def _devices(self) -> tuple[Any, Any, Any]:
         # Request timeouts are per endpoint (devices.*.timeout_s). The keep-alive and the reconnect backoff
         # run on the loop's clock: under a simulated clock the inverter's revert timeout is simulated too.
-        pv, grid, inverter = make_devices(self.config, self.clock.monotonic)
+        from drivers.modbus import ConnectionPool
+
+        self._pool = ConnectionPool()  # one connection and one lock per link, the PV inverter's included
+        pv, grid, inverter = make_devices(self.config, self.clock.monotonic, pool=self._pool)
         if self.options.shadow:  # inside the loop's guard: every write path ends here, keep-alive included
             keepalive = self.config.daemon.setpoint_keepalive_s
             inverter = ShadowInverter(inverter, keepalive_s=keepalive, clock=self.clock.monotonic)

@@ -103,6 +103,16 @@ def format_kpi_table(results: KpiResults) -> str:
             value = results[name].kpis.get("energy_wh", {}).get(key)
             row += ["n/a" if value is None else f"{value / 1000.0:.2f}", ""]
         rows.append([*row, ""])
+    if any("curtailed_wh" in r.kpis for r in results.values()):  # a PV inverter that may curtail
+        for key, label, scale in (
+            ("curtailed_wh", "curtailed", 1e-3),
+            ("curtailed_pct_of_pv", "curtailed [%]", 1.0),
+        ):
+            row = [label]
+            for name in names:
+                value = results[name].kpis.get(key)
+                row += ["n/a" if value is None else f"{value * scale:.2f}", ""]
+            rows.append([*row, ""])
     row = ["balance err [%]"]
     for name in names:
         err = results[name].kpis.get("energy_wh", {}).get("balance_error")
@@ -152,6 +162,11 @@ def format_kpi_table(results: KpiResults) -> str:
         "PV)': every definition's count; the worst start is the worst of every start of the intervals. "
         "By cause: each sliding-window violation of the grid (docs/kpis.md)."
     )
+    if any("curtailed_wh" in r.kpis for r in results.values()):
+        lines.append(
+            "curtailed = the PV the PV inverter was limited to hold back [kWh], and its share of "
+            "the PV available [%]; E_pv is the PV delivered; the raw-PV ramps are the available PV's."
+        )
     responses = sorted({str(r.meta.get("response")) for r in results.values() if r.meta.get("response")})
     if responses:
         lines.append("battery response: " + "; ".join(responses))
