@@ -144,7 +144,7 @@ def test_a_lock_that_cannot_be_used_is_refused_in_one_line(tmp_path: Path) -> No
     cases = {
         "stale": (good.replace(digest, "0" * 64), "is stale"),
         "no digest": (good.replace(f"# pyproject digest: sha256:{digest}", "#"), "has no digest line"),
-        "bad line": (good + "numpy>=2\n", "line 27 is not name==version"),
+        "bad line": (good + "numpy>=2\n", f"line {len(good.splitlines()) + 1} is not name==version"),
         "no pip": (
             "\n".join(x for x in good.splitlines() if not x.startswith("pip==")) + "\n",
             "pins no pip",

@@ -38,6 +38,8 @@ def independent_counts(x: np.ndarray, dt_s: float) -> dict[str, Any]:
             "events": 0 if bad.size == 0 else 1 + int((np.diff(bad) >= n).sum()),
         },
         "largest_step_w": float(np.abs(np.diff(x)).max()),
+        "max_w": float(x.max()),
+        "min_w": float(x.min()),
     }
 
 
@@ -60,7 +62,8 @@ def test_the_demo_weeks_counts_are_those_of_an_independent_count_of_its_time_ser
         seen = {"pv": d["pv_w"], "grid": d["grid_w"], "output": d["pv_w"] + d["battery_w"]}
         for series, x in seen.items():
             got, expected = dict(ramps["series"][series]), independent_counts(x, dt_s)
-            assert got.pop("largest_step_w") == pytest.approx(expected.pop("largest_step_w"), abs=0.2)
+            for extreme in ("largest_step_w", "max_w", "min_w"):  # the file holds 32-bit floats
+                assert got.pop(extreme) == pytest.approx(expected.pop(extreme), abs=0.2), (name, extreme)
             assert got.pop("window_s") == 60.0
             assert got == expected, (name, series)
         grid = ramps["series"]["grid"]["sliding_window"]

@@ -11,7 +11,9 @@ available power), the limits and the controller's command, to the first of these
     and the inverter's first-order lag spreads the answer over the next ones. The violation is ``delay``
     when the grid exchange the controller *commanded* (``net - command``, ``net = grid + battery = load
     - pv``: each command delivered the instant the meters read) stayed within the limit over the same
-    window, and the delivered battery power lagged its command at both compared samples by no more than
+    window, of its own value one window before or of the exchange metered then (what the limiter holds
+    it to: a lag one window before is a delay the controller had to start from), and the delivered
+    battery power lagged its command at both compared samples by no more than
     an inverter of time constant ``tau`` would within one control period plus `DELAY_TIME_CONSTANTS`
     ``tau`` of the command's changes (``|command - battery - standby| <= sum_j w(j dt) |dcommand(t - j)|
     + DELAY_SLACK L``, ``w(age) = exp(-age / tau)``): an inverter that does not follow (a fault) is no
@@ -145,6 +147,7 @@ def lagging(deviation_w: npt.ArrayLike, expected_w: npt.ArrayLike, limit_w: npt.
 def classify(
     delta_w: npt.ArrayLike,
     commanded_delta_w: npt.ArrayLike,
+    anchored_delta_w: npt.ArrayLike,
     lagged: npt.ArrayLike,
     need_w: npt.ArrayLike,
     soc: npt.ArrayLike,
@@ -161,6 +164,9 @@ def classify(
         ``grid(t) - grid(t - window)`` [W] of each violation.
     commanded_delta_w : array_like
         The same for the grid exchange the controller commanded, ``net - command`` [W].
+    anchored_delta_w : array_like
+        The commanded exchange at ``t`` less the exchange metered at ``t - window`` less the standby draw
+        (which the commanded exchange leaves out) [W].
     lagged : array_like of bool
         Whether the battery lagged its command at both samples only as its inverter's lag explains
         (`lagging`).
@@ -181,7 +187,9 @@ def classify(
     numpy.ndarray
         One cause index per violation.
     """
-    delta, commanded, need = (np.asarray(x, dtype=np.float64) for x in (delta_w, commanded_delta_w, need_w))
+    delta, commanded, anchored, need = (
+        np.asarray(x, dtype=np.float64) for x in (delta_w, commanded_delta_w, anchored_delta_w, need_w)
+    )
     limit = np.asarray(limit_w, dtype=np.float64)
     s = register_soc(soc, loop.soc_resolution)
     ch = np.fmin(np.nan_to_num(np.asarray(charge_avail_w, dtype=np.float64), nan=np.inf), loop.charge_max_w)
@@ -189,7 +197,8 @@ def classify(
     dis = np.fmin(dis, loop.discharge_max_w)
     rising = delta > 0
     with np.errstate(invalid="ignore"):
-        late = (np.abs(commanded) < limit) & np.asarray(lagged, dtype=np.bool_)
+        held = (np.abs(commanded) < limit) | (np.abs(anchored) < limit)
+        late = held & np.asarray(lagged, dtype=np.bool_)
         lowest, highest = need - limit, need + limit  # the command must exceed / stay below these
         at_edge = np.where(rising, s <= loop.soc_min, s >= loop.soc_max)
         forbidden = at_edge & np.where(rising, lowest >= 0.0, highest <= 0.0)
@@ -350,8 +359,9 @@ class CauseCounter:
             need = ext["net"][i] - ext["net"][j] + ext["command"][j]
             ch, dis = available(at)
             delta = ext["grid"][i] - ext["grid"][j]
-            codes = classify(delta, commanded(i) - commanded(j), lagged, need, s[at], ch, dis, self.limit_w,
-                             self.loop)  # fmt: skip
+            metered = ext["grid"][j] - self.loop.standby_w  # as a commanded exchange: less the standby draw
+            codes = classify(delta, commanded(i) - commanded(j), commanded(i) - metered, lagged, need, s[at],
+                             ch, dis, self.limit_w, self.loop)  # fmt: skip
             self._samples += np.bincount(codes, minlength=len(CAUSES))
             for position, code in zip((self._seen + at).tolist(), codes.tolist(), strict=True):
                 self._tally.add(position, code)

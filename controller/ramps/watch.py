@@ -132,7 +132,8 @@ class SlidingWatch:
         lagged = lagging([now.deviation, earlier.deviation], [now.expected, earlier.expected], limit_w)
         code = classify(
             [grid - earlier.grid], [(now.net - now.command) - (earlier.net - earlier.command)],
-            [bool(lagged.all())], [now.net - earlier.net + earlier.command], [_number(soc)],
+            [(now.net - now.command) - (earlier.grid - loop.standby_w)], [bool(lagged.all())],
+            [now.net - earlier.net + earlier.command], [_number(soc)],
             [_number(charge_avail_w)], [_number(discharge_avail_w)], limit_w, loop,
         )[0]  # fmt: skip
         new_event = self._last_bad is None or t_s - self._last_bad >= self.window_s - tolerance
