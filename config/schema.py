@@ -627,8 +627,47 @@ class Devices(_Strict):
         return broken
 
 
+def _http_url(url: str) -> str:
+    try:
+        parts = urlsplit(url)
+        _ = parts.port  # a port out of range raises here
+        ok = parts.scheme in ("http", "https") and bool(parts.hostname)
+        if ok and parts.hostname:
+            parts.hostname.encode("idna")  # a label over 63 characters raises here
+    except (ValueError, UnicodeError):  # an unclosed IPv6 bracket, a port out of range
+        ok = False
+    if not ok:
+        shown = url if len(url) <= 60 else url[:55] + "[...]"
+        raise ValueError(f"expected an http:// or https:// URL, got {shown!r}")
+    return url
+
+
+class OpenMeteo(_Strict):
+    """Open-Meteo's hourly irradiance forecast, for the PV forecast (not the night charge)."""
+
+    base_url: str = Field("https://api.open-meteo.com", description="Open-Meteo API base URL")
+    timeout_s: float = Field(10.0, gt=0, le=120, description="deadline of one request, all of it [s]")
+    retries: int = Field(2, ge=0, le=10, description="retries after a failed request (none after HTTP 429)")
+    backoff_initial_s: float = Field(
+        5.0, gt=0, le=600, description="first retry delay, doubled each retry [s]"
+    )
+    max_location_offset_deg: float = Field(
+        0.1,
+        gt=0,
+        le=1,
+        description="an answer for a point farther than this from the site (latitude or longitude) is "
+        "refused; Open-Meteo answers for its grid cell's point [deg]",
+    )
+
+    @field_validator("base_url")
+    @classmethod
+    def _http_url(cls, url: str) -> str:
+        return _http_url(url)
+
+
 class Forecast(_Strict):
-    """The day-ahead forecast that arms night charging (IPMA daily city forecast)."""
+    """The day-ahead forecast that arms night charging (IPMA daily city forecast), and Open-Meteo's for
+    the PV forecast."""
 
     provider: Literal["ipma"] = "ipma"
     base_url: str = Field("https://api.ipma.pt/open-data", description="IPMA open-data base URL")
@@ -643,22 +682,12 @@ class Forecast(_Strict):
         "last-good",
         description="decision when no valid forecast is had by the charge start",
     )
+    open_meteo: OpenMeteo = OpenMeteo()
 
     @field_validator("base_url")
     @classmethod
     def _http_url(cls, url: str) -> str:
-        try:
-            parts = urlsplit(url)
-            _ = parts.port  # a port out of range raises here
-            ok = parts.scheme in ("http", "https") and bool(parts.hostname)
-            if ok and parts.hostname:
-                parts.hostname.encode("idna")  # a label over 63 characters raises here
-        except (ValueError, UnicodeError):  # an unclosed IPv6 bracket, a port out of range
-            ok = False
-        if not ok:
-            shown = url if len(url) <= 60 else url[:55] + "[...]"
-            raise ValueError(f"expected an http:// or https:// URL, got {shown!r}")
-        return url
+        return _http_url(url)
 
 
 class Telemetry(_Strict):
