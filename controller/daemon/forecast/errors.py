@@ -11,6 +11,7 @@ class ForecastErrorKind(enum.StrEnum):
     NETWORK = "network"
     BAD_URL = "bad-url"
     HTTP_STATUS = "http-status"
+    RATE_LIMITED = "rate-limited"  # HTTP 429 (Open-Meteo's free tier: per-IP limits a minute, hour, day)
     NOT_JSON = "not-json"
     SCHEMA = "schema"
     EMPTY = "empty"
