@@ -122,6 +122,12 @@ def register(sub: Any) -> None:
         metavar="YYYY-MM-DD",
         help="the night's local date, the day prepared for (default: the night running now or the next)",
     )
+    p.add_argument(
+        "--pv",
+        choices=("open-meteo", "ipma-class"),
+        help='also the day\'s expected PV energy ("pv" in the JSON line): open-meteo (with ipma-class '
+        "behind it, as the daemon would) or ipma-class alone; not used by the night charge",
+    )
     p.set_defaults(handler=forecast)
 
     p = sub.add_parser("kpi", help="the paper's KPIs from the daemon's telemetry")
@@ -249,7 +255,14 @@ def forecast(args: argparse.Namespace) -> int:
             raise UserError(f"--ipma-base-url: {_first_error(exc)}") from exc
         config = config.model_copy(update={"forecast": overridden})
     decision = asyncio.run(decide_now(config, args.date))
-    print(json.dumps(decision.summary(), ensure_ascii=False), flush=True)
+    line = decision.summary()
+    if args.pv is not None:
+        from controller.daemon.forecast.pv import day_pv_summary
+
+        known = decision.basis in ("forecast", "last-good")  # a fallback policy is not a weather class
+        cloudy = decision.cloudy if known else None
+        line["pv"] = asyncio.run(day_pv_summary(config, decision.forecast_date, args.pv, cloudy))
+    print(json.dumps(line, ensure_ascii=False), flush=True)
     return 0
 
 

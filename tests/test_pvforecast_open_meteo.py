@@ -3,7 +3,9 @@ shape of tests/fixtures/open-meteo), its hostile answers, and the fallback to ``
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
+import io
 import json
 import threading
 from pathlib import Path
@@ -23,7 +25,7 @@ from controller.daemon.forecast.pv import (
     make_forecaster,
 )
 from controller.pvforecast import CLASS_FACTORS, ForecastSpecError, PvForecastError
-from tests.ipma_server import IpmaServer, Reply
+from tests.ipma_server import EVORA, IpmaServer, Reply, ipma_daily_document
 from tests.ports import refused_port
 
 FIXTURE = Path(__file__).parent / "fixtures" / "open-meteo" / "forecast-evora-2026-06-01.json"
@@ -304,3 +306,40 @@ def test_without_pvlib_the_open_meteo_forecast_says_what_to_install(monkeypatch:
     assert (
         str(err.value) == PVLIB_MISSING == "the open-meteo forecast needs pvlib: pip install 'vrfb-ems[sim]'"
     )
+
+
+# --- `vrfb-ems forecast --pv` ---------------------------------------------------------------------------
+
+
+def forecast_cli(server: IpmaServer, tmp_path: Path, pv: str) -> dict[str, Any]:
+    from controller.cli import main
+
+    cfg = tmp_path / "site.yaml"
+    cfg.write_text(
+        f"forecast:\n  base_url: {server.base_url}\n  timeout_s: 2\n"
+        f"  open_meteo:\n    base_url: http://127.0.0.1:{server.port}\n    timeout_s: 2\n"
+        f"daemon:\n  data_dir: {tmp_path / 'data'}\n",
+        encoding="utf-8",
+    )
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["forecast", "--config", str(cfg), "--date", "2026-06-01", "--pv", pv]) == 0
+    assert out.getvalue().count("\n") == 1
+    line: dict[str, Any] = json.loads(out.getvalue())
+    return line
+
+
+def test_the_forecast_command_prints_the_days_pv(ipma_server: IpmaServer, tmp_path: Path) -> None:
+    ipma_server.daily(ipma_daily_document({dt.date(2026, 6, 1): 1}, EVORA, 38.57, -7.91))  # 1: clear
+    ipma_server.reply_json(FORECAST_PATH, answer())
+    line = forecast_cli(ipma_server, tmp_path, "open-meteo")
+    assert line["cloudy"] is False and line["pv"]["source"] == "open-meteo"
+    assert line["pv"]["date"] == "2026-06-01" and 30.0 < line["pv"]["energy_kwh"] < 50.0
+    assert line["pv"]["fallback_reason"] is None and 4000.0 < line["pv"]["peak_w"] < RATED_W
+
+    ipma_server.reply(FORECAST_PATH, Reply.raw("Too many requests", 429))
+    line = forecast_cli(ipma_server, tmp_path, "open-meteo")
+    assert line["pv"]["source"] == "ipma-class" and line["pv"]["fallback_reason"].startswith("rate-limited: ")
+    clear = forecast_cli(ipma_server, tmp_path, "ipma-class")["pv"]
+    assert clear["energy_kwh"] == line["pv"]["energy_kwh"] and clear["fallback_reason"] is None
+    assert ipma_server.hits(FORECAST_PATH) == 2  # one attempt each: an operator is waiting

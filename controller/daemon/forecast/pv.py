@@ -120,10 +120,14 @@ class OpenMeteoForecaster:
 
 
 class FallbackForecaster:
-    """Asks `primary`; on any error, `fallback`, whose forecast then carries the primary's reason."""
+    """Asks `primary`; on any error, `fallback`, whose forecast then carries the primary's reason.
 
-    def __init__(self, primary: PvForecaster, fallback: PvForecaster) -> None:
-        self.primary, self.fallback = primary, fallback
+    log_events : log ``pv_forecast.fallback`` (and ``pv_forecast.crashed``); a command that prints the
+        reason itself on stdout passes False.
+    """
+
+    def __init__(self, primary: PvForecaster, fallback: PvForecaster, *, log_events: bool = True) -> None:
+        self.primary, self.fallback, self._log_events = primary, fallback, log_events
         self.name = f"{primary.name}+{fallback.name}"
 
     async def forecast(self, start: dt.datetime, hours: int) -> PvForecast:
@@ -132,11 +136,13 @@ class FallbackForecaster:
         except (ForecastError, PvForecastError) as exc:
             reason = exc.reason if isinstance(exc, ForecastError) else str(exc)
         except Exception as exc:  # a bug must not cost the planner its forecast: fall back, loudly
-            log.exception("pv_forecast.crashed", provider=self.primary.name)
+            if self._log_events:
+                log.exception("pv_forecast.crashed", provider=self.primary.name)
             reason = f"{ForecastErrorKind.INTERNAL.value}: {type(exc).__name__}: {short(str(exc))}"
         answer = await self.fallback.forecast(start, hours)
-        log.warning("pv_forecast.fallback", primary=self.primary.name, answered=answer.source,
-                    reason=reason, start=start.isoformat(), hours=hours)  # fmt: skip
+        if self._log_events:
+            log.warning("pv_forecast.fallback", primary=self.primary.name, answered=answer.source,
+                        reason=reason, start=start.isoformat(), hours=hours)  # fmt: skip
         return PvForecast(answer.t_utc, answer.power_w, answer.step_s, answer.source, answer.issued, reason)
 
 
@@ -192,3 +198,30 @@ def default_forecaster(
         make_forecaster("open-meteo", config, clock=clock, sleep=sleep),
         make_forecaster("ipma-class", config, cloudy_for=cloudy_for, clock=clock),
     )
+
+
+async def day_pv_summary(
+    config: Config, day: dt.date, provider: str, cloudy: bool | None
+) -> dict[str, object]:
+    """The expected PV of the local date `day` (`vrfb-ems forecast --pv`): ``open-meteo`` (with
+    ``ipma-class`` behind it, as the daemon would ask; one attempt) or ``ipma-class`` alone; `cloudy` is
+    the IPMA class of `day` (None: unknown)."""
+    tz = config.site.tz
+    start = dt.datetime.combine(day, dt.time(0), tzinfo=tz)
+    hours = round((dt.datetime.combine(day + dt.timedelta(days=1), dt.time(0), tzinfo=tz) - start)
+                  .total_seconds() / HOUR_S)  # fmt: skip
+    classes: CloudyFor = lambda d: cloudy if d == day else None  # noqa: E731
+    ipma = make_forecaster("ipma-class", config, cloudy_for=classes)
+    forecaster: PvForecaster = ipma
+    if provider == "open-meteo":  # one attempt, as for IPMA: an operator is waiting
+        once = config.forecast.open_meteo.model_copy(update={"retries": 0})
+        primary = OpenMeteoForecaster(once, config.site, ac_limit_w(config))
+        forecaster = FallbackForecaster(primary, ipma, log_events=False)  # the reason is in the line
+    fc = await forecaster.forecast(start.astimezone(dt.UTC), hours)
+    return {
+        "date": day.isoformat(),
+        "source": fc.source,
+        "energy_kwh": round(fc.energy_wh() / 1000.0, 2),
+        "peak_w": round(float(fc.power_w.max()), 1),
+        "fallback_reason": fc.fallback_reason,
+    }
