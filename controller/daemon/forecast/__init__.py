@@ -23,6 +23,9 @@ One concern a module:
   at once (APScheduler sleeps its waits on the monotonic clock); job and check decide a night once;
 - `driven`: `CycleScheduler`, the timer under a simulated clock (HIL, demo): the same trigger and job,
   run from the control loop's cycle start on the daemon's time.
+- `openmeteo`, `pv`: the PV forecast's network provider ``open-meteo`` (the request and the validation
+  of an answer, pure; the forecaster, async) and its fallback to ``ipma-class``, and `make_forecaster`
+  (docs/forecast.md, section 8); the night charge does not use them.
 
 Dates. A *night* is named by the local date of its decision time (`controller.timeutil.night_date`), and
 the service keys its decisions by that date: ``cloudy_for(night_date(t_local_s, decision_s))`` is what the
