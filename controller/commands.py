@@ -125,8 +125,9 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--pv",
         choices=("open-meteo", "ipma-class"),
-        help='also the day\'s expected PV energy ("pv" in the JSON line): open-meteo (with ipma-class '
-        "behind it, as the daemon would) or ipma-class alone; not used by the night charge",
+        metavar="open-meteo|ipma-class",
+        help="also the expected PV of the day, as pv in the JSON line: open-meteo (with ipma-class behind "
+        "it, as the daemon would) or ipma-class alone; the night charge does not use it (default: none)",
     )
     p.set_defaults(handler=forecast)
 
