@@ -93,15 +93,14 @@ class OpenMeteoForecaster:
                 log.warning("pv_forecast.attempt_failed", provider=self.name, attempt=attempt,
                             reason=exc.reason, retry_in_s=delay)  # fmt: skip
                 await self._sleep(delay)
-        where = np.searchsorted(answer.t_utc, t)
-        covered = where < answer.t_utc.size
-        covered[covered] = answer.t_utc[where[covered]] == t[covered]
+        covered = np.isin(t, answer.t_utc)
         if not covered.all():
             first = dt.datetime.fromtimestamp(t[~covered][0], dt.UTC).isoformat(timespec="minutes")
             raise ForecastError(
                 ForecastErrorKind.SCHEMA,
                 f"the answer lacks {int((~covered).sum())} of the {hours} hours asked, from {first}",
             )
+        where = np.searchsorted(answer.t_utc, t)  # every step is there: its index in the answer
         power = pv_from_poa(answer.gti_w_m2[where], answer.temp_air_c[where], self._site.pv, self._ac_limit_w)
         return PvForecast(t, power, HOUR_S, self.name, self._clock())
 
@@ -193,7 +192,12 @@ def default_forecaster(
     clock: Clock = _utc_now,
     sleep: Sleep = asyncio.sleep,
 ) -> FallbackForecaster:
-    """The daemon's PV forecast: ``open-meteo``, with ``ipma-class`` behind it."""
+    """The daemon's PV forecast: ``open-meteo``, with ``ipma-class`` behind it.
+
+    cloudy_for : the IPMA class of a local date (True cloudy, False clear, None unknown). Not
+        `ForecastService.cloudy_for` as it is: a night decided by a fallback policy says "charge", not a
+        class; the wiring (the planner) is to tell them apart, as `vrfb-ems forecast --pv` does.
+    """
     return FallbackForecaster(
         make_forecaster("open-meteo", config, clock=clock, sleep=sleep),
         make_forecaster("ipma-class", config, cloudy_for=cloudy_for, clock=clock),
