@@ -161,3 +161,12 @@ def test_a_forecast_refuses_what_is_not_one() -> None:
         PvForecast(t, np.array([0.0, np.nan, 1.0]), 3600.0, "x", ISSUED)
     with pytest.raises(ValueError, match="equally spaced"):
         PvForecast(np.array([0.0, 3600.0, 9000.0]), np.zeros(3), 3600.0, "x", ISSUED)
+
+
+def test_persistence_maps_local_hours_across_the_spring_change() -> None:
+    day = dt.datetime(2026, 3, 28, tzinfo=LISBON)  # 24 h; 29 March has 23 (01:00 -> 02:00)
+    t = day.timestamp() + np.arange(0.0, 86400.0, 60.0)
+    local_hour = np.array([dt.datetime.fromtimestamp(s, dt.UTC).astimezone(LISBON).hour for s in t])
+    measured = Series(t, 100.0 * local_hour)  # the power says the local hour it was measured at
+    fc = persistence_forecast(measured, dt.datetime(2026, 3, 29, tzinfo=LISBON), 23, LISBON, issued=ISSUED)
+    assert fc.power_w.tolist() == [100.0 * h for h in (0, *range(2, 24))]

@@ -288,7 +288,9 @@ def test_the_open_meteo_settings_are_validated() -> None:
     assert Config().forecast.open_meteo.base_url == "https://api.open-meteo.com"
 
 
-def test_without_pvlib_the_open_meteo_forecast_says_what_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.fixture
+def without_pvlib(monkeypatch: pytest.MonkeyPatch) -> None:
+    """pvlib made unimportable, as on a daemon-only install (no `sim` extra)."""
     import builtins
 
     real_import = builtins.__import__
@@ -298,14 +300,31 @@ def test_without_pvlib_the_open_meteo_forecast_says_what_to_install(monkeypatch:
             raise ModuleNotFoundError("No module named 'pvlib'", name="pvlib")
         return real_import(name, *args, **kwargs)
 
+    monkeypatch.setattr(builtins, "__import__", no_pvlib)
+
+
+@pytest.mark.usefixtures("without_pvlib")
+def test_without_pvlib_the_open_meteo_forecast_says_what_to_install() -> None:
     from controller.pvforecast import PVLIB_MISSING, pv_from_poa
 
-    monkeypatch.setattr(builtins, "__import__", no_pvlib)
     with pytest.raises(PvForecastError) as err:
         pv_from_poa(np.zeros(3), np.zeros(3), SITE.pv, RATED_W)
     assert (
         str(err.value) == PVLIB_MISSING == "the open-meteo forecast needs pvlib: pip install 'vrfb-ems[sim]'"
     )
+
+
+@pytest.mark.usefixtures("without_pvlib")
+async def test_without_pvlib_ipma_class_answers_with_the_reason(ipma_server: IpmaServer) -> None:
+    ipma_server.reply_json(FORECAST_PATH, answer())
+    fc = await default_forecaster(config_for(ipma_server), {dt.date(2026, 6, 1): False}.get).forecast(
+        JUNE_1, 24
+    )
+    assert (
+        fc.source == "ipma-class"
+        and fc.fallback_reason == "the open-meteo forecast needs pvlib: pip install 'vrfb-ems[sim]'"
+    )
+    assert 25_000.0 < fc.energy_wh() < 50_000.0  # a clear June day, from the numpy-only clear sky
 
 
 # --- `vrfb-ems forecast --pv` ---------------------------------------------------------------------------
