@@ -393,16 +393,18 @@ class PvInverter(DeviceEndpoint):
         None,
         gt=0,
         le=MAX_POWER_W,
-        description="WMax, the power WMaxLimPct is a percentage of [W]; null = the device's own (SunSpec "
-        "model 121 WMax) for the limit written, and site.pv.nameplate_w for the offline model",
+        description="WMax, the inverter's AC rating that WMaxLimPct is a percentage of [W]; it wins over the "
+        "device's own (SunSpec model 121 WMax); null = the device's (a device with none is refused), and "
+        "site.pv.nameplate_w for the offline model",
     )
     revert_s: float = Field(
         10.0,
-        ge=0,
+        gt=0,
         le=3600,
         description="WMaxLimPct_RvrtTms written with each limit: the inverter drops the limit by itself "
-        "when the controller stops refreshing it for this long [s]; 0 = never (not recommended); must "
-        "exceed daemon.setpoint_keepalive_s",
+        "when the controller stops refreshing it for this long [s]; more than 0 (an inverter that never "
+        "reverts keeps a limit after a crash or a power cut of the controller); must exceed "
+        "daemon.setpoint_keepalive_s",
     )
     response_time_constant_s: float = Field(
         1.0,

@@ -63,16 +63,17 @@ class PvLimitInverter:
         return f"PvLimitInverter({self.driver.name})"
 
     async def w_max(self) -> float:
-        """WMax [W], the 100 % of WMaxLimPct: the device's (model 121) when it has one, else the rated
-        power."""
+        """WMax [W], the 100 % of WMaxLimPct: the configured rated power when there is one (it overrides a
+        device that reports a wrong WMax or scale factor), else the device's (model 121)."""
         if self._w_max is None:
             rmap = await self.driver.ready_map()
             missing = [n for n in PV_LIMIT_REGISTERS if n not in rmap]
             if missing:
                 raise DeviceMisconfigured(f"no PV power limit (SunSpec model 123): {missing} missing",
                                           device=self.driver.name)  # fmt: skip
-            device_w = (await self.driver.read([W_MAX]))[W_MAX] if W_MAX in rmap else None
-            w_max = device_w if device_w else self._rated_w
+            w_max = self._rated_w
+            if not w_max and W_MAX in rmap:
+                w_max = (await self.driver.read([W_MAX]))[W_MAX]
             if not w_max:
                 raise DeviceMisconfigured("WMax is missing or 0 and no rated_power_w is configured; cannot "
                                           "scale a limit", device=self.driver.name)  # fmt: skip
@@ -133,7 +134,6 @@ def make_pv_inverter(
     endpoint: PvInverter,
     *,
     register_map: RegisterMap | None = None,
-    nameplate_w: float | None = None,
     **driver_kw: Any,
 ) -> PvLimitInverter:
     """A PvLimitInverter for `endpoint` (`devices.pv_inverter`); `driver_kw` go to ModbusDriver (pool,
@@ -148,6 +148,7 @@ def make_pv_inverter(
         )
     rmap = register_map if register_map is not None else load_register_map(endpoint.map)
     driver = ModbusDriver(endpoint, rmap, **driver_kw)
-    rated = endpoint.rated_power_w if endpoint.rated_power_w is not None else nameplate_w
+    # not the array's (DC) nameplate: the inverter scales WMaxLimPct by its own AC rating
+    rated = endpoint.rated_power_w
     clock: Callable[[], float] = driver_kw.get("clock", time.monotonic)
     return PvLimitInverter(driver, rated_w=rated, revert_s=endpoint.revert_s or None, monotonic=clock)

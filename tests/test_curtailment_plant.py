@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 from structlog.testing import capture_logs
 
 from config import Config
@@ -22,6 +23,7 @@ from controller.daemon.curtailment import FAULT, FAULT_IGNORED
 from controller.daemon.loop import ControlLoop
 from controller.daemon.record import CycleRecord
 from drivers.modbus import ConnectionPool
+from drivers.pv_inverter import make_pv_inverter
 from simulator.plant import Plant
 from simulator.plant.truth import read_truth
 from simulator.profiles import Profiles
@@ -46,7 +48,7 @@ def clear_sky_up_ramp(n: int = 3600) -> Profiles:
     return Profiles(t, DT, pv, np.full(n, 800.0), "up-ramp", "flat")
 
 
-def plant_config(*, pv_inverter: bool, gateway: bool = False) -> Config:
+def plant_config(*, pv_inverter: bool, gateway: bool = False, **pv_inverter_keys: Any) -> Config:
     """The plant's site, the battery full; `gateway`: the PV inverter behind the meters' gateway (their
     port, a device id of its own), else on a port of its own."""
     soc_max = Config().battery.soc_max
@@ -57,7 +59,8 @@ def plant_config(*, pv_inverter: bool, gateway: bool = False) -> Config:
     if pv_inverter:
         meters = Config().devices.pv_meter
         assert meters is not None
-        doc["devices"] = {"pv_inverter": {"port": meters.port, "device_id": 7} if gateway else {}}
+        keys = {"port": meters.port, "device_id": 7} if gateway else {}
+        doc["devices"] = {"pv_inverter": keys | pv_inverter_keys}
     return Config.model_validate(doc)
 
 
@@ -73,9 +76,10 @@ def site(plant: Plant) -> Config:
     return Config.model_validate(doc)
 
 
-async def started(config: Config, truth: Path | None = None) -> Plant:
-    plant = Plant(config, "stepped", profiles=clear_sky_up_ramp(), meters_port=0, inverter_port=0,
-                  control_port=0, truth=truth)  # fmt: skip
+async def started(config: Config, truth: Path | None = None, profiles: Profiles | None = None) -> Plant:
+    profiles = clear_sky_up_ramp() if profiles is None else profiles
+    plant = Plant(config, "stepped", profiles=profiles, meters_port=0, inverter_port=0, control_port=0,
+                  truth=truth)  # fmt: skip
     await plant.start()
     return plant
 
@@ -172,6 +176,33 @@ async def test_a_clear_sky_up_ramp_at_soc_max_is_held_at_the_grid_only_by_curtai
           f"curtailed {s.pv_curtailed_wh:.0f} Wh")  # fmt: skip
 
 
+async def test_a_slow_pv_inverter_is_given_its_lag_before_it_is_called_one_that_ignores_the_limit() -> None:
+    # 6 kW of PV, an 800 W load, the battery full and an export cap of 2 kW: the limit cuts the PV by
+    # some 3 kW at once, and an inverter with an 8 s time constant takes 24 s (12 cycles) to follow it,
+    # twice the few cycles a fast one is given
+    n = 3600
+    t = T0_UTC + DT * np.arange(n, dtype=np.float64)
+    profiles = Profiles(t, DT, np.full(n, 6000.0), np.full(n, 800.0), "flat", "flat")
+    config = plant_config(pv_inverter=True, response_time_constant_s=8.0)
+    config = Config.model_validate(
+        config.model_dump(mode="json")
+        | {"setpoints": {"strategy": "scm-rr", "grid": {"export_limit_w": 2000.0}}}
+    )
+    plant = await started(config, profiles=profiles)
+    daemon = Daemon(plant)
+    try:
+        with capture_logs() as logs:
+            records = await daemon.cycles(60)
+    finally:
+        await daemon.close()
+        await plant.stop()
+    assert not [e for e in logs if e["event"] == "curtailment_stopped"], "a lag is no fault"
+    assert daemon.loop.curtailing
+    assert records[5].pv_limit_w is not None and records[5].pv_limit_w < 4000.0, "it cut the PV at once"
+    exported = [-(r.grid_w or 0.0) for r in records[-10:]]
+    assert max(exported) <= 2000.0 + 50.0, "the cap held once the inverter followed"
+
+
 @pytest.mark.parametrize("daemon_on", [True], indirect=True)
 @pytest.mark.parametrize("kind", ["ignore-limit", "exception", "silent", "garbage"])
 async def test_a_pv_inverter_that_fails_stops_curtailment_with_one_event_and_the_battery_goes_on(
@@ -223,6 +254,29 @@ async def test_the_driver_writes_the_limit_in_percent_of_wmax_and_reads_it_back(
     assert regs.get("pv_limit_enable") == 1.0
     await inverter.release()
     assert (regs.get("pv_limit_pct"), regs.get("pv_limit_enable")) == (100.0, 0.0)
+
+
+@pytest.mark.parametrize("daemon_on", [True], indirect=True)
+async def test_a_configured_rated_power_wins_over_the_devices_wmax(daemon_on: tuple[Plant, Daemon]) -> None:
+    # a site that knows its inverter reports a wrong WMax (here: twice its rating) sets rated_power_w
+    plant, _ = daemon_on
+    endpoint = site(plant).devices.pv_inverter
+    assert endpoint is not None
+    inverter = make_pv_inverter(
+        endpoint.model_copy(update={"rated_power_w": NAMEPLATE_W / 2}), pool=ConnectionPool()
+    )
+    try:
+        assert await inverter.w_max() == pytest.approx(NAMEPLATE_W / 2)
+        await inverter.command_limit(0.25 * NAMEPLATE_W)
+        assert plant.registers(endpoint.name).get("pv_limit_pct") == pytest.approx(50.0, abs=0.5)
+    finally:
+        await inverter.close()
+
+
+def test_a_pv_inverter_that_never_reverts_is_refused() -> None:
+    # revert_s 0 would keep a limit after a crash or a power cut of the controller
+    with pytest.raises(ValidationError, match="revert_s"):
+        Config.model_validate({"devices": {"pv_inverter": {"revert_s": 0}}})
 
 
 async def test_without_a_pv_inverter_the_daemon_makes_no_curtailment() -> None:

@@ -103,6 +103,12 @@ def hostile(edit: str) -> dict[str, Any]:
         del doc["hourly"]
     elif edit == "huge":
         hourly["global_tilted_irradiance"][12] = 1e6
+    elif edit == "negative":
+        hourly["global_tilted_irradiance"][12] = -1e9
+    elif edit == "overflow":  # an integer no float can hold, as JSON allows
+        hourly["global_tilted_irradiance"][12] = 10**400
+    elif edit == "overflow-latitude":
+        doc["latitude"] = 10**400
     return doc
 
 
@@ -116,6 +122,9 @@ def hostile(edit: str) -> dict[str, Any]:
         ("strings", "schema", "hourly.global_tilted_irradiance: not a list of numbers"),
         ("no-hourly", "schema", "hourly: missing or not an object"),
         ("huge", "schema", "hourly.global_tilted_irradiance: 1e+06 W/m2"),
+        ("negative", "schema", "hourly.global_tilted_irradiance: -1e+09 W/m2"),
+        ("overflow", "schema", "hourly.global_tilted_irradiance: a number out of range"),
+        ("overflow-latitude", "schema", "latitude: expected a number"),
     ],
 )
 async def test_a_hostile_answer_is_a_clear_error(

@@ -194,9 +194,13 @@ def make_curtailment(
     if monotonic is not None:
         kw["clock"] = monotonic
     nameplate = config.site.pv.nameplate_w
-    inverter = make_pv_inverter(endpoint, nameplate_w=nameplate, **kw)
+    inverter = make_pv_inverter(endpoint, **kw)
     return Curtailment(
-        inverter, tolerance_w=endpoint.tolerance(nameplate), timeout_s=config.daemon.read_timeout_s
+        inverter,
+        tolerance_w=endpoint.tolerance(nameplate),
+        timeout_s=config.daemon.read_timeout_s,
+        period_s=config.setpoints.control_period_s,
+        time_constant_s=endpoint.response_time_constant_s,
     )
 
 

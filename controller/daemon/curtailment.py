@@ -24,6 +24,7 @@ the telemetry and the counts go on as without a PV inverter.
 from __future__ import annotations
 
 import asyncio
+import math
 from collections import deque
 
 import structlog
@@ -32,7 +33,8 @@ from drivers.pv_inverter import PvLimitInverter
 
 log = structlog.get_logger("vrfb_ems.curtailment")
 
-SETTLE_CYCLES = 3  # a limit written this many cycles ago must be in force (the inverter's lag)
+SETTLE_CYCLES = 3  # a limit written this many cycles ago must be in force (the inverter's lag) ...
+SETTLE_TIME_CONSTANTS = 3.0  # ... or this many of its time constants ago, whichever is longer (95 %)
 IGNORED_CYCLES = 3  # the PV above the limit for this many cycles in a row: the limit is ignored
 FAULT = "pv-inverter"
 FAULT_IGNORED = "pv-inverter:ignores-limit"
@@ -41,13 +43,22 @@ FAULT_IGNORED = "pv-inverter:ignores-limit"
 class Curtailment:
     """Write each cycle's PV power limit to `inverter`; stop curtailing on a fault (see the module)."""
 
-    def __init__(self, inverter: PvLimitInverter, *, tolerance_w: float, timeout_s: float) -> None:
+    def __init__(
+        self,
+        inverter: PvLimitInverter,
+        *,
+        tolerance_w: float,
+        timeout_s: float,
+        period_s: float = 2.0,
+        time_constant_s: float = 0.0,
+    ) -> None:
         self.inverter = inverter
         self.tolerance_w = float(tolerance_w)
         self.timeout_s = float(timeout_s)
         self.stopped: str | None = None  # why curtailment stopped (None: it runs)
         self.limit_w: float | None = None  # the limit written last (None: none)
-        self._recent: deque[float | None] = deque(maxlen=SETTLE_CYCLES)  # the limits of the last cycles
+        settle = max(SETTLE_CYCLES, math.ceil(SETTLE_TIME_CONSTANTS * time_constant_s / period_s))
+        self._recent: deque[float | None] = deque(maxlen=settle)  # the limits of the last cycles
         self._above = 0  # cycles in a row the PV read above the limit in force
 
     @property
@@ -81,7 +92,7 @@ class Curtailment:
     def _ignored(self, pv_w: float | None) -> bool:
         """Whether the PV metered now shows the limit ignored (see the module)."""
         recent = [w for w in self._recent if w is not None]
-        if pv_w is None or len(recent) < SETTLE_CYCLES:
+        if pv_w is None or len(recent) < (self._recent.maxlen or SETTLE_CYCLES):
             self._above = 0
             return False
         self._above = self._above + 1 if pv_w > max(recent) + self.tolerance_w else 0

@@ -30,6 +30,7 @@ FORECAST_PATH = "/v1/forecast"
 HOURLY = ("global_tilted_irradiance", "temperature_2m")
 MAX_BODY_BYTES = 1 << 20  # 16 days of two hourly variables is about 15 kB
 MAX_GTI_W_M2 = 1500.0  # above the solar constant on any plane: not irradiance
+MIN_GTI_W_M2 = -50.0  # a small negative GTI at night is a known artefact (clipped at 0); below: garbage
 TEMPERATURE_RANGE_C = (-80.0, 65.0)
 
 
@@ -121,6 +122,9 @@ def parse_hourly(
                 f"hourly.{name}: {missing.size} of {values.size} values missing (null or NaN), the first at "
                 f"{_iso(times[missing[0]])}",
             )
+    if gti.min() < MIN_GTI_W_M2:
+        at = _iso(times[int(np.argmin(gti))])
+        raise ForecastError(ForecastErrorKind.SCHEMA, f"hourly.{HOURLY[0]}: {gti.min():g} W/m2 at {at}")
     if gti.max() > MAX_GTI_W_M2:
         at = _iso(times[int(np.argmax(gti))])
         raise ForecastError(ForecastErrorKind.SCHEMA, f"hourly.{HOURLY[0]}: {gti.max():g} W/m2 at {at}")
@@ -139,11 +143,15 @@ def _json(body: bytes) -> Any:
 
 def _number(payload: dict[str, Any], key: str) -> float:
     value = payload.get(key)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+    try:  # an integer beyond a float's range overflows
+        number = float(value) if isinstance(value, int | float) and not isinstance(value, bool) else math.nan
+    except OverflowError:
+        number = math.nan
+    if not math.isfinite(number):
         raise ForecastError(
             ForecastErrorKind.SCHEMA, f"{key}: expected a number, got {short(repr(value), 40)}"
         )
-    return float(value)
+    return number
 
 
 def _values(hourly: dict[str, Any], key: str) -> FloatArray:
@@ -153,7 +161,10 @@ def _values(hourly: dict[str, Any], key: str) -> FloatArray:
         raise ForecastError(ForecastErrorKind.SCHEMA, f"hourly.{key}: missing or not a list")
     if not all(v is None or (isinstance(v, int | float) and not isinstance(v, bool)) for v in values):
         raise ForecastError(ForecastErrorKind.SCHEMA, f"hourly.{key}: not a list of numbers")
-    return np.array([np.nan if v is None else v for v in values], dtype=np.float64)
+    try:
+        return np.array([np.nan if v is None else v for v in values], dtype=np.float64)
+    except OverflowError:  # an integer beyond a float's range
+        raise ForecastError(ForecastErrorKind.SCHEMA, f"hourly.{key}: a number out of range") from None
 
 
 def _iso(t_utc: float) -> str:
