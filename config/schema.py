@@ -216,6 +216,14 @@ class RampControl(_Strict):
         description="limiter: the ramp limit holds over any window this long, as a utility's meter reads "
         "it [s]",
     )
+    pv_feedforward: float = Field(
+        0.75,
+        ge=0,
+        le=1,
+        description="limiter: during a PV edge (two changes the same way), the share of the smaller of the "
+        "last two changes it expects to go on over the next period and commands for, at most 30 % of the "
+        "ramp limit over the window (feed-forward of the PV meter; 0 = off) [0..1]",
+    )
     scope: Literal["grid", "pv_output"] = Field(
         "grid",
         description="limiter: what it bounds: grid, the grid exchange (the load's changes are smoothed "

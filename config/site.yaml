@@ -37,6 +37,7 @@ setpoints:
     limiter_rate_fraction: 0.5  # the limiter ramps the grid at half the limit, and keeps it within half the
                                 # limit of what was metered a window before: the rest is for the loop's delay
     window_s: 60                # the limit holds over any 60 s, as a utility's meter reads it
+    pv_feedforward: 0.75        # on a PV edge, command for 75 % of its last change going on (0: off)
     scope: grid                 # grid: the grid exchange | pv_output: PV + battery alone (a PV plant's rule)
   moving_average_window_s: 20.0 # the paper method's PV moving average
   cloudy_weather_types: [4, 5, 14, 16, 17, 18]   # IPMA idWeatherType, paper Table 3 (bold)

@@ -125,6 +125,7 @@ SETPOINTS = np.dtype(
         ("curtail", np.int64),  # 1: a curtailable PV inverter is configured (controller.curtail)
         ("pv_rated_w", np.float64),  # its rated power [W]: a limit at or above it is none
         ("pv_held_tol_w", np.float64),  # the PV within this of the last limit is held at it [W]
+        ("pv_feedforward", np.float64),  # limiter: the share of a PV edge's change taken to go on [0..1]
     ],
     align=True,
 )
@@ -132,6 +133,9 @@ SETPOINTS = np.dtype(
 SCOPE_GRID = 0  # the limiter bounds the grid exchange (load changes smoothed too)
 SCOPE_OUTPUT = 1  # ... the PV + battery output alone
 TAPER_MARGIN = 1.5  # the taper plans for this much more energy than it needs
+FEEDFORWARD_MAX_SHARE = 0.3
+"""The limiter's lead on a PV edge is at most this share of the ramp limit over the window: a wrong guess
+(the edge stops) then costs the grid less than the headroom the limiter's band leaves."""
 
 STATE = np.dtype(
     [
@@ -155,6 +159,7 @@ STATE = np.dtype(
         ("soc_est_t", np.float64),  # t_local_s of the estimate
         ("soc_est_known", np.int64),  # 1 once a step of the register placed it (0: within half a step)
         ("pv_limit_w", np.float64),  # the PV power limit of the last cycle [W] (NaN = none)
+        ("pv_trend_w", np.float64),  # the PV's change into the previous sample [W] (0: none known)
     ],
     align=True,
 )
@@ -357,6 +362,7 @@ def step(
 
     pv_ok = pv_w == pv_w
     ma = 0.0
+    pv_trend_w = 0.0  # the PV's change since the previous sample [W] (0 after a gap)
     if pv_ok:
         prev_t = st.prev_t
         contiguous = prev_t == prev_t and 0.0 < t_local_s - prev_t <= GAP_PERIODS * sp.period_s
@@ -365,12 +371,20 @@ def step(
             rr = (pv_w - st.prev_pv) / sp.nameplate_w / dt_min * 100.0  # paper Eq. (1) [%/min]
             if abs(rr) >= sp.ramp_limit_pct_per_min:
                 flags |= FLAG_RAMP_VIOLATION
+            change = pv_w - st.prev_pv
+            # an edge under way: two changes the same way; the smaller of the two is taken to go on
+            if change * st.pv_trend_w > 0.0:
+                pv_trend_w = change if abs(change) < abs(st.pv_trend_w) else st.pv_trend_w
+            st.pv_trend_w = change
+        else:
+            st.pv_trend_w = 0.0
         if ramp_control and not limiter:
             ma = _push_pv(pv_w, contiguous, sp, st, ring)
         st.prev_t = t_local_s
         st.prev_pv = pv_w
 
     soc_min, soc_max = sp.soc_min, sp.soc_max
+    lo, hi = soc_min, soc_max  # the strategy's own SOC window (SCM's, with the limiter: less the reserve)
     if soc != soc:  # nothing is known of the SOC window: the fallback, within the power limits
         st.grid_ref_w = np.nan
         cmd, _ = _clip(sp.fallback_w, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
@@ -400,7 +414,6 @@ def step(
             cmd, mode, reason, flags = _paper(pv_w, load_w, soc, p_charge_avail_w, p_discharge_avail_w, ma,
                                               flags, sp)  # fmt: skip
             return cmd, mode, reason, flags, no_limit(st)
-        lo, hi = soc_min, soc_max
         if limiter:  # SCM leaves the reserve at each end of the window to the limiter
             lo, hi = soc_min + sp.soc_reserve, soc_max - sp.soc_reserve
         base, reason = _clip(load_w - pv_w, soc, lo, hi, p_charge_avail_w, p_discharge_avail_w, sp)
@@ -417,6 +430,13 @@ def step(
     # x follows the base command's at no more than the limiter's slope, and within the limiter's band of
     # the value metered one window before the next sample: the ramp limit over any window, as metered.
     a = load_w - pv_w if sp.scope == SCOPE_GRID else -pv_w
+    # what the battery's command will meet: on a PV edge, a share of its change taken to go on for one
+    # more period (feed-forward of the PV meter: a cloud's edge takes several periods to pass)
+    lead_max_w = (
+        FEEDFORWARD_MAX_SHARE * sp.ramp_limit_pct_per_min / 100.0 * sp.nameplate_w * sp.window_s / 60.0
+    )
+    lead_w = min(max(sp.pv_feedforward * pv_trend_w, -lead_max_w), lead_max_w)
+    a_next = a - lead_w
     target = a - base
     x_now = a - battery_w if math.isfinite(battery_w) else np.nan
     ref = st.grid_ref_w
@@ -444,14 +464,18 @@ def step(
     lowest = lowest_exchange(ref, slope_w, before, band_w)  # the least the PV may leave it (curtailment)
     cmd = base
     if ref != target:
-        cmd, held = _clip(a - ref, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
+        cmd, held = _clip(a_next - ref, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
         mode = MODE_RAMP
         reason = held
         cmd, tapered = _taper(cmd, _soc_estimate(soc, battery_w, t_local_s, sp, st), per_min_w / 60.0, sp, st)
         if tapered:
             reason = REASON_SOC_TAPER
         if held != REASON_NONE or tapered:  # the battery cannot hold the ramp fully: the reference follows it
-            ref = a - cmd
+            ref = a_next - cmd
+    elif lead_w != 0.0 and mode == MODE_SCM and reason == REASON_NONE:
+        # the exchange is where SCM wants it, and SCM has the power and the SOC: on a PV edge it leads too,
+        # within its own window (the reserve stays the limiter's)
+        cmd, _ = _clip(base - lead_w, soc, lo, hi, p_charge_avail_w, p_discharge_avail_w, sp)
     capped, cap_reason = _caps(cmd, reason, load_w - pv_w, soc, p_charge_avail_w, p_discharge_avail_w, sp)
     if capped != cmd:  # the caps come first: the contract's power over its ramp
         cmd, reason = capped, cap_reason

@@ -208,6 +208,7 @@ def setpoint_record(
     r["fallback_w"] = setpoints.fallback_power_w
     r["window_s"] = rc.window_s
     r["scope"] = core.SCOPE_GRID if rc.scope == "grid" else core.SCOPE_OUTPUT
+    r["pv_feedforward"] = rc.pv_feedforward
     grid = setpoints.grid
     r["import_cap_w"] = math.nan if grid.import_limit_w is None else grid.import_limit_w
     r["export_cap_w"] = math.nan if grid.export_limit_w is None else grid.export_limit_w

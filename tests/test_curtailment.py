@@ -112,10 +112,11 @@ def test_the_kpis_report_the_energy_curtailed_and_its_share_of_the_pv() -> None:
 
 
 def test_a_run_without_the_device_is_bit_for_bit_what_it_was_before_curtailment() -> None:
-    """The digest of a demo day, every strategy, lagged and ideal, as the commit before curtailment gave it."""
+    """The digest of a demo day, every strategy, lagged and ideal, as the commit before curtailment gave it
+    (without the PV feed-forward, which came after)."""
     from simulator.profiles import demo_week
 
-    config = Config()
+    config = Config.model_validate({"setpoints": {"ramp_control": {"pv_feedforward": 0.0}}})
     week = demo_week(DT, config.site)
     day = slice(43200, 2 * 43200)
     profiles = Profiles(week.t_utc[day], DT, week.pv_w[day], week.load_w[day], "demo", "demo")

@@ -29,7 +29,8 @@ def sp_for(
 ) -> core.Record:
     setpoints = Setpoints(
         strategy=strategy,
-        ramp_control=RampControl(method="limiter", soc_reserve=reserve),
+        # the reference's own dynamics: the PV feed-forward apart (tests/test_feedforward.py)
+        ramp_control=RampControl(method="limiter", soc_reserve=reserve, pv_feedforward=0.0),
         night_charge=NightCharge(**night),  # type: ignore[arg-type]
         fallback_power_w=fallback_w,
     )
