@@ -110,3 +110,20 @@ async def test_a_steady_grid_reading_with_a_steady_battery_is_trusted() -> None:
     site.grid_frozen = True
     await cycle(loop, site, 10)  # nothing to answer: a reading that holds still is no evidence
     assert not any("grid-meter:unresponsive" in r.faults for r in rec.records)
+
+
+async def test_a_battery_that_follows_the_pv_watt_for_watt_keeps_a_still_grid_reading_trusted() -> None:
+    """The PV falls 100 W a period and the battery makes up each watt (as the limiter's feed-forward
+    can): the grid reading does not change, and rightly so; the meter is not called unresponsive."""
+    loop, site, rec = make_site(pv_w=3000.0)
+    await cycle(loop, site, 8)  # settled: the battery covers the deficit
+    grid_w = site.grid.power_w
+    site.grid_frozen = True  # the grid reading holds still as the true exchange would ...
+    for _ in range(6):
+        site.pv_w -= 100.0
+        site.battery_w += 100.0  # ... with the battery taking each PV watt over
+        site.inverter.power_w = site.battery_w
+        await run_cycles(loop, 1)
+        site.pv.power_w = site.pv_w
+    assert site.grid.power_w == grid_w
+    assert not any("grid-meter:unresponsive" in r.faults for r in rec.records)

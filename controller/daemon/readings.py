@@ -48,7 +48,7 @@ class _Freeze:
 @dataclass
 class _GridCheck:
     key: tuple[float | None, ...] | None = None  # the grid reading (power and counters) last seen to move
-    battery_w: float = 0.0  # the battery's measured power when it last moved
+    output_w: float = 0.0  # battery + PV as measured when the reading last moved (the battery alone: no PV)
     suspect: bool = False
 
 
@@ -89,7 +89,7 @@ class ReadingValidator:
         if (
             grid_w is not None
             and battery_w is not None
-            and not self._grid_answers(grid_r, grid_w, battery_w, faults)
+            and not self._grid_answers(grid_r, grid_w, battery_w + (pv_w or 0.0), faults)
         ):
             grid_w = None
         soc = _get(bat_r, "soc")
@@ -216,28 +216,30 @@ class ReadingValidator:
         return True
 
     def _grid_answers(
-        self, reading: MeterReading | None, grid_w: float, battery_w: float, faults: dict[str, str]
+        self, reading: MeterReading | None, grid_w: float, output_w: float, faults: dict[str, str]
     ) -> bool:
         """Whether the grid reading answers the battery's own power changes (docs/architecture.md).
 
         The load is derived from the grid reading (grid + PV + battery), so a grid meter that stopped
         moving would make the command follow the battery's own response, cycle after cycle. The grid meter
-        is not trusted while its reading (power and counters) has not changed at all although the battery's
-        measured power moved by more than `limits.grid_response_w` since the reading last changed: every
-        watt the battery moves goes through the grid meter unless the load or the PV moved by exactly as
-        much. Trusted again as soon as the reading changes.
+        is not trusted while its reading (power and counters) has not changed at all although the
+        measured output, battery + PV (`output_w`; the battery's alone where the PV is not read), moved by
+        more than `limits.grid_response_w` since the reading last changed: every watt the output moves goes
+        through the grid meter unless the load moved by exactly as much. (A battery that follows a PV edge
+        watt for watt, as the limiter's feed-forward does, moves no watt through it.) Trusted again as
+        soon as the reading changes.
         """
         limit = self.config.daemon.limits.grid_response_w
         gc = self._grid_check
         key = (grid_w, _get(reading, "energy_import_wh"), _get(reading, "energy_export_wh"))
         if key != gc.key:
-            gc.key, gc.battery_w, gc.suspect = key, battery_w, False
+            gc.key, gc.output_w, gc.suspect = key, output_w, False
             return True
-        moved = battery_w - gc.battery_w
+        moved = output_w - gc.output_w
         gc.suspect = gc.suspect or (limit > 0 and abs(moved) > limit)
         if gc.suspect:
             faults["grid-meter:unresponsive"] = (
-                f"{grid_w:g} W unchanged while the battery moved {moved:+.0f} W"
+                f"{grid_w:g} W unchanged while battery + PV moved {moved:+.0f} W"
             )
             faults.setdefault("grid-meter", "does not answer the battery's power changes")
         return not gc.suspect
