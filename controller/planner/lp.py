@@ -1,0 +1,513 @@
+"""The planner's LP: from forecasts, prices and limits (`PlanInputs`) to a plan table (`Plan`), with HiGHS.
+
+Pure apart from HiGHS and a monotonic clock for the deadline; the model, its equations and the choices
+are in docs/planner.md. Units inside the LP: kW, kWh, EUR, SOC 0..1; outside it: W.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Final
+
+import highspy
+import numpy as np
+import numpy.typing as npt
+
+from controller.planner.curve import EfficiencyCurve, Segments, nominal_wh_per_soc
+from controller.planner.errors import PlanError
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+STEP_S: Final = 900.0
+MAX_STEPS: Final = 7 * 96  # a week of 15-min steps
+MAX_PRICE_EUR_PER_KWH: Final = 10.0  # a larger |price| is a unit slip (EUR/MWh, cents)
+MAX_POWER_W: Final = 1e8
+CAP_PENALTY_EUR_PER_KWH: Final = 10.0
+"""Cost of grid energy beyond an import or export cap: far above any tariff, so a cap is exceeded only
+when nothing else can hold it (a load above the import cap with an empty battery)."""
+SOC_PENALTY_EUR: Final = 100.0
+"""Cost per unit of SOC outside the window, per step: a plan that starts outside returns at once."""
+TIE_EUR_PER_KWH: Final = 1e-4
+"""A tiny cost on grid import + export, and twice that on curtailment: among equal plans, the one that
+exchanges less and curtails last."""
+FLOW_TOLERANCE_W: Final = 1.0
+"""Two flows of one step both above this [W] are simultaneous (charge and discharge, import and export)."""
+
+
+@dataclass(frozen=True)
+class PlanInputs:
+    """Everything one solve needs, per 15-min step (arrays of equal length, float64, read-only).
+
+    t_utc : step start times [s UTC], spaced by `step_s`.
+    load_w, pv_w : forecast mean load and PV AC power per step [W], >= 0.
+    import_price, export_price : [EUR/kWh] per step; negative allowed, NaN not.
+    soc_now : the SOC at the first step's start [0..1].
+    capacity_wh, capacity_soc_span : battery.capacity_wh [Wh], battery.capacity_soc_span [-].
+    soc_min, soc_max : the battery's SOC window [0..1]; soc_reserve : ramp control's reserve at each end.
+    charge_power_max_w, discharge_power_max_w : AC inverter limits [W]; standby_w : AC standby [W].
+    curve : the piecewise efficiency (`EfficiencyCurve`).
+    import_cap_w, export_cap_w : grid caps [W] or None (no cap); soft, see `CAP_PENALTY_EUR_PER_KWH`.
+    throughput_eur_per_kwh : cost per kWh of AC charge + discharge [EUR/kWh] (wear), >= 0.
+    step_s : step length [s].
+    """
+
+    t_utc: FloatArray
+    load_w: FloatArray
+    pv_w: FloatArray
+    import_price: FloatArray
+    export_price: FloatArray
+    soc_now: float
+    capacity_wh: float
+    capacity_soc_span: float
+    soc_min: float
+    soc_max: float
+    soc_reserve: float
+    charge_power_max_w: float
+    discharge_power_max_w: float
+    standby_w: float
+    curve: EfficiencyCurve
+    import_cap_w: float | None = None
+    export_cap_w: float | None = None
+    throughput_eur_per_kwh: float = 0.0
+    step_s: float = STEP_S
+
+    def __post_init__(self) -> None:
+        arrays = ("t_utc", "load_w", "pv_w", "import_price", "export_price")
+        for name in arrays:
+            try:
+                a = np.array(getattr(self, name), dtype=np.float64)
+            except (TypeError, ValueError):
+                raise PlanError(f"plan inputs: {name} is not an array of numbers") from None
+            if a.ndim != 1:
+                raise PlanError(f"plan inputs: {name} must be 1-D, got shape {a.shape}")
+            if not np.isfinite(a).all():
+                raise PlanError(
+                    f"plan inputs: {name} has {int((~np.isfinite(a)).sum())} NaN or infinite values"
+                )
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+        n = self.t_utc.size
+        if not 1 <= n <= MAX_STEPS:
+            raise PlanError(f"plan inputs: {n} steps; 1..{MAX_STEPS} allowed")
+        for name in arrays[1:]:
+            if getattr(self, name).size != n:
+                raise PlanError(f"plan inputs: {name} has {getattr(self, name).size} steps, t_utc has {n}")
+        _number(self, "step_s", lo=60.0, hi=86400.0)
+        if n > 1 and not np.allclose(np.diff(self.t_utc), self.step_s, rtol=0, atol=1e-3):
+            raise PlanError(f"plan inputs: t_utc must be spaced by step_s ({self.step_s:g} s)")
+        for name in ("load_w", "pv_w"):
+            a = getattr(self, name)
+            if a.min() < 0 or a.max() > MAX_POWER_W:
+                raise PlanError(f"plan inputs: {name} must be in 0..{MAX_POWER_W:g} W")
+        for name in ("import_price", "export_price"):
+            if np.abs(getattr(self, name)).max() > MAX_PRICE_EUR_PER_KWH:
+                raise PlanError(
+                    f"plan inputs: {name} beyond +-{MAX_PRICE_EUR_PER_KWH:g} EUR/kWh (a price in EUR/MWh?)"
+                )
+        _number(self, "soc_now", lo=0.0, hi=1.0)
+        _number(self, "capacity_wh", lo=1.0, hi=1e10)
+        _number(self, "capacity_soc_span", lo=0.01, hi=1.0)
+        _number(self, "soc_min", lo=0.0, hi=1.0)
+        _number(self, "soc_max", lo=0.0, hi=1.0)
+        _number(self, "soc_reserve", lo=0.0, hi=0.5)
+        if not self.soc_min + self.soc_reserve < self.soc_max - self.soc_reserve:
+            raise PlanError(
+                f"plan inputs: no SOC window: soc_min {self.soc_min:g} + reserve {self.soc_reserve:g} is not "
+                f"below soc_max {self.soc_max:g} - reserve"
+            )
+        _number(self, "charge_power_max_w", lo=1.0, hi=MAX_POWER_W)
+        _number(self, "discharge_power_max_w", lo=1.0, hi=MAX_POWER_W)
+        _number(self, "standby_w", lo=0.0, hi=MAX_POWER_W)
+        _number(self, "throughput_eur_per_kwh", lo=0.0, hi=MAX_PRICE_EUR_PER_KWH)
+        for name in ("import_cap_w", "export_cap_w"):
+            if getattr(self, name) is not None:
+                _number(self, name, lo=0.0, hi=MAX_POWER_W)
+        if not isinstance(self.curve, EfficiencyCurve):
+            raise PlanError(f"plan inputs: curve must be an EfficiencyCurve, got {type(self.curve).__name__}")
+
+    @property
+    def steps(self) -> int:
+        return int(self.t_utc.size)
+
+    @property
+    def window(self) -> tuple[float, float]:
+        """The SOC window the plan keeps to [0..1]: the battery's, less the ramp reserve at each end."""
+        return self.soc_min + self.soc_reserve, self.soc_max - self.soc_reserve
+
+
+def _number(inputs: PlanInputs, name: str, *, lo: float, hi: float) -> None:
+    v = getattr(inputs, name)
+    if isinstance(v, bool) or not isinstance(v, int | float | np.floating) or not lo <= float(v) <= hi:
+        raise PlanError(f"plan inputs: {name} must be a number in {lo:g}..{hi:g}, got {v!r}")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The plan, per step (arrays [W] unless said; + values, one direction each).
+
+    charge_w, discharge_w : battery AC power. import_w, export_w : grid exchange (caps included).
+    curtail_w : PV the plan curtails. soc : SOC at each step's end [0..1]. cost_eur : the step's energy
+    cost, import - export [EUR]. import_over_cap_w, export_over_cap_w : the part beyond a cap.
+    soc_outside_window : how far each step's SOC is outside the window [SOC].
+    status : "optimal" (LP) or "optimal, N steps with binaries" (see docs/planner.md).
+    warnings : one line each: a cap exceeded, the SOC outside its window.
+    """
+
+    t_utc: FloatArray
+    step_s: float
+    soc_start: float
+    charge_w: FloatArray
+    discharge_w: FloatArray
+    import_w: FloatArray
+    export_w: FloatArray
+    curtail_w: FloatArray
+    soc: FloatArray
+    cost_eur: FloatArray
+    import_over_cap_w: FloatArray
+    export_over_cap_w: FloatArray
+    soc_outside_window: FloatArray
+    objective_eur: float
+    terminal_value_eur: float
+    solve_time_s: float
+    status: str
+    binary_steps: int = 0
+    warnings: tuple[str, ...] = field(default=())
+
+    @property
+    def total_cost_eur(self) -> float:
+        """The plan's energy cost over the horizon [EUR] (no throughput cost, no terminal value)."""
+        return float(self.cost_eur.sum())
+
+    @property
+    def grid_charge_w(self) -> FloatArray:
+        """The charge power drawn from the grid per step [W]: the part of the charge the PV does not cover."""
+        return np.minimum(self.charge_w, self.import_w)
+
+    def soc_target(self, t_utc: float) -> float:
+        """The plan's SOC at an instant [0..1]: linear within a step, held past the ends."""
+        x = np.concatenate([self.t_utc[:1], self.t_utc + self.step_s])
+        y = np.concatenate([[self.soc_start], self.soc])
+        return float(np.interp(t_utc, x, y))
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Column offsets of the LP: blocks of T (or T x segments) columns."""
+
+    t: int
+    kc: int
+    kd: int
+
+    @property
+    def charge(self) -> int:
+        return 0
+
+    @property
+    def discharge(self) -> int:
+        return self.t * self.kc
+
+    def block(self, i: int) -> int:
+        """Start of the i-th block of T columns after the segments: 0 import, 1 import over the cap,
+        2 export, 3 export over the cap, 4 curtailment, 5 SOC, 6 SOC below the window, 7 above it."""
+        return self.t * (self.kc + self.kd) + i * self.t
+
+    @property
+    def n(self) -> int:
+        return self.block(8)
+
+
+def solve(inputs: PlanInputs, deadline_s: float) -> Plan:
+    """The cost-optimal plan for `inputs`, built and solved within `deadline_s` seconds.
+
+    Raises PlanError (one line) for inputs that are not `PlanInputs`, a deadline that passes, or a solver
+    that ends without an optimal plan.
+    """
+    started = time.perf_counter()
+    if not isinstance(inputs, PlanInputs):
+        raise PlanError(f"plan inputs: expected PlanInputs, got {type(inputs).__name__}")
+    if isinstance(deadline_s, bool) or not isinstance(deadline_s, int | float) or not deadline_s > 0:
+        raise PlanError(f"planner: the deadline must be a number of seconds > 0, got {deadline_s!r}")
+    problem = _Problem(inputs)
+    binary: set[int] = set(problem.needs_binaries())
+    for _ in range(3):
+        x = problem.run(sorted(binary), started, deadline_s)
+        offending = problem.inexact_steps(x) - binary
+        if not offending:
+            break
+        binary |= offending  # the LP used a relaxation no battery can follow: those steps get binaries
+    else:
+        binary = set(range(inputs.steps))
+        x = problem.run(sorted(binary), started, deadline_s)
+    return problem.plan(x, time.perf_counter() - started, len(binary))
+
+
+class _Problem:
+    """The LP's matrices for one `PlanInputs`, and the plan from a solution."""
+
+    def __init__(self, inputs: PlanInputs) -> None:
+        self.inputs = q = inputs
+        self.cs: Segments = q.curve.charge_segments(q.charge_power_max_w)
+        self.ds: Segments = q.curve.discharge_segments(q.discharge_power_max_w)
+        t, kc, kd = q.steps, self.cs.width_w.size, self.ds.width_w.size
+        self.lay = lay = _Layout(t, kc, kd)
+        dt_h = q.step_s / 3600.0
+        e_nom_kwh = nominal_wh_per_soc(q.capacity_wh, q.capacity_soc_span) / 1000.0
+        lo_soc, hi_soc = q.window
+        steps = np.arange(t)
+        inf = highspy.kHighsInf
+
+        # columns: bounds and costs
+        lower = np.zeros(lay.n)
+        upper = np.full(lay.n, inf)
+        cost = np.zeros(lay.n)
+        upper[lay.charge : lay.discharge] = np.tile(self.cs.width_w / 1000.0, t)
+        upper[lay.discharge : lay.block(0)] = np.tile(self.ds.width_w / 1000.0, t)
+        cost[lay.charge : lay.block(0)] = q.throughput_eur_per_kwh * dt_h
+        imp, exp_ = q.import_price * dt_h, q.export_price * dt_h
+        tie = TIE_EUR_PER_KWH * dt_h
+        cap_penalty = CAP_PENALTY_EUR_PER_KWH * dt_h
+        b = lay.block
+        if q.import_cap_w is not None:
+            upper[b(0) : b(1)] = q.import_cap_w / 1000.0
+        else:
+            upper[b(1) : b(2)] = 0.0
+        if q.export_cap_w is not None:
+            upper[b(2) : b(3)] = q.export_cap_w / 1000.0
+        else:
+            upper[b(3) : b(4)] = 0.0
+        cost[b(0) : b(1)] = imp + tie
+        cost[b(1) : b(2)] = imp + tie + cap_penalty
+        cost[b(2) : b(3)] = -exp_ + tie
+        cost[b(3) : b(4)] = -exp_ + tie + cap_penalty
+        upper[b(4) : b(5)] = q.pv_w / 1000.0
+        cost[b(4) : b(5)] = 2 * tie
+        upper[b(5) : b(6)] = 1.0  # SOC: physics bounds; the window is soft (rows below)
+        cost[b(6) : b(8)] = SOC_PENALTY_EUR
+        # the energy left at the end, valued at the mean import price over the horizon (docs/planner.md)
+        self.terminal_eur_per_soc = (
+            max(float(q.import_price.mean()), 0.0) * e_nom_kwh * float(self.ds.efficiency[0])
+        )
+        cost[b(5) + t - 1] -= self.terminal_eur_per_soc
+
+        # rows: balance (T), SOC dynamics (T), window low (T), window high (T)
+        rows, cols, vals = [], [], []
+
+        def put(r: IntArray, c: IntArray, v: FloatArray | float) -> None:
+            rows.append(r)
+            cols.append(c)
+            vals.append(np.broadcast_to(np.asarray(v, dtype=np.float64), r.shape))
+
+        seg_c = lay.charge + (steps[:, None] * kc + np.arange(kc)[None, :])
+        seg_d = lay.discharge + (steps[:, None] * kd + np.arange(kd)[None, :])
+        step_c = np.repeat(steps, kc)
+        step_d = np.repeat(steps, kd)
+        # balance_t: g+ + g+over - g- - g-over + sum d - sum c - u = load + standby - pv   [kW]
+        put(steps, b(0) + steps, 1.0)
+        put(steps, b(1) + steps, 1.0)
+        put(steps, b(2) + steps, -1.0)
+        put(steps, b(3) + steps, -1.0)
+        put(step_d, seg_d.ravel(), 1.0)
+        put(step_c, seg_c.ravel(), -1.0)
+        put(steps, b(4) + steps, -1.0)
+        self.net_kw = (q.load_w + q.standby_w - q.pv_w) / 1000.0
+        # soc_t: s_t - s_{t-1} - sum a_k c_tk + sum b_k d_tk = 0 (s_{-1} = soc_now, on the right)
+        a = self.cs.efficiency * dt_h / e_nom_kwh
+        bd = dt_h / (self.ds.efficiency * e_nom_kwh)
+        put(t + steps, b(5) + steps, 1.0)
+        put(t + steps[1:], b(5) + steps[:-1], -1.0)
+        put(t + step_c, seg_c.ravel(), np.tile(-a, t))
+        put(t + step_d, seg_d.ravel(), np.tile(bd, t))
+        # window: s_t + below_t >= lo ; s_t - above_t <= hi
+        put(2 * t + steps, b(5) + steps, 1.0)
+        put(2 * t + steps, b(6) + steps, 1.0)
+        put(3 * t + steps, b(5) + steps, 1.0)
+        put(3 * t + steps, b(7) + steps, -1.0)
+        row_lo = np.concatenate([self.net_kw, np.zeros(t), np.full(t, lo_soc), np.full(t, -inf)])
+        row_hi = np.concatenate([self.net_kw, np.zeros(t), np.full(t, inf), np.full(t, hi_soc)])
+        row_lo[t] = row_hi[t] = q.soc_now  # s_0 - sum a c + sum b d = soc_now
+        self.rows, self.cols, self.vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+        self.lower, self.upper, self.cost = lower, upper, cost
+        self.row_lo, self.row_hi = row_lo, row_hi
+        self.seg_c, self.seg_d = seg_c, seg_d
+
+    def needs_binaries(self) -> list[int]:
+        """Steps where the LP could gain by flows no inverter and meter give (docs/planner.md): exporting
+        pays more than importing costs, or importing pays (a negative price) so wasting energy in the
+        battery's losses would."""
+        q = self.inputs
+        return np.flatnonzero((q.export_price > q.import_price) | (q.import_price < 0)).tolist()
+
+    def run(self, binary_steps: list[int], started: float, deadline_s: float) -> FloatArray:
+        """Solve, with exclusivity and segment-order binaries at `binary_steps`; the column values."""
+        lay, inf = self.lay, highspy.kHighsInf
+        rows, cols, vals = [self.rows], [self.cols], [self.vals]
+        lower, upper, cost = [self.lower], [self.upper], [self.cost]
+        row_lo, row_hi = [self.row_lo], [self.row_hi]
+        n_rows, n_cols = self.row_lo.size, lay.n
+        q = self.inputs
+        for t in binary_steps:
+            added: list[tuple[list[tuple[int, float]], float, float]] = []
+            z0 = n_cols
+            charge_max = self.cs.power_max_w / 1000.0
+            discharge_max = self.ds.power_max_w / 1000.0
+            # z: 1 charging, 0 discharging (and importing vs exporting: y)
+            zc, zg = z0, z0 + 1
+            n_new = 2
+            added.append(([*((int(c), 1.0) for c in self.seg_c[t]), (zc, -charge_max)], -inf, 0.0))
+            added.append(
+                ([*((int(c), 1.0) for c in self.seg_d[t]), (zc, discharge_max)], -inf, discharge_max)
+            )
+            big_import = max(self.net_kw[t], 0.0) + q.standby_w / 1000.0 + charge_max + 1.0
+            big_export = q.pv_w[t] / 1000.0 + discharge_max + 1.0
+            b = lay.block
+            added.append(([(b(0) + t, 1.0), (b(1) + t, 1.0), (zg, -big_import)], -inf, 0.0))
+            added.append(([(b(2) + t, 1.0), (b(3) + t, 1.0), (zg, big_export)], -inf, big_export))
+            # segment order: segment k+1 only once segment k is full (y_k = 1)
+            for segs, widths in ((self.seg_c[t], self.cs.width_w), (self.seg_d[t], self.ds.width_w)):
+                for k in range(len(segs) - 1):
+                    y = z0 + n_new
+                    n_new += 1
+                    w_k, w_next = widths[k] / 1000.0, widths[k + 1] / 1000.0
+                    added.append(([(int(segs[k]), 1.0), (y, -w_k)], 0.0, inf))
+                    added.append(([(int(segs[k + 1]), 1.0), (y, -w_next)], -inf, 0.0))
+            for entries, lo, hi in added:
+                for c, v in entries:
+                    rows.append(np.array([n_rows]))
+                    cols.append(np.array([c]))
+                    vals.append(np.array([v]))
+                row_lo.append(np.array([lo]))
+                row_hi.append(np.array([hi]))
+                n_rows += 1
+            lower.append(np.zeros(n_new))
+            upper.append(np.ones(n_new))
+            cost.append(np.zeros(n_new))
+            n_cols += n_new
+        all_rows, all_cols = np.concatenate(rows), np.concatenate(cols)
+        all_vals = np.concatenate(vals)
+        order = np.lexsort((all_rows, all_cols))
+        lp = highspy.HighsLp()
+        lp.num_col_ = n_cols
+        lp.num_row_ = n_rows
+        lp.col_cost_ = np.concatenate(cost)
+        lp.col_lower_ = np.concatenate(lower)
+        lp.col_upper_ = np.concatenate(upper)
+        lp.row_lower_ = np.concatenate(row_lo)
+        lp.row_upper_ = np.concatenate(row_hi)
+        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+        lp.a_matrix_.start_ = np.concatenate(
+            [[0], np.cumsum(np.bincount(all_cols, minlength=n_cols))]
+        ).astype(np.int32)
+        lp.a_matrix_.index_ = all_rows[order].astype(np.int32)
+        lp.a_matrix_.value_ = all_vals[order]
+        if n_cols > lay.n:
+            kinds = [highspy.HighsVarType.kContinuous] * lay.n + [highspy.HighsVarType.kInteger] * (
+                n_cols - lay.n
+            )
+            lp.integrality_ = kinds
+        h = highspy.Highs()  # type: ignore[no-untyped-call]
+        h.setOptionValue("output_flag", False)
+        h.setOptionValue("threads", 1)
+        h.setOptionValue("primal_feasibility_tolerance", 1e-9)
+        h.setOptionValue("mip_rel_gap", 1e-6)
+        left = deadline_s - (time.perf_counter() - started)
+        if left <= 0:
+            raise PlanError(f"planner: the deadline of {deadline_s:g} s passed before the solve")
+        h.setOptionValue("time_limit", float(left))
+        if h.passModel(lp) != highspy.HighsStatus.kOk:
+            raise PlanError("planner: HiGHS refused the model")
+        h.run()
+        status = h.getModelStatus()
+        if status == highspy.HighsModelStatus.kTimeLimit:
+            raise PlanError(f"planner: the deadline of {deadline_s:g} s passed during the solve")
+        if status != highspy.HighsModelStatus.kOptimal:
+            raise PlanError(f"planner: no optimal plan (HiGHS: {h.modelStatusToString(status)})")
+        if time.perf_counter() - started > deadline_s:
+            raise PlanError(f"planner: the deadline of {deadline_s:g} s passed during the solve")
+        return np.asarray(h.getSolution().col_value, dtype=np.float64)[: lay.n]
+
+    def _flows(self, x: FloatArray) -> dict[str, FloatArray]:
+        lay, t, b = self.lay, self.lay.t, self.lay.block
+        charge_seg = x[lay.charge : lay.discharge].reshape(t, lay.kc) * 1000.0
+        discharge_seg = x[lay.discharge : b(0)].reshape(t, lay.kd) * 1000.0
+        return {
+            "charge_seg": charge_seg,
+            "discharge_seg": discharge_seg,
+            "charge": charge_seg.sum(axis=1),
+            "discharge": discharge_seg.sum(axis=1),
+            "import_in": x[b(0) : b(1)] * 1000.0,
+            "import_over": x[b(1) : b(2)] * 1000.0,
+            "export_in": x[b(2) : b(3)] * 1000.0,
+            "export_over": x[b(3) : b(4)] * 1000.0,
+            "curtail": x[b(4) : b(5)] * 1000.0,
+            "soc": x[b(5) : b(6)],
+            "below": x[b(6) : b(7)],
+            "above": x[b(7) : b(8)],
+        }
+
+    def inexact_steps(self, x: FloatArray) -> set[int]:
+        """Steps whose flows no battery can follow: charge and discharge (or import and export) at once, or
+        a segment used before the one before it is full."""
+        f, tol = self._flows(x), FLOW_TOLERANCE_W
+        both = (f["charge"] > tol) & (f["discharge"] > tol)
+        both |= (f["import_in"] + f["import_over"] > tol) & (f["export_in"] + f["export_over"] > tol)
+        for seg, width in ((f["charge_seg"], self.cs.width_w), (f["discharge_seg"], self.ds.width_w)):
+            if seg.shape[1] > 1:
+                both |= ((seg[:, :-1] < width[None, :-1] - tol) & (seg[:, 1:] > tol)).any(axis=1)
+        return set(np.flatnonzero(both).tolist())
+
+    def plan(self, x: FloatArray, solve_time_s: float, binary_steps: int) -> Plan:
+        q, f = self.inputs, self._flows(x)
+        dt_h = q.step_s / 3600.0
+        imp = f["import_in"] + f["import_over"]
+        exp_ = f["export_in"] + f["export_over"]
+        cost = (q.import_price * imp - q.export_price * exp_) * dt_h / 1000.0
+        outside = f["below"] + f["above"]
+        warnings = []
+        if f["import_over"].max() > FLOW_TOLERANCE_W:
+            i = int(np.argmax(f["import_over"]))
+            warnings.append(
+                f"the import cap of {q.import_cap_w:g} W cannot be held: up to {f['import_over'][i]:.0f} W "
+                f"over it in {int((f['import_over'] > FLOW_TOLERANCE_W).sum())} steps"
+            )
+        if f["export_over"].max() > FLOW_TOLERANCE_W:
+            warnings.append(f"the export cap of {q.export_cap_w:g} W cannot be held")
+        if outside.max() > 1e-6:
+            lo, hi = q.window
+            warnings.append(
+                f"the SOC is outside its window {lo:g}..{hi:g} in {int((outside > 1e-6).sum())} steps "
+                f"(by up to {outside.max():.3f})"
+            )
+        status = "optimal" if binary_steps == 0 else f"optimal, {binary_steps} steps with binaries"
+        objective = float(self.cost @ x)
+
+        def ro(a: FloatArray) -> FloatArray:
+            out = np.array(a, dtype=np.float64)
+            out.setflags(write=False)
+            return out
+
+        return Plan(
+            t_utc=q.t_utc,
+            step_s=q.step_s,
+            soc_start=q.soc_now,
+            charge_w=ro(f["charge"]),
+            discharge_w=ro(f["discharge"]),
+            import_w=ro(imp),
+            export_w=ro(exp_),
+            curtail_w=ro(f["curtail"]),
+            soc=ro(f["soc"]),
+            cost_eur=ro(cost),
+            import_over_cap_w=ro(f["import_over"]),
+            export_over_cap_w=ro(f["export_over"]),
+            soc_outside_window=ro(outside),
+            objective_eur=objective,
+            terminal_value_eur=float(f["soc"][-1] * self.terminal_eur_per_soc),
+            solve_time_s=solve_time_s,
+            status=status,
+            binary_steps=binary_steps,
+            warnings=tuple(warnings),
+        )
+
+
+__all__ = ["STEP_S", "Plan", "PlanError", "PlanInputs", "solve"]
