@@ -24,14 +24,19 @@ STEP_S: Final = 900.0
 MAX_STEPS: Final = 7 * 96  # a week of 15-min steps
 MAX_PRICE_EUR_PER_KWH: Final = 10.0  # a larger |price| is a unit slip (EUR/MWh, cents)
 MAX_POWER_W: Final = 1e8
-CAP_PENALTY_EUR_PER_KWH: Final = 10.0
-"""Cost of grid energy beyond an import or export cap: far above any tariff, so a cap is exceeded only
-when nothing else can hold it (a load above the import cap with an empty battery)."""
-SOC_PENALTY_EUR: Final = 100.0
-"""Cost per unit of SOC outside the window, per step: a plan that starts outside returns at once."""
+CAP_PENALTY_EUR_PER_KWH: Final = 1000.0
+"""Cost of grid energy beyond an import or export cap [EUR/kWh]. The order of what the plan gives up
+first: the economics, then the ramp reserve (`SOC_PENALTY_EUR`), then a cap: a cap is exceeded only when
+nothing can hold it (a load above the import cap with the battery at soc_min)."""
+SOC_PENALTY_EUR: Final = 50.0
+"""Cost per unit of SOC outside the window less the reserve, per step [EUR]: 0.5 EUR per step 1 % outside,
+more than the 0.78 kWh of 1 % can earn at any tariff, so the reserve is never spent for money; a plan that
+starts outside returns at once, unless only a cap's excess would bring it back."""
 TIE_EUR_PER_KWH: Final = 1e-4
-"""A tiny cost on grid import + export, and twice that on curtailment: among equal plans, the one that
-exchanges less and curtails last."""
+"""Tie-breaks, tiny costs per kWh: 1x on grid import and export, 2x on curtailment, 3x on battery charge
+and discharge. Among equal plans: the one that exchanges less, then curtails, and never one that burns
+surplus PV in the battery's losses (charging and discharging at once, or a segment out of order), which
+would cost more than curtailing it (docs/planner.md)."""
 FLOW_TOLERANCE_W: Final = 1.0
 """Two flows of one step both above this [W] are simultaneous (charge and discharge, import and export)."""
 
@@ -264,9 +269,9 @@ class _Problem:
         cost = np.zeros(lay.n)
         upper[lay.charge : lay.discharge] = np.tile(self.cs.width_w / 1000.0, t)
         upper[lay.discharge : lay.block(0)] = np.tile(self.ds.width_w / 1000.0, t)
-        cost[lay.charge : lay.block(0)] = q.throughput_eur_per_kwh * dt_h
         imp, exp_ = q.import_price * dt_h, q.export_price * dt_h
         tie = TIE_EUR_PER_KWH * dt_h
+        cost[lay.charge : lay.block(0)] = q.throughput_eur_per_kwh * dt_h + 3 * tie
         cap_penalty = CAP_PENALTY_EUR_PER_KWH * dt_h
         b = lay.block
         if q.import_cap_w is not None:
@@ -283,7 +288,10 @@ class _Problem:
         cost[b(3) : b(4)] = -exp_ + tie + cap_penalty
         upper[b(4) : b(5)] = q.pv_w / 1000.0
         cost[b(4) : b(5)] = 2 * tie
-        upper[b(5) : b(6)] = 1.0  # SOC: physics bounds; the window is soft (rows below)
+        # SOC: the battery's window is hard (widened to hold a SOC that starts outside it); the window less
+        # the ramp reserve is soft (rows below), so the plan leaves the reserve alone unless it must
+        lower[b(5) : b(6)] = min(q.soc_min, q.soc_now)
+        upper[b(5) : b(6)] = max(q.soc_max, q.soc_now)
         cost[b(6) : b(8)] = SOC_PENALTY_EUR
         # the energy left at the end, valued at the mean import price over the horizon (docs/planner.md)
         self.terminal_eur_per_soc = (
@@ -340,7 +348,7 @@ class _Problem:
         return np.flatnonzero((q.export_price > q.import_price) | (q.import_price < 0)).tolist()
 
     def run(self, binary_steps: list[int], started: float, deadline_s: float) -> FloatArray:
-        """Solve, with exclusivity and segment-order binaries at `binary_steps`; the column values."""
+        """Solve, with exclusivity binaries at `binary_steps`; the column values."""
         lay, inf = self.lay, highspy.kHighsInf
         rows, cols, vals = [self.rows], [self.cols], [self.vals]
         lower, upper, cost = [self.lower], [self.upper], [self.cost]
@@ -352,8 +360,7 @@ class _Problem:
             z0 = n_cols
             charge_max = self.cs.power_max_w / 1000.0
             discharge_max = self.ds.power_max_w / 1000.0
-            # z: 1 charging, 0 discharging (and importing vs exporting: y)
-            zc, zg = z0, z0 + 1
+            zc, zg = z0, z0 + 1  # 1: charging (0: discharging); 1: importing (0: exporting)
             n_new = 2
             added.append(([*((int(c), 1.0) for c in self.seg_c[t]), (zc, -charge_max)], -inf, 0.0))
             added.append(
@@ -364,14 +371,6 @@ class _Problem:
             b = lay.block
             added.append(([(b(0) + t, 1.0), (b(1) + t, 1.0), (zg, -big_import)], -inf, 0.0))
             added.append(([(b(2) + t, 1.0), (b(3) + t, 1.0), (zg, big_export)], -inf, big_export))
-            # segment order: segment k+1 only once segment k is full (y_k = 1)
-            for segs, widths in ((self.seg_c[t], self.cs.width_w), (self.seg_d[t], self.ds.width_w)):
-                for k in range(len(segs) - 1):
-                    y = z0 + n_new
-                    n_new += 1
-                    w_k, w_next = widths[k] / 1000.0, widths[k + 1] / 1000.0
-                    added.append(([(int(segs[k]), 1.0), (y, -w_k)], 0.0, inf))
-                    added.append(([(int(segs[k + 1]), 1.0), (y, -w_next)], -inf, 0.0))
             for entries, lo, hi in added:
                 for c, v in entries:
                     rows.append(np.array([n_rows]))
@@ -447,15 +446,20 @@ class _Problem:
         }
 
     def inexact_steps(self, x: FloatArray) -> set[int]:
-        """Steps whose flows no battery can follow: charge and discharge (or import and export) at once, or
-        a segment used before the one before it is full."""
+        """Steps whose flows no inverter or meter can follow: charge and discharge, or import and export,
+        at once."""
         f, tol = self._flows(x), FLOW_TOLERANCE_W
         both = (f["charge"] > tol) & (f["discharge"] > tol)
         both |= (f["import_in"] + f["import_over"] > tol) & (f["export_in"] + f["export_over"] > tol)
-        for seg, width in ((f["charge_seg"], self.cs.width_w), (f["discharge_seg"], self.ds.width_w)):
-            if seg.shape[1] > 1:
-                both |= ((seg[:, :-1] < width[None, :-1] - tol) & (seg[:, 1:] > tol)).any(axis=1)
         return set(np.flatnonzero(both).tolist())
+
+    def segments_in_order(self, x: FloatArray) -> bool:
+        """Whether every step fills its segments in order (the SOC gain is the curve's)."""
+        f, tol = self._flows(x), FLOW_TOLERANCE_W
+        for seg, width in ((f["charge_seg"], self.cs.width_w), (f["discharge_seg"], self.ds.width_w)):
+            if seg.shape[1] > 1 and ((seg[:, :-1] < width[None, :-1] - tol) & (seg[:, 1:] > tol)).any():
+                return False
+        return True
 
     def plan(self, x: FloatArray, solve_time_s: float, binary_steps: int) -> Plan:
         q, f = self.inputs, self._flows(x)
@@ -478,6 +482,11 @@ class _Problem:
             warnings.append(
                 f"the SOC is outside its window {lo:g}..{hi:g} in {int((outside > 1e-6).sum())} steps "
                 f"(by up to {outside.max():.3f})"
+            )
+        if not self.segments_in_order(x):  # only where wasting energy pays: a negative import price
+            warnings.append(
+                "the plan burns paid-for energy in the battery's losses beyond its curve: the battery will "
+                "reach a higher SOC than planned"
             )
         status = "optimal" if binary_steps == 0 else f"optimal, {binary_steps} steps with binaries"
         objective = float(self.cost @ x)
