@@ -224,7 +224,7 @@ def test_negative_import_prices_do_not_buy_charge_and_discharge_at_once() -> Non
     assert np.abs(residual_w(q, p)).max() < 1e-6
     assert (np.minimum(p.charge_w, p.discharge_w) <= 1.0).all()
     assert (np.minimum(p.import_w, p.export_w) <= 1.0).all()
-    assert p.binary_steps > 0 and "binaries" in p.status
+    assert p.discharge_w[imp < 0].max() < 1e-9  # a rule: paid to import, it does not discharge
     assert p.charge_w[imp < 0].max() > 1000.0  # it does take the paid energy
     # where it would pay to burn energy beyond the curve, the planned SOC is below what the powers give:
     # on the safe side for the loop that follows it (docs/planner.md)

@@ -37,6 +37,14 @@ TIE_EUR_PER_KWH: Final = 1e-4
 and discharge. Among equal plans: the one that exchanges less, then curtails, and never one that burns
 surplus PV in the battery's losses (charging and discharging at once, or a segment out of order), which
 would cost more than curtailing it (docs/planner.md)."""
+HIGHS_OPTIONS: Final[dict[str, bool | int | float | str]] = {
+    "output_flag": False,
+    "threads": 1,  # the daemon's 2 s loop keeps the other core
+    "primal_feasibility_tolerance": 1e-9,  # the balance holds to 1e-6 W
+    "mip_rel_gap": 1e-5,  # only where binaries are added (docs/planner.md)
+    "simplex_strategy": 4,  # primal simplex: measured fastest on these LPs (benchmarks/planner_solve.py)
+}
+LP_ONLY_OPTIONS: Final[dict[str, bool | int | float | str]] = {"presolve": "off"}  # faster without binaries
 FLOW_TOLERANCE_W: Final = 1.0
 """Two flows of one step both above this [W] are simultaneous (charge and discharge, import and export)."""
 
@@ -235,16 +243,17 @@ def solve(inputs: PlanInputs, deadline_s: float) -> Plan:
     if isinstance(deadline_s, bool) or not isinstance(deadline_s, int | float) or not deadline_s > 0:
         raise PlanError(f"planner: the deadline must be a number of seconds > 0, got {deadline_s!r}")
     problem = _Problem(inputs)
-    binary: set[int] = set(problem.needs_binaries())
+    battery, grid = problem.needs_binaries()
     for _ in range(3):
-        x = problem.run(sorted(binary), started, deadline_s)
-        offending = problem.inexact_steps(x) - binary
-        if not offending:
+        x = problem.run(battery, grid, started, deadline_s)
+        both_battery, both_grid = problem.inexact_steps(x)
+        if both_battery <= battery and both_grid <= grid:
             break
-        binary |= offending  # the LP used a relaxation no battery can follow: those steps get binaries
+        battery, grid = battery | both_battery, grid | both_grid  # flows no inverter or meter can follow
     else:
-        binary = set(range(inputs.steps))
-        x = problem.run(sorted(binary), started, deadline_s)
+        battery = grid = set(range(inputs.steps))
+        x = problem.run(battery, grid, started, deadline_s)
+    binary = battery | grid
     return problem.plan(x, time.perf_counter() - started, len(binary))
 
 
@@ -269,6 +278,10 @@ class _Problem:
         cost = np.zeros(lay.n)
         upper[lay.charge : lay.discharge] = np.tile(self.cs.width_w / 1000.0, t)
         upper[lay.discharge : lay.block(0)] = np.tile(self.ds.width_w / 1000.0, t)
+        # paid to import: the battery does not discharge (that would displace paid-for import), so it cannot
+        # burn energy by charging and discharging at once either (docs/planner.md)
+        paid = np.flatnonzero(q.import_price < 0)
+        upper[(lay.discharge + paid[:, None] * kd + np.arange(kd)[None, :]).ravel()] = 0.0
         imp, exp_ = q.import_price * dt_h, q.export_price * dt_h
         tie = TIE_EUR_PER_KWH * dt_h
         cost[lay.charge : lay.block(0)] = q.throughput_eur_per_kwh * dt_h + 3 * tie
@@ -340,58 +353,57 @@ class _Problem:
         self.row_lo, self.row_hi = row_lo, row_hi
         self.seg_c, self.seg_d = seg_c, seg_d
 
-    def needs_binaries(self) -> list[int]:
-        """Steps where the LP could gain by flows no inverter and meter give (docs/planner.md): exporting
-        pays more than importing costs, or importing pays (a negative price) so wasting energy in the
-        battery's losses would."""
+    def needs_binaries(self) -> tuple[set[int], set[int]]:
+        """(battery, grid): the steps where the LP could gain by flows no inverter or meter gives: exporting
+        pays more than importing costs (docs/planner.md); none for the battery (see the bounds)."""
         q = self.inputs
-        return np.flatnonzero((q.export_price > q.import_price) | (q.import_price < 0)).tolist()
+        return set(), set(np.flatnonzero(q.export_price > q.import_price).tolist())
 
-    def run(self, binary_steps: list[int], started: float, deadline_s: float) -> FloatArray:
-        """Solve, with exclusivity binaries at `binary_steps`; the column values."""
-        lay, inf = self.lay, highspy.kHighsInf
+    def run(self, battery: set[int], grid: set[int], started: float, deadline_s: float) -> FloatArray:
+        """Solve, with an exclusivity binary at each step of `battery` (charge or discharge) and of `grid`
+        (import or export); the column values."""
+        lay, inf, b = self.lay, highspy.kHighsInf, self.lay.block
         rows, cols, vals = [self.rows], [self.cols], [self.vals]
-        lower, upper, cost = [self.lower], [self.upper], [self.cost]
         row_lo, row_hi = [self.row_lo], [self.row_hi]
         n_rows, n_cols = self.row_lo.size, lay.n
         q = self.inputs
-        for t in binary_steps:
-            added: list[tuple[list[tuple[int, float]], float, float]] = []
-            z0 = n_cols
-            charge_max = self.cs.power_max_w / 1000.0
-            discharge_max = self.ds.power_max_w / 1000.0
-            zc, zg = z0, z0 + 1  # 1: charging (0: discharging); 1: importing (0: exporting)
-            n_new = 2
-            added.append(([*((int(c), 1.0) for c in self.seg_c[t]), (zc, -charge_max)], -inf, 0.0))
+        charge_max = self.cs.power_max_w / 1000.0
+        discharge_max = self.ds.power_max_w / 1000.0
+        added: list[tuple[list[int], list[float], float, float]] = []
+        for t in sorted(battery):  # z = 1: may charge; z = 0: may discharge
+            z = n_cols
+            n_cols += 1
+            added.append(([*self.seg_c[t].tolist(), z], [1.0] * lay.kc + [-charge_max], -inf, 0.0))
             added.append(
-                ([*((int(c), 1.0) for c in self.seg_d[t]), (zc, discharge_max)], -inf, discharge_max)
+                ([*self.seg_d[t].tolist(), z], [1.0] * lay.kd + [discharge_max], -inf, discharge_max)
             )
-            big_import = max(self.net_kw[t], 0.0) + q.standby_w / 1000.0 + charge_max + 1.0
+        for t in sorted(grid):  # z = 1: may import; z = 0: may export
+            z = n_cols
+            n_cols += 1
+            big_import = max(self.net_kw[t], 0.0) + charge_max + 1.0
             big_export = q.pv_w[t] / 1000.0 + discharge_max + 1.0
-            b = lay.block
-            added.append(([(b(0) + t, 1.0), (b(1) + t, 1.0), (zg, -big_import)], -inf, 0.0))
-            added.append(([(b(2) + t, 1.0), (b(3) + t, 1.0), (zg, big_export)], -inf, big_export))
-            for entries, lo, hi in added:
-                for c, v in entries:
-                    rows.append(np.array([n_rows]))
-                    cols.append(np.array([c]))
-                    vals.append(np.array([v]))
-                row_lo.append(np.array([lo]))
-                row_hi.append(np.array([hi]))
-                n_rows += 1
-            lower.append(np.zeros(n_new))
-            upper.append(np.ones(n_new))
-            cost.append(np.zeros(n_new))
-            n_cols += n_new
+            added.append(([b(0) + t, b(1) + t, z], [1.0, 1.0, -big_import], -inf, 0.0))
+            added.append(([b(2) + t, b(3) + t, z], [1.0, 1.0, big_export], -inf, big_export))
+        for c, v, lo, hi in added:
+            rows.append(np.full(len(c), n_rows))
+            cols.append(np.array(c))
+            vals.append(np.array(v))
+            row_lo.append(np.array([lo]))
+            row_hi.append(np.array([hi]))
+            n_rows += 1
+        n_int = n_cols - lay.n
+        lower = np.concatenate([self.lower, np.zeros(n_int)])
+        upper = np.concatenate([self.upper, np.ones(n_int)])
+        cost = np.concatenate([self.cost, np.zeros(n_int)])
         all_rows, all_cols = np.concatenate(rows), np.concatenate(cols)
         all_vals = np.concatenate(vals)
         order = np.lexsort((all_rows, all_cols))
         lp = highspy.HighsLp()
         lp.num_col_ = n_cols
         lp.num_row_ = n_rows
-        lp.col_cost_ = np.concatenate(cost)
-        lp.col_lower_ = np.concatenate(lower)
-        lp.col_upper_ = np.concatenate(upper)
+        lp.col_cost_ = cost
+        lp.col_lower_ = lower
+        lp.col_upper_ = upper
         lp.row_lower_ = np.concatenate(row_lo)
         lp.row_upper_ = np.concatenate(row_hi)
         lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
@@ -406,10 +418,8 @@ class _Problem:
             )
             lp.integrality_ = kinds
         h = highspy.Highs()  # type: ignore[no-untyped-call]
-        h.setOptionValue("output_flag", False)
-        h.setOptionValue("threads", 1)
-        h.setOptionValue("primal_feasibility_tolerance", 1e-9)
-        h.setOptionValue("mip_rel_gap", 1e-6)
+        for option, value in (HIGHS_OPTIONS | (LP_ONLY_OPTIONS if n_int == 0 else {})).items():
+            h.setOptionValue(option, value)
         left = deadline_s - (time.perf_counter() - started)
         if left <= 0:
             raise PlanError(f"planner: the deadline of {deadline_s:g} s passed before the solve")
@@ -445,13 +455,13 @@ class _Problem:
             "above": x[b(7) : b(8)],
         }
 
-    def inexact_steps(self, x: FloatArray) -> set[int]:
-        """Steps whose flows no inverter or meter can follow: charge and discharge, or import and export,
-        at once."""
+    def inexact_steps(self, x: FloatArray) -> tuple[set[int], set[int]]:
+        """(battery, grid): the steps whose flows no inverter (charge and discharge at once) or meter (import
+        and export at once) can follow."""
         f, tol = self._flows(x), FLOW_TOLERANCE_W
-        both = (f["charge"] > tol) & (f["discharge"] > tol)
-        both |= (f["import_in"] + f["import_over"] > tol) & (f["export_in"] + f["export_over"] > tol)
-        return set(np.flatnonzero(both).tolist())
+        battery = (f["charge"] > tol) & (f["discharge"] > tol)
+        grid = (f["import_in"] + f["import_over"] > tol) & (f["export_in"] + f["export_over"] > tol)
+        return set(np.flatnonzero(battery).tolist()), set(np.flatnonzero(grid).tolist())
 
     def segments_in_order(self, x: FloatArray) -> bool:
         """Whether every step fills its segments in order (the SOC gain is the curve's)."""
