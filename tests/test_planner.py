@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import json
 import zoneinfo
 from pathlib import Path
 from typing import Any
@@ -359,3 +360,11 @@ def test_plan_soc_target_interpolates_within_steps() -> None:
     mid = p.soc_target(q.t_utc[1] + 450.0)
     assert mid == pytest.approx((p.soc[0] + p.soc[1]) / 2)
     assert p.soc_target(q.t_utc[-1] + 1e6) == pytest.approx(p.soc[-1])
+    assert [p.step_at(q.t_utc[0] + dt_s) for dt_s in (-1.0, 0.0, 899.9, 900.0, 3599.0, 3600.0)] == [
+        None, 0, 0, 1, 3, None,
+    ]  # fmt: skip
+    assert p.step_at(float("nan")) is None
+    table = p.table()
+    assert (
+        json.loads(json.dumps(table)) == table and table["soc"] == p.soc.tolist() and len(table["t_utc"]) == 4
+    )

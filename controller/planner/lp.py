@@ -198,6 +198,16 @@ class Plan:
         """The charge power drawn from the grid per step [W]: the part of the charge the PV does not cover."""
         return np.minimum(self.charge_w, self.import_w)
 
+    def step_at(self, t_utc: float) -> int | None:
+        """The index of the step that holds an instant [s UTC]; None before or after the plan."""
+        i = int(np.floor((t_utc - float(self.t_utc[0])) / self.step_s)) if np.isfinite(t_utc) else -1
+        return i if 0 <= i < self.t_utc.size else None
+
+    def table(self) -> dict[str, list[float]]:
+        """The plan as columns of plain numbers (JSON-ready: status, the live page, the report)."""
+        columns = ("t_utc", "charge_w", "discharge_w", "import_w", "export_w", "curtail_w", "soc", "cost_eur")
+        return {name: [float(v) for v in getattr(self, name)] for name in columns}
+
     def soc_target(self, t_utc: float) -> float:
         """The plan's SOC at an instant [0..1]: linear within a step, held past the ends."""
         x = np.concatenate([self.t_utc[:1], self.t_utc + self.step_s])
