@@ -6,16 +6,18 @@ p99 < 200 ms.
 
 Random realistic instances on the reference battery: a winter or summer day's PV (0-6.7 kW peak, a random
 cloudiness per day), a household-and-office load (base, morning and evening peaks, noise), the ERSE
-bi-horário or tri-horário daily prices or a random price per hour (some below zero), a random SOC, caps on
-half of them. Each solve is timed with time.perf_counter from `solve` called to the `Plan` returned (the
-build of the LP's matrices included), on one thread (HiGHS `threads=1`). Prints one JSON line:
+bi-horário or tri-horário daily prices or a random price per hour (some below zero; export at a share of
+it, or for half of them a fixed feed-in price), a random SOC, caps on half of them. Each solve is timed
+with time.perf_counter from `solve` called to the `Plan` returned (the build of the LP's matrices
+included), on one thread (HiGHS `threads=1`). Prints one JSON line:
 
 {"bench": "planner_solve", "steps": 192, "instances": 300, "p50_ms": ..., "p99_ms": ..., "max_ms": ...,
  "mean_ms": ..., "goal_p99_ms": 200, "lp_only": {"instances": ..., "p50_ms": ..., "p99_ms": ...},
  "with_binaries": {...}}
 
-"with_binaries": the instances with a step whose export price is above its import price (here: a negative
-import price with export at 0), where the planner adds a binary per such step (docs/planner.md).
+"with_binaries": the instances with a step whose export price is positive and above its import price (here:
+a fixed feed-in price above a dynamic import price), where the planner adds a binary per such step
+(docs/planner.md).
 """
 
 from __future__ import annotations
@@ -51,9 +53,13 @@ def instance(rng: np.random.Generator) -> PlanInputs:
     else:  # dynamic: a random price per hour, some negative
         imp = np.repeat(rng.normal(0.14, 0.06, STEPS // 4), 4)
     capped = rng.random() < 0.5
+    if kind == 2 and rng.random() < 0.5:  # a fixed feed-in price: above the dynamic import price at times
+        export = np.full(STEPS, rng.uniform(0.03, 0.08))
+    else:
+        export = np.clip(imp, 0, None) * rng.uniform(0.0, 0.5)
     return PlanInputs(
         t_utc=t, load_w=load, pv_w=pv, import_price=imp,
-        export_price=np.clip(imp, 0, None) * rng.uniform(0.0, 0.5), soc_now=float(rng.uniform(0.25, 0.65)),
+        export_price=export, soc_now=float(rng.uniform(0.25, 0.65)),
         capacity_wh=66_500.0, capacity_soc_span=0.85, soc_min=0.20, soc_max=0.70, soc_reserve=0.05,
         charge_power_max_w=5000.0, discharge_power_max_w=5000.0, standby_w=30.0, curve=REFERENCE_SITE_CURVE,
         import_cap_w=float(rng.uniform(3000, 8000)) if capped else None,

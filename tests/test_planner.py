@@ -226,6 +226,9 @@ def test_negative_import_prices_do_not_buy_charge_and_discharge_at_once() -> Non
     assert (np.minimum(p.charge_w, p.discharge_w) <= 1.0).all()
     assert (np.minimum(p.import_w, p.export_w) <= 1.0).all()
     assert p.discharge_w[imp < 0].max() < 1e-9  # a rule: paid to import, it does not discharge
+    # and with export unpaid, a surplus is curtailed, not exported: no binaries needed
+    assert p.export_w[imp < 0].max() < 1e-9 and p.binary_steps == 0
+    assert (p.curtail_w[imp < 0] > 100.0).any()
     assert p.charge_w[imp < 0].max() > 1000.0  # it does take the paid energy
     # where it would pay to burn energy beyond the curve, the planned SOC is below what the powers give:
     # on the safe side for the loop that follows it (docs/planner.md)

@@ -41,10 +41,11 @@ HIGHS_OPTIONS: Final[dict[str, bool | int | float | str]] = {
     "output_flag": False,
     "threads": 1,  # the daemon's 2 s loop keeps the other core
     "primal_feasibility_tolerance": 1e-9,  # the balance holds to 1e-6 W
-    "mip_rel_gap": 1e-5,  # only where binaries are added (docs/planner.md)
-    "simplex_strategy": 4,  # primal simplex: measured fastest on these LPs (benchmarks/planner_solve.py)
+    "simplex_strategy": 4,  # primal simplex, and no presolve: measured fastest on these problems
+    "presolve": "off",  # (benchmarks/planner_solve.py)
+    "mip_rel_gap": 1e-4,  # only where binaries are added (docs/planner.md)
+    "mip_abs_gap": 1e-3,  # [EUR]: a tenth of a cent over the horizon
 }
-LP_ONLY_OPTIONS: Final[dict[str, bool | int | float | str]] = {"presolve": "off"}  # faster without binaries
 FLOW_TOLERANCE_W: Final = 1.0
 """Two flows of one step both above this [W] are simultaneous (charge and discharge, import and export)."""
 
@@ -305,6 +306,11 @@ class _Problem:
             upper[b(2) : b(3)] = q.export_cap_w / 1000.0
         else:
             upper[b(3) : b(4)] = 0.0
+        # paid to import and not paid to export: the surplus (PV alone: the battery does not discharge) is
+        # curtailed rather than exported, at no loss; no import-or-export binary is needed there
+        self.no_export = (q.import_price < 0) & (q.export_price <= 0)
+        for i in (2, 3):
+            upper[b(i) + np.flatnonzero(self.no_export)] = 0.0
         cost[b(0) : b(1)] = imp + tie
         cost[b(1) : b(2)] = imp + tie + cap_penalty
         cost[b(2) : b(3)] = -exp_ + tie
@@ -365,9 +371,10 @@ class _Problem:
 
     def needs_binaries(self) -> tuple[set[int], set[int]]:
         """(battery, grid): the steps where the LP could gain by flows no inverter or meter gives: exporting
-        pays more than importing costs (docs/planner.md); none for the battery (see the bounds)."""
+        pays more than importing costs, and does pay (docs/planner.md); none for the battery (see the
+        bounds)."""
         q = self.inputs
-        return set(), set(np.flatnonzero(q.export_price > q.import_price).tolist())
+        return set(), set(np.flatnonzero((q.export_price > q.import_price) & ~self.no_export).tolist())
 
     def run(self, battery: set[int], grid: set[int], started: float, deadline_s: float) -> FloatArray:
         """Solve, with an exclusivity binary at each step of `battery` (charge or discharge) and of `grid`
@@ -428,7 +435,7 @@ class _Problem:
             )
             lp.integrality_ = kinds
         h = highspy.Highs()  # type: ignore[no-untyped-call]
-        for option, value in (HIGHS_OPTIONS | (LP_ONLY_OPTIONS if n_int == 0 else {})).items():
+        for option, value in HIGHS_OPTIONS.items():
             h.setOptionValue(option, value)
         left = deadline_s - (time.perf_counter() - started)
         if left <= 0:
