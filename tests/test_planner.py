@@ -294,6 +294,23 @@ def test_the_lp_optimum_is_the_dynamic_programme_s(seed: int) -> None:
     assert abs(p.objective_eur) > 0.05  # the instance is not trivial
 
 
+def test_the_milp_optimum_with_export_above_import_is_the_dynamic_programme_s() -> None:
+    # a feed-in price above the import price at some steps: the meter's netting needs binaries there
+    imp = np.array([0.04, 0.03, 0.25, 0.30, 0.05, 0.20])
+    q = make(
+        6, capacity_wh=3000.0, soc_now=0.45, import_price=imp, export_price=np.full(6, 0.06),
+        load_w=np.array([800.0, 1200.0, 2500.0, 3000.0, 600.0, 1500.0]),
+        pv_w=np.array([0.0, 4000.0, 5000.0, 1500.0, 3000.0, 0.0]), throughput_eur_per_kwh=0.004,
+    )  # fmt: skip
+    p = solve(q, DEADLINE_S)
+    check_physics(q, p)
+    assert p.binary_steps == 3
+    lo, hi = q.window
+    best = dp_optimum(q, np.round(np.arange(lo, hi + 1e-9, 0.00025), 10))
+    assert p.objective_eur <= best + 1e-3  # the MILP stops within mip_abs_gap (0.001 EUR) of its bound
+    assert best - p.objective_eur < 2e-3
+
+
 # -- errors
 
 
