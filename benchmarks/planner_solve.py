@@ -13,11 +13,14 @@ included), on one thread (HiGHS `threads=1`). Prints one JSON line:
 
 {"bench": "planner_solve", "steps": 192, "instances": 300, "p50_ms": ..., "p99_ms": ..., "max_ms": ...,
  "mean_ms": ..., "goal_p99_ms": 200, "lp_only": {"instances": ..., "p50_ms": ..., "p99_ms": ...},
- "with_binaries": {...}}
+ "with_binaries": {...}, "with_binaries_at_200ms_deadline": {"plans": ..., "errors": ...,
+ "not_proven_optimal": ..., "worst_loss_eur": ...}}
 
 "with_binaries": the instances with a step whose export price is positive and above its import price (here:
 a fixed feed-in price above a dynamic import price), where the planner adds a binary per such step
-(docs/planner.md).
+(docs/planner.md); "with_binaries_at_200ms_deadline": the same instances solved again with a 200 ms
+deadline (the best plan found in time): plans, PlanErrors, plans not proven optimal, and the worst
+objective lost against the optimum [EUR over the 48 h].
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import time
 
 import numpy as np
 
-from controller.planner import REFERENCE_SITE_CURVE, PlanInputs, solve
+from controller.planner import REFERENCE_SITE_CURVE, PlanError, PlanInputs, solve
 
 STEPS = 192
 
@@ -75,13 +78,23 @@ def main() -> None:
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
     solve(instance(rng), 10.0)  # warm-up: imports, first allocation
-    times, binaries = [], []
+    times, binaries, short = [], [], {"plans": 0, "errors": 0, "not_proven_optimal": 0, "worst_loss_eur": 0.0}
     for _ in range(args.instances):
         q = instance(rng)
         start = time.perf_counter()
         plan = solve(q, 10.0)
         times.append(time.perf_counter() - start)
         binaries.append(plan.binary_steps > 0)
+        if plan.binary_steps:  # the same under the goal's 200 ms as a deadline: the best plan found in time
+            try:
+                quick = solve(q, 0.2)
+            except PlanError:
+                short["errors"] += 1
+                continue
+            short["plans"] += 1
+            short["not_proven_optimal"] += quick.status.startswith("feasible")
+            loss = round(quick.objective_eur - plan.objective_eur, 4)
+            short["worst_loss_eur"] = max(short["worst_loss_eur"], loss)
     ms, mip = np.array(times) * 1000.0, np.array(binaries)
 
     def pct(a: np.ndarray, q: float) -> float | None:
@@ -94,7 +107,7 @@ def main() -> None:
         "bench": "planner_solve", "steps": STEPS, "instances": args.instances,
         "p50_ms": pct(ms, 50), "p99_ms": pct(ms, 99), "max_ms": round(float(ms.max()), 2),
         "mean_ms": round(float(ms.mean()), 2), "goal_p99_ms": 200,
-        "lp_only": group(~mip), "with_binaries": group(mip),
+        "lp_only": group(~mip), "with_binaries": group(mip), "with_binaries_at_200ms_deadline": short,
     }))  # fmt: skip
 
 

@@ -311,6 +311,22 @@ def test_the_milp_optimum_with_export_above_import_is_the_dynamic_programme_s() 
     assert best - p.objective_eur < 2e-3
 
 
+def test_a_milp_at_its_time_limit_gives_its_best_plan_with_the_gap(monkeypatch: pytest.MonkeyPatch) -> None:
+    # the MILP starts from the LP's plan with export prices cut to import: it always has one to give
+    from controller.planner import lp
+
+    imp = np.repeat(np.random.default_rng(3).normal(0.08, 0.05, 24), 4)
+    q = make(96, import_price=imp, export_price=np.full(96, 0.06), soc_now=0.4)
+    optimal = solve(q, DEADLINE_S)
+    assert optimal.status.startswith("optimal, ") and optimal.binary_steps > 0
+    monkeypatch.setattr(lp, "MILP_SHARE", 1e-9)  # no time at all for the branch and bound
+    p = solve(q, DEADLINE_S)
+    check_physics(q, p)
+    assert p.status.startswith(f"feasible, {optimal.binary_steps} steps with binaries, ")
+    assert p.status.endswith(" (time limit)")
+    assert p.objective_eur >= optimal.objective_eur - 1e-6
+
+
 # -- errors
 
 

@@ -46,6 +46,9 @@ HIGHS_OPTIONS: Final[dict[str, bool | int | float | str]] = {
     "mip_rel_gap": 1e-4,  # only where binaries are added (docs/planner.md)
     "mip_abs_gap": 1e-3,  # [EUR]: a tenth of a cent over the horizon
 }
+MILP_SHARE: Final = 0.8
+"""The share of the time left that a solve with binaries gets; at its end the best plan found is used,
+its gap stated (it always has one: it starts from the plan of the LP with export prices cut to import)."""
 FLOW_TOLERANCE_W: Final = 1.0
 """Two flows of one step both above this [W] are simultaneous (charge and discharge, import and export)."""
 
@@ -368,6 +371,7 @@ class _Problem:
         self.lower, self.upper, self.cost = lower, upper, cost
         self.row_lo, self.row_hi = row_lo, row_hi
         self.seg_c, self.seg_d = seg_c, seg_d
+        self.mip_gap: float | None = None  # set by `run` when a solve with binaries ends at its time limit
 
     def needs_binaries(self) -> tuple[set[int], set[int]]:
         """(battery, grid): the steps where the LP could gain by flows no inverter or meter gives: exporting
@@ -397,7 +401,7 @@ class _Problem:
         for t in sorted(grid):  # z = 1: may import; z = 0: may export
             z = n_cols
             n_cols += 1
-            big_import = max(self.net_kw[t], 0.0) + charge_max + 1.0
+            big_import = (q.load_w[t] + q.standby_w) / 1000.0 + charge_max + 1.0  # PV curtailed at most
             big_export = q.pv_w[t] / 1000.0 + discharge_max + 1.0
             added.append(([b(0) + t, b(1) + t, z], [1.0, 1.0, -big_import], -inf, 0.0))
             added.append(([b(2) + t, b(3) + t, z], [1.0, 1.0, big_export], -inf, big_export))
@@ -437,14 +441,31 @@ class _Problem:
         h = highspy.Highs()  # type: ignore[no-untyped-call]
         for option, value in HIGHS_OPTIONS.items():
             h.setOptionValue(option, value)
+        if h.passModel(lp) != highspy.HighsStatus.kOk:
+            raise PlanError("planner: HiGHS refused the model")
+        if n_int:  # a feasible start: the MILP then always has a plan to give at its time limit
+            left = deadline_s - (time.perf_counter() - started)
+            start = self._start(battery, grid, max(left, 1e-3))
+            if start is not None:
+                sol = highspy.HighsSolution()
+                sol.col_value = start
+                sol.value_valid = True
+                h.setSolution(sol)
         left = deadline_s - (time.perf_counter() - started)
         if left <= 0:
             raise PlanError(f"planner: the deadline of {deadline_s:g} s passed before the solve")
-        h.setOptionValue("time_limit", float(left))
-        if h.passModel(lp) != highspy.HighsStatus.kOk:
-            raise PlanError("planner: HiGHS refused the model")
+        h.setOptionValue("time_limit", float(left) * (MILP_SHARE if n_int else 1.0))
         h.run()
         status = h.getModelStatus()
+        self.mip_gap = None
+        info = h.getInfo()
+        feasible = info.primal_solution_status == int(highspy.SolutionStatus.kSolutionStatusFeasible)
+        if n_int and status == highspy.HighsModelStatus.kTimeLimit and feasible:
+            if time.perf_counter() - started > deadline_s:
+                raise PlanError(f"planner: the deadline of {deadline_s:g} s passed during the solve")
+            # the best plan found in time, and how far from optimal it may be
+            self.mip_gap = float(info.mip_gap)
+            return np.asarray(h.getSolution().col_value, dtype=np.float64)[: lay.n]
         if status == highspy.HighsModelStatus.kTimeLimit:
             raise PlanError(f"planner: the deadline of {deadline_s:g} s passed during the solve")
         if status != highspy.HighsModelStatus.kOptimal:
@@ -452,6 +473,42 @@ class _Problem:
         if time.perf_counter() - started > deadline_s:
             raise PlanError(f"planner: the deadline of {deadline_s:g} s passed during the solve")
         return np.asarray(h.getSolution().col_value, dtype=np.float64)[: lay.n]
+
+    def _start(self, battery: set[int], grid: set[int], left: float) -> FloatArray | None:
+        """A feasible start for the MILP: the LP with each export price cut to its step's import price
+        (convex, so no binaries), and the directions it chose."""
+        q, lay, b = self.inputs, self.lay, self.lay.block
+        cost = self.cost.copy()
+        dt_h = q.step_s / 3600.0
+        tie = TIE_EUR_PER_KWH * dt_h
+        cut = np.minimum(q.export_price, q.import_price) * dt_h
+        cost[b(2) : b(3)] = -cut + tie
+        cost[b(3) : b(4)] = -cut + tie + CAP_PENALTY_EUR_PER_KWH * dt_h
+        order = np.lexsort((self.rows, self.cols))
+        lp = highspy.HighsLp()
+        lp.num_col_, lp.num_row_ = lay.n, self.row_lo.size
+        lp.col_cost_, lp.col_lower_, lp.col_upper_ = cost, self.lower, self.upper
+        lp.row_lower_, lp.row_upper_ = self.row_lo, self.row_hi
+        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+        lp.a_matrix_.start_ = np.concatenate(
+            [[0], np.cumsum(np.bincount(self.cols, minlength=lay.n))]
+        ).astype(np.int32)
+        lp.a_matrix_.index_ = self.rows[order].astype(np.int32)
+        lp.a_matrix_.value_ = self.vals[order]
+        h = highspy.Highs()  # type: ignore[no-untyped-call]
+        for option, value in HIGHS_OPTIONS.items():
+            h.setOptionValue(option, value)
+        h.setOptionValue("time_limit", float(left))
+        h.passModel(lp)
+        h.run()
+        if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+            return None
+        x = np.asarray(h.getSolution().col_value, dtype=np.float64)
+        f = self._flows(x)
+        imp, exp_ = f["import_in"] + f["import_over"], f["export_in"] + f["export_over"]
+        z_battery = [float(f["charge"][t] >= f["discharge"][t]) for t in sorted(battery)]
+        z_grid = [float(imp[t] >= exp_[t]) for t in sorted(grid)]
+        return np.concatenate([x, z_battery, z_grid])
 
     def _flows(self, x: FloatArray) -> dict[str, FloatArray]:
         lay, t, b = self.lay, self.lay.t, self.lay.block
@@ -516,6 +573,9 @@ class _Problem:
                 "reach a higher SOC than planned"
             )
         status = "optimal" if binary_steps == 0 else f"optimal, {binary_steps} steps with binaries"
+        if self.mip_gap is not None:
+            gap = f"within {self.mip_gap:.2%}" if np.isfinite(self.mip_gap) else "its gap not bounded yet"
+            status = f"feasible, {binary_steps} steps with binaries, {gap} (time limit)"
         objective = float(self.cost @ x)
 
         def ro(a: FloatArray) -> FloatArray:
