@@ -30,7 +30,7 @@ first: the economics, then the ramp reserve (`SOC_PENALTY_EUR`), then a cap: a c
 nothing can hold it (a load above the import cap with the battery at soc_min)."""
 SOC_PENALTY_EUR: Final = 50.0
 """Cost per unit of SOC outside the window less the reserve, per step [EUR]: 0.5 EUR per step 1 % outside,
-more than the 0.78 kWh of 1 % can earn at any tariff, so the reserve is never spent for money; a plan that
+more than the 0.78 kWh of 1 % earns below 0.64 EUR/kWh, so the reserve is not spent for money; a plan that
 starts outside returns at once, unless only a cap's excess would bring it back."""
 TIE_EUR_PER_KWH: Final = 1e-4
 """Tie-breaks, tiny costs per kWh: 1x on grid import and export, 2x on curtailment, 3x on battery charge
