@@ -53,7 +53,7 @@ FLOW_TOLERANCE_W: Final = 1.0
 """Two flows of one step both above this [W] are simultaneous (charge and discharge, import and export)."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: compared by identity
 class PlanInputs:
     """Everything one solve needs, per 15-min step (arrays of equal length, float64, read-only).
 
@@ -160,7 +160,7 @@ def _number(inputs: PlanInputs, name: str, *, lo: float, hi: float) -> None:
         raise PlanError(f"plan inputs: {name} must be a number in {lo:g}..{hi:g}, got {v!r}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Plan:
     """The plan, per step (arrays [W] unless said; + values, one direction each).
 
