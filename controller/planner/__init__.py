@@ -5,7 +5,8 @@
 
 from controller.planner.curve import REFERENCE_SITE_CURVE, EfficiencyCurve, Segments
 from controller.planner.errors import PlanError
-from controller.planner.lp import STEP_S, Plan, PlanInputs, solve
+from controller.planner.lp import solve
+from controller.planner.plan import STEP_S, Plan, PlanInputs
 
 __all__ = [
     "REFERENCE_SITE_CURVE",

@@ -13,7 +13,7 @@ import numpy.typing as npt
 from config.schema import Config
 from controller.planner.curve import REFERENCE_SITE_CURVE, EfficiencyCurve
 from controller.planner.errors import PlanError
-from controller.planner.lp import STEP_S, PlanInputs
+from controller.planner.plan import STEP_S, PlanInputs
 from controller.pvforecast.base import PvForecast
 from controller.tariff.calendar import UNPRICED, TariffCalendar
 
