@@ -24,7 +24,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
-import numpy as np
 import structlog
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
@@ -32,7 +31,7 @@ from prometheus_client.registry import Collector
 from controller.daemon.energy import EnergyIntegrator
 from controller.tariff import UNPRICED, CodeCache, CostAccumulator, TariffCalendar
 from controller.tariff.cost import cost_summary
-from controller.telemetry_kpis import GAP_MIN_S
+from controller.telemetry_kpis import step_durations
 
 if TYPE_CHECKING:
     from config.schema import Config
@@ -116,13 +115,10 @@ class CostMeter:
         t = rows["t_utc"]
         if t.size == 0:
             return 0
-        period = self._steps.period_s
-        diffs = np.diff(t)
-        gap = diffs > max(3.0 * period, GAP_MIN_S)
-        dt_s = np.where(diffs < 0, 0.0, np.where(gap, period, diffs))  # `EnergyIntegrator.step_s`
+        dt_s, _, _ = step_durations(t, self._steps.period_s)  # as `vrfb-ems kpi` integrates them
         net = rows["load_w"] - rows["pv_w"]
         acc = CostAccumulator(self.calendar)
-        acc.add(t[:-1], rows["grid_w"][:-1], dt_s, no_battery_w=net[:-1])
+        acc.add(t[:-1], rows["grid_w"][:-1], dt_s[:-1], no_battery_w=net[:-1])
         last_grid, last_net = float(rows["grid_w"][-1]), float(net[-1])
         with self._lock:
             self._day = (date, acc)

@@ -32,14 +32,22 @@ async def fetch_daily(base_url: str, location_id: int, timeout_s: float) -> Ipma
     every failure, raised from the original exception where there is one.
     """
     url = daily_url(base_url, location_id)
+    status, phrase, headers, body = await get_within(url, HEADERS, MAX_BODY_BYTES, timeout_s)
+    return parse_daily(status, phrase, headers.get("content-type", ""), body, short(url), location_id)
+
+
+async def get_within(
+    url: str, headers: dict[str, str], max_body_bytes: int, timeout_s: float
+) -> tuple[int, str, dict[str, str], bytes]:
+    """`http_get` under one deadline of `timeout_s` [s] for the whole exchange; ForecastError (timeout)
+    when it passes."""
     try:
         async with asyncio.timeout(timeout_s):
-            status, phrase, headers, body = await http_get(url, HEADERS, MAX_BODY_BYTES)
+            return await http_get(url, headers, max_body_bytes)
     except TimeoutError as exc:
         raise ForecastError(
             ForecastErrorKind.TIMEOUT, f"no complete answer from {short(url)} within {timeout_s:g} s"
         ) from exc
-    return parse_daily(status, phrase, headers.get("content-type", ""), body, short(url), location_id)
 
 
 async def http_get(

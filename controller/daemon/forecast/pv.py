@@ -2,7 +2,7 @@
 `make_forecaster` for every spec (async I/O; the providers of `controller.pvforecast` are pure).
 
 `OpenMeteoForecaster` GETs Open-Meteo's hourly GTI and air temperature under one total deadline a
-request (`client.http_get` inside an `asyncio.timeout`, as for IPMA), retries with a doubling delay
+request (`client.get_within`, as for IPMA), retries with a doubling delay
 (never after HTTP 429: asking again makes a rate limit worse), validates the answer
 (`openmeteo.parse_hourly`: status, JSON shape, lengths, NaN, location) and that it covers the window, then
 converts it to PV power with pvlib (`controller.pvforecast.pv_from_poa`). `FallbackForecaster` asks one
@@ -21,7 +21,7 @@ import numpy.typing as npt
 import structlog
 
 from config.schema import Config, OpenMeteo, Site
-from controller.daemon.forecast.client import http_get
+from controller.daemon.forecast.client import get_within
 from controller.daemon.forecast.errors import ForecastError, ForecastErrorKind, short
 from controller.daemon.forecast.openmeteo import MAX_BODY_BYTES, OpenMeteoHourly, forecast_url, parse_hourly
 from controller.pvforecast import (
@@ -105,14 +105,7 @@ class OpenMeteoForecaster:
         return PvForecast(t, power, HOUR_S, self.name, self._clock())
 
     async def _get(self, url: str) -> OpenMeteoHourly:
-        timeout_s = self._settings.timeout_s
-        try:
-            async with asyncio.timeout(timeout_s):
-                status, phrase, _, body = await http_get(url, HEADERS, MAX_BODY_BYTES)
-        except TimeoutError as exc:
-            raise ForecastError(
-                ForecastErrorKind.TIMEOUT, f"no complete answer from {short(url)} within {timeout_s:g} s"
-            ) from exc
+        status, phrase, _, body = await get_within(url, HEADERS, MAX_BODY_BYTES, self._settings.timeout_s)
         return parse_hourly(
             status, phrase, body, short(url), self._site, self._settings.max_location_offset_deg
         )
