@@ -36,11 +36,16 @@ class _Strict(BaseModel):
 
 
 class Strategy(enum.StrEnum):
-    """The three energy-management strategies of the paper."""
+    """The energy-management strategies: the paper's three, and the planner's."""
 
     SCM = "scm"  # self-consumption maximisation
     SCM_RR = "scm-rr"  # + PV ramp-rate control with a moving-average filter
     SCM_RR_WF = "scm-rr-wf"  # + night charging armed by a day-ahead weather forecast
+    SCM_RR_PLAN = "scm-rr-plan"  # SCM + ramp control following a cost-optimal plan (not the paper's)
+
+
+PAPER_STRATEGIES = (Strategy.SCM, Strategy.SCM_RR, Strategy.SCM_RR_WF)
+"""The paper's three strategies: what a simulation runs unless told otherwise."""
 
 
 def _hhmm(value: object) -> object:
@@ -246,6 +251,30 @@ class GridLimits(_Strict):
     )
 
 
+class PlanSettings(_Strict):
+    """The planner of strategy scm-rr-plan (docs/planner.md): a cost-optimal SOC plan over the coming
+    hours from the tariff, a PV forecast and a load forecast, solved again every `replan_min`."""
+
+    horizon_h: float = Field(48.0, ge=6, le=168, description="how far ahead the plan looks [h]")
+    replan_min: float = Field(15.0, ge=5, le=60, description="a new plan every this many minutes [min]")
+    deadline_s: float = Field(
+        5.0, gt=0, le=60, description="a solve that takes longer is abandoned: the paper's rule instead [s]"
+    )
+    throughput_eur_per_kwh: float = Field(
+        0.002, ge=0, le=1, description="cost per kWh of AC charge + discharge (wear) [EUR/kWh]"
+    )
+    forecast: Literal["open-meteo", "ipma-class", "persistence"] = Field(
+        "open-meteo",
+        description="the daemon's PV forecast: open-meteo (ipma-class behind it), ipma-class or persistence",
+    )
+    default_load_w: float = Field(
+        800.0, ge=0, le=1e7, description="the load forecast before any load has been measured [W]"
+    )
+    grid_charge_min_w: float = Field(
+        100.0, ge=0, le=1e6, description="a planned grid charge below this is not started [W]"
+    )
+
+
 class Setpoints(_Strict):
     """Operator setpoints of the strategy: what may be edited live."""
 
@@ -272,6 +301,7 @@ class Setpoints(_Strict):
         return value
 
     night_charge: NightCharge = NightCharge()
+    plan: PlanSettings = PlanSettings()
     grid: GridLimits = GridLimits()
     fallback_power_w: float = Field(
         0.0, description="battery command when measurements are missing or implausible [W], + = discharge"
@@ -854,6 +884,8 @@ class Config(_Strict):
             broken.append(("setpoints.ramp_control.soc_reserve",
                            f"{rc.soc_reserve:g} at each end leaves no SOC window for self-consumption "
                            f"inside {window}"))  # fmt: skip
+        if self.setpoints.strategy == Strategy.SCM_RR_PLAN and self.tariff is None:
+            broken.append(("setpoints.strategy", "scm-rr-plan plans against prices: it needs a tariff"))
         if broken:
             raise RuleError(broken)
         return self

@@ -44,6 +44,7 @@ from controller.limiter_history import hist_push as _hist_push
 STRATEGY_SCM = 0
 STRATEGY_SCM_RR = 1
 STRATEGY_SCM_RR_WF = 2
+STRATEGY_SCM_RR_PLAN = 3  # SCM and ramp control following the planner's guidance (controller.planner)
 
 METHOD_LIMITER = 0
 METHOD_PAPER = 1
@@ -53,6 +54,7 @@ MODE_SCM = 0  # self-consumption: cover the deficit, absorb the surplus
 MODE_RAMP = 1  # ramp-rate control: the limiter holds the grid ramp, or PV + battery follows the PV average
 MODE_NIGHT_CHARGE = 2  # night charge at constant power
 MODE_FALLBACK = 3  # measurements missing or implausible: the configured safe command
+MODE_PLAN_CHARGE = 4  # the plan's grid charge (scm-rr-plan)
 
 # --- reasons (why the command is what it is) ---------------------------------------------------------
 REASON_NONE = 0
@@ -66,6 +68,7 @@ REASON_MISSING_SOC = 7
 REASON_IMPORT_CAP = 8  # the command holds (or throttles to) the grid's import cap
 REASON_EXPORT_CAP = 9  # ... its export cap
 REASON_SOC_TAPER = 10  # the limiter tapers the command at the ramp limit, the SOC nearing its window's edge
+REASON_PLAN_HOLD = 11  # discharge refused: the plan keeps the SOC at or above its floor for dearer hours
 
 # --- flags (bit field) ---------------------------------------------------------------------------------
 FLAG_RAMP_VIOLATION = 1  # raw PV slope to the previous sample >= the limit (paper Eq. 1)
@@ -126,6 +129,11 @@ SETPOINTS = np.dtype(
         ("pv_rated_w", np.float64),  # its rated power [W]: a limit at or above it is none
         ("pv_held_tol_w", np.float64),  # the PV within this of the last limit is held at it [W]
         ("pv_feedforward", np.float64),  # limiter: the share of a PV edge's change taken to go on [0..1]
+        # the plan in force (scm-rr-plan; controller.planner.follow sets these each cycle): NaN = no plan,
+        # the paper's night rule instead
+        ("plan_floor_soc", np.float64),  # SCM discharges no lower than this SOC [0..1]
+        ("plan_charge_w", np.float64),  # the grid charge the plan asks for now [W, >= 0]
+        ("plan_charge_soc", np.float64),  # ... until the SOC reaches this [0..1]
     ],
     align=True,
 )
@@ -169,8 +177,12 @@ Record = np.recarray  # a one-element record array (SETPOINTS or STATE): attribu
 
 
 def new_setpoints() -> Record:
-    """A zeroed setpoint record; `controller.decision.setpoint_record` fills it from the configuration."""
-    return np.zeros(1, dtype=SETPOINTS).view(np.recarray)
+    """A zeroed setpoint record with no plan in force; `controller.decision.setpoint_record` fills it from
+    the configuration."""
+    sp = np.zeros(1, dtype=SETPOINTS).view(np.recarray)
+    sp[0]["plan_floor_soc"] = np.nan
+    sp[0]["plan_charge_soc"] = np.nan
+    return sp
 
 
 def new_state() -> Record:
@@ -357,8 +369,15 @@ def step(
     limiter = ramp_control and sp.ramp_method == METHOD_LIMITER
     flags = 0
     night = False
-    if strategy == STRATEGY_SCM_RR_WF:
+    planned = strategy == STRATEGY_SCM_RR_PLAN and sp.plan_floor_soc == sp.plan_floor_soc
+    plan_charge = False
+    if strategy == STRATEGY_SCM_RR_WF or strategy == STRATEGY_SCM_RR_PLAN:  # noqa: SIM109 - numba
+        # the paper's rule, and scm-rr-plan's fallback: its state machine runs under a plan too, so that it
+        # takes over at once when the plan lapses (a failed solve, no forecast)
         night = _night(soc, forecast_cloudy, p_charge_avail_w, t_local_s, sp, st)
+    if planned:  # the plan decides the grid charge
+        night = False
+        plan_charge = sp.plan_charge_w > 0.0 and soc == soc and soc < sp.plan_charge_soc
 
     pv_ok = pv_w == pv_w
     ma = 0.0
@@ -390,10 +409,14 @@ def step(
         cmd, _ = _clip(sp.fallback_w, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
         return cmd, MODE_FALLBACK, REASON_MISSING_SOC, flags, no_limit(st)
 
-    if night:
-        power = sp.night_power_w if sp.night_power_w == sp.night_power_w else st.night_power_w
+    if night or (plan_charge and pv_ok and load_w == load_w):
+        if night:
+            power = sp.night_power_w if sp.night_power_w == sp.night_power_w else st.night_power_w
+            mode = MODE_NIGHT_CHARGE
+        else:  # the plan's grid charge, on top of the PV surplus SCM would store anyway
+            power = sp.plan_charge_w + max(pv_w - load_w, 0.0)
+            mode = MODE_PLAN_CHARGE
         base, reason = _clip(-power, soc, soc_min, soc_max, p_charge_avail_w, p_discharge_avail_w, sp)
-        mode = MODE_NIGHT_CHARGE
         if pv_ok and load_w == load_w:  # the night charge throttles to stay under the import cap
             base, reason = _caps(base, reason, load_w - pv_w, soc, p_charge_avail_w, p_discharge_avail_w, sp)
         if not limiter or load_w != load_w or not pv_ok:  # no grid reference to hold without meters
@@ -417,6 +440,8 @@ def step(
         if limiter:  # SCM leaves the reserve at each end of the window to the limiter
             lo, hi = soc_min + sp.soc_reserve, soc_max - sp.soc_reserve
         base, reason = _clip(load_w - pv_w, soc, lo, hi, p_charge_avail_w, p_discharge_avail_w, sp)
+        if planned and base > 0.0 and soc <= sp.plan_floor_soc:
+            base, reason = 0.0, REASON_PLAN_HOLD  # the plan keeps this energy for dearer hours
         # the grid's caps, with the whole SOC window: the reserve is there for the grid's sake too
         base, reason = _caps(base, reason, load_w - pv_w, soc, p_charge_avail_w, p_discharge_avail_w, sp)
         mode = MODE_SCM

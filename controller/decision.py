@@ -22,6 +22,7 @@ class Mode(enum.IntEnum):
     RAMP = core.MODE_RAMP
     NIGHT_CHARGE = core.MODE_NIGHT_CHARGE
     FALLBACK = core.MODE_FALLBACK
+    PLAN_CHARGE = core.MODE_PLAN_CHARGE
 
     @property
     def label(self) -> str:
@@ -40,6 +41,7 @@ class Reason(enum.IntEnum):
     IMPORT_CAP = core.REASON_IMPORT_CAP
     EXPORT_CAP = core.REASON_EXPORT_CAP
     SOC_TAPER = core.REASON_SOC_TAPER
+    PLAN_HOLD = core.REASON_PLAN_HOLD
 
     @property
     def label(self) -> str:
@@ -69,6 +71,7 @@ STRATEGY_CODES: dict[Strategy, int] = {
     Strategy.SCM: core.STRATEGY_SCM,
     Strategy.SCM_RR: core.STRATEGY_SCM_RR,
     Strategy.SCM_RR_WF: core.STRATEGY_SCM_RR_WF,
+    Strategy.SCM_RR_PLAN: core.STRATEGY_SCM_RR_PLAN,
 }
 METHOD_CODES: dict[str, int] = {"limiter": core.METHOD_LIMITER, "paper": core.METHOD_PAPER}
 

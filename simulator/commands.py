@@ -51,8 +51,16 @@ def register(sub: Any) -> None:
         "--strategy",
         default="scm,scm-rr,scm-rr-wf",
         metavar="S[,S...]",
-        help="comma-separated strategies among scm, scm-rr, scm-rr-wf (default: all three, "
-        "scm,scm-rr,scm-rr-wf)",
+        help="comma-separated strategies among scm, scm-rr, scm-rr-wf and scm-rr-plan (the planner; it needs "
+        "a tariff) (default: the paper's three, scm,scm-rr,scm-rr-wf)",
+    )
+    p.add_argument(
+        "--forecast",
+        default="ipma-class",
+        metavar="F",
+        help="the PV and load forecast of scm-rr-plan: ipma-class (default: the PV from the IPMA classes of "
+        "--weather, the load from the load simulated so far), persistence, oracle (the true PV and load) "
+        "or noisy-oracle:S%% (the truth with a seeded error of S %%)",
     )
     p.add_argument(
         "--timeseries",
@@ -429,6 +437,9 @@ def _outputs(args: argparse.Namespace, period_s: float) -> Any:
 
 def simulate(args: argparse.Namespace) -> int:
     from config import ConfigError
+    from config.schema import Strategy
+    from controller.planner import PlanError
+    from controller.pvforecast import ForecastSpecError, parse_spec
     from simulator import report
     from simulator.engine import Response
     from simulator.profiles import ProfileError, demo_weather_path
@@ -437,6 +448,13 @@ def simulate(args: argparse.Namespace) -> int:
     from simulator.stream import simulate_streaming
 
     strategies = parse_strategies(args.strategy)
+    try:
+        plan_forecast = parse_spec(args.forecast)
+    except ForecastSpecError as exc:
+        raise UserError(f"--forecast: {exc}") from None
+    if plan_forecast.provider == "open-meteo":
+        raise UserError("--forecast open-meteo is the daemon's live API: offline, give ipma-class, "
+                        "persistence, oracle or noisy-oracle:S%")  # fmt: skip
     _needs_files(args)
     progress = Progress()
     with as_user_error(ConfigError, ProfileError):
@@ -458,10 +476,13 @@ def simulate(args: argparse.Namespace) -> int:
         with as_user_error(OSError):
             out.mkdir(parents=True, exist_ok=True)
         runs = cases(strategies, methods, cfg)
-        with as_user_error(ProfileError), as_user_error(OSError, exit_code=1):  # OSError: writing failed
+        if Strategy.SCM_RR_PLAN in strategies and cfg.tariff is None:
+            raise UserError("--strategy scm-rr-plan plans against prices: the configuration needs a tariff "
+                            "section (e.g. --config config/examples/tariff-pt-bi-daily.yaml)")  # fmt: skip
+        with as_user_error(ProfileError, PlanError), as_user_error(OSError, exit_code=1):  # OSError: writing
             streamed = simulate_streaming(
                 source, runs, forecast, out, config=cfg, response=response, definition=args.ramp_definition,
-                outputs=outputs, progress=progress,
+                outputs=outputs, progress=progress, plan_forecast=plan_forecast,
             )  # fmt: skip
             report.write_kpis_json(streamed.runs, out / "kpis.json")
     print(report.format_table(streamed.runs))

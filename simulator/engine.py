@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numba
 import numpy as np
@@ -31,10 +31,14 @@ from drivers.devices import soc_register_resolution
 from simulator import vrfb
 from simulator.profiles import Profiles
 
+if TYPE_CHECKING:
+    from simulator.planning import OfflinePlanner
+
 F64 = npt.NDArray[np.float64]
 Calendar = tuple[int, npt.NDArray[Any]]  # (first quarter hour or night since the epoch, one value each)
 
 CHUNK_STEPS = 43_200  # one simulated day at 2 s: the unit of progress reporting
+PLAN_STEP_S = 900.0  # scm-rr-plan: the plan's guidance changes on the quarter hour
 
 
 @numba.njit(cache=True, inline="always")
@@ -335,8 +339,10 @@ class StrategyRun:
         period_s: float,
         *,
         response: Response | None = None,
+        planner: OfflinePlanner | None = None,
     ) -> None:
         self.response = Response.for_site(config) if response is None else response
+        self.planner = planner  # scm-rr-plan: plans on the simulated clock (simulator.planning)
         self.strategy = strategy
         setpoints = config.setpoints.model_copy(update={"strategy": strategy, "control_period_s": period_s})
         pv_inverter = config.devices.pv_inverter
@@ -390,6 +396,23 @@ class StrategyRun:
                 "a run with a PV inverter needs outputs with pv_w: StepOutputs.empty(curtail=True)"
             )
         out_pv = out.pv_w if self.curtail and out.pv_w is not None else np.empty(0)
+        if self.planner is None:
+            self._steps(t_utc, pv_w, load_w, out, out_pv, start, stop)
+            return out
+        k = start  # scm-rr-plan: a quarter hour at a time, the plan's guidance set before each
+        while k < stop:
+            t = float(t_utc[k])
+            boundary = (math.floor(t / PLAN_STEP_S) + 1) * PLAN_STEP_S
+            end = k + int(np.searchsorted(t_utc[k:stop], boundary))
+            guidance = self.planner.before(t, _quantised(self.soc, self._per_unit), self._sp)
+            self._steps(t_utc, pv_w, load_w, out, out_pv, k, end)
+            pv_seen = out_pv[k:end] if len(out_pv) else pv_w[k:end]
+            self.planner.observe(t_utc[k:end], pv_seen, load_w[k:end], guidance.in_force)
+            k = end
+        return out
+
+    def _steps(self, t_utc: F64, pv_w: F64, load_w: F64, out: StepOutputs, out_pv: F64, start: int,
+               stop: int) -> None:  # fmt: skip
         t0 = time.thread_time()
         self.soc, self._p_inverter, self._metered = _simulate(
             pv_w, load_w, t_utc, self._offsets, self._nights, self._sp, self._state.record, self._state.ring,
@@ -400,7 +423,6 @@ class StrategyRun:
         )  # fmt: skip
         self.engine_s += time.thread_time() - t0
         self.steps += stop - start
-        return out
 
     @property
     def stored_energy_delta_wh(self) -> float:
@@ -418,6 +440,7 @@ class StrategyRun:
             "initial_soc": self.soc0,
             "response": self.response.describe(),
             "ramp_method": config.setpoints.ramp_control.method if self.strategy != Strategy.SCM else None,
+            **({} if self.planner is None else {"plan": self.planner.stats.summary()}),
         }
 
 

@@ -33,9 +33,11 @@ import numpy.typing as npt
 
 from config import Config, Strategy
 from controller import core, kpi, ramps
+from controller.pvforecast import ForecastSpec
 from controller.tariff import CostAccumulator, TariffCalendar
 from controller.timeutil import EPOCH, local_days
 from simulator.engine import CloudyDays, Response, RunResult, StepOutputs, StrategyRun
+from simulator.planning import OfflinePlanner, Truth
 from simulator.profiles.oracle import OracleAccumulator
 from simulator.profiles.source import ProfileSource
 from simulator.progress import QUIET, Progress
@@ -105,6 +107,7 @@ def pv_pass(
     progress: Progress = QUIET,
     chunk_steps: int = CHUNK_STEPS,
     background: bool = True,
+    truth: list[Truth] | None = None,
 ) -> tuple[OracleAccumulator | None, daily.EventFinder | None]:
     """One pass over the PV alone, before the simulation, for what needs the whole period's PV first:
     the oracle's day-ahead forecast, and the worst PV ramp events (their windows are kept as the
@@ -112,14 +115,16 @@ def pv_pass(
     (`background`), or after the pass."""
     acc = OracleAccumulator(config.site, source.period_s, source.first_utc, source.steps) if oracle else None
     finder = daily.EventFinder(source.period_s) if events else None
-    if acc is None and finder is None:
+    if acc is None and finder is None and truth is None:
         return None, None
     # the oracle's clear sky depends on the grid alone: computed on a thread while the PV is read
     pool, stop = ThreadPoolExecutor(1, thread_name_prefix="clear-sky"), threading.Event()
     try:
         clear_sky = pool.submit(acc.clear_sky, stop) if acc is not None and background else None
         with progress.phase("scan PV", source.steps) as bar:
-            for first, p in source.chunks(chunk_steps, load=False):
+            for first, p in source.chunks(chunk_steps, load=truth is not None):
+                if truth is not None:  # the planner's oracle: quarter-hour means of the PV and the load
+                    truth.append(Truth.of(p.t_utc, p.pv_w, p.load_w))
                 if acc is not None:
                     acc.add(first, p.pv_w)
                 if finder is not None:
@@ -159,12 +164,13 @@ class _Run:
         definition: str,
         keep_steps: bool,
         hour_of_day: int,
+        planner: OfflinePlanner | None = None,
     ) -> None:
         self.hour_of_day = hour_of_day  # the local hour of the day of the period's first step
         self.name, self.strategy, self.config = name, strategy, config
         dt_s = source.period_s
         self.run = StrategyRun(config, strategy, forecast, source.first_utc, source.last_utc, dt_s,
-                               response=response)  # fmt: skip
+                               response=response, planner=planner)  # fmt: skip
         self.energy = kpi.EnergyAccumulator(dt_s)
         self.curtailed = kpi.CurtailedEnergy(dt_s) if self.run.curtail else None
         self.ramps = ramps.RampCounter(
@@ -201,7 +207,7 @@ class _Run:
         self.soc.add(out.soc, bucket)
         if self.cost is not None:  # the metered grid series, and the same load and PV with no battery
             self.cost.add(t, grid, self.run.dt_s, no_battery_w=load - pv)
-        charging = out.mode == core.MODE_NIGHT_CHARGE
+        charging = (out.mode == core.MODE_NIGHT_CHARGE) | (out.mode == core.MODE_PLAN_CHARGE)
         if charging.any():
             self.nights.update(int(d) for d in np.unique(local_days(t[charging], tz)))
         if self.parts is not None:
@@ -249,6 +255,7 @@ def simulate_streaming(
     progress: Progress = QUIET,
     chunk_steps: int = CHUNK_STEPS,
     threads: int | None = None,
+    plan_forecast: ForecastSpec | None = None,
 ) -> Streamed:
     """Simulate every run over the source, a chunk at a time, and write its outputs into `out_dir`.
 
@@ -271,6 +278,8 @@ def simulate_streaming(
         chunk (at most one a run) and, when above 1, two helper threads beside the PV pass (the
         oracle's clear sky, the process's first loads). 1 does everything in turn, for callers that run
         several simulations side by side already (`vrfb-ems sweep`).
+    plan_forecast : ForecastSpec, optional
+        The forecast of the scm-rr-plan runs (`simulator.planning`; default ``ipma-class``).
     """
     outputs = Outputs() if outputs is None else outputs
     out = None if out_dir is None else Path(out_dir)
@@ -287,9 +296,12 @@ def simulate_streaming(
     prepare = ThreadPoolExecutor(1, thread_name_prefix="prepare")
     try:
         ready = prepare.submit(_prepare, source, runs, response, plots) if threads > 1 else None
+        spec = ForecastSpec("ipma-class") if plan_forecast is None else plan_forecast
+        planned = any(s == Strategy.SCM_RR_PLAN for s, _ in runs.values())
+        truths: list[Truth] | None = [] if planned and spec.provider in ("oracle", "noisy-oracle") else None
         acc, finder = pv_pass(source, config, oracle=forecast is None, events=plots and not keep_steps,
                               progress=progress, chunk_steps=PV_PASS_CHUNKS * chunk,
-                              background=threads > 1)  # fmt: skip
+                              background=threads > 1, truth=truths)  # fmt: skip
         if ready is not None:
             ready.result()
     finally:
@@ -300,7 +312,15 @@ def simulate_streaming(
     clock = daily.HourClock(source.first_utc, source.last_utc, tz)
     first_hour = int(clock.hours(np.array([source.first_utc]))[0])
     last_hour = int(clock.hours(np.array([source.last_utc]))[0])
-    state = {name: _Run(name, s, c, forecast, source, response, definition, keep_steps, first_hour % 24)
+    truth = None if not truths else Truth(*(np.concatenate([getattr(x, k) for x in truths])
+                                            for k in ("t_utc", "pv_w", "load_w")))  # fmt: skip
+
+    def planner(strategy: Strategy, c: Config) -> OfflinePlanner | None:
+        cloudy = dict(forecast.cloudy) if forecast is not None else {}
+        return OfflinePlanner(c, spec, cloudy, truth) if strategy == Strategy.SCM_RR_PLAN else None
+
+    state = {name: _Run(name, s, c, forecast, source, response, definition, keep_steps, first_hour % 24,
+                        planner(s, c))
              for name, (s, c) in runs.items()}  # fmt: skip
     files: dict[str, Path] = {}
     ts: dict[str, TimeseriesFile] = {}
