@@ -118,7 +118,8 @@ class OfflinePlanner:
         if config.tariff is None:
             raise PlanError("scm-rr-plan plans against prices: the configuration has no tariff section")
         self.calendar = TariffCalendar(config.tariff, config.site.timezone)
-        self.history = LoadHistory(config.setpoints.plan.default_load_w)
+        self.history = LoadHistory(config.setpoints.plan.default_load_w, config.site.timezone,
+                                   self.calendar.is_holiday)  # fmt: skip
         self._pv_seen: list[F64] = []  # the PV simulated so far, quarter means (for persistence)
         self._pv_t: list[F64] = []
         self._replan_s = config.setpoints.plan.replan_min * 60.0
@@ -128,11 +129,16 @@ class OfflinePlanner:
         self._ac_limit = ac_limit_w(config)
         self._end = None if truth is None else float(truth.t_utc[-1] + STEP_S)
 
+    def _horizon_end(self, now: float) -> float:
+        """The end of the plan made at `now` [s UTC]: the horizon, or the end of the run's truth."""
+        end = math.floor(now / STEP_S) * STEP_S + horizon_steps(self.config) * STEP_S
+        return (
+            end if self._end is None else min(end, max(self._end, math.floor(now / STEP_S) * STEP_S + STEP_S))
+        )
+
     def _pv(self, now: float) -> PvForecast:
         start = dt.datetime.fromtimestamp(now, dt.UTC)
-        hours = math.ceil(horizon_steps(self.config) * STEP_S / 3600.0) + 1
-        if self._end is not None:
-            hours = max(1, min(hours, math.ceil((self._end - math.floor(now / 3600) * 3600) / 3600.0) - 1))
+        hours = max(1, math.ceil((self._horizon_end(now) - math.floor(now / 3600.0) * 3600.0) / 3600.0))
         if self.spec.provider == "ipma-class":
             return ipma_class_forecast(start, hours, self.config.site, self._ac_limit, self._cloudy.get,
                                        issued=start)  # fmt: skip
@@ -155,7 +161,7 @@ class OfflinePlanner:
     def replan(self, now: float, soc: float) -> None:
         """A new plan from `now`; on any failure none (the paper's rule), counted."""
         try:
-            end = None if self._end is None else min(self._end, now + horizon_steps(self.config) * STEP_S)
+            end = self._horizon_end(now)
             followed = plan_cycle(self.config, self.calendar, now, soc, self._pv(now), self._load(),
                                   end_utc=end)  # fmt: skip
         except (PlanError, PvForecastError, ValueError) as exc:

@@ -61,4 +61,5 @@ def plan_cycle(
         throughput_eur_per_kwh=settings.throughput_eur_per_kwh,
     )
     plan = solve(inputs, max(deadline - (time.monotonic() - started), 1e-6))
-    return FollowedPlan.of(plan, imp, settings.grid_charge_min_w)
+    efficient_w = float(inputs.curve.charge_segments(inputs.charge_power_max_w).width_w[0])
+    return FollowedPlan.of(plan, imp, settings.grid_charge_min_w, efficient_w)

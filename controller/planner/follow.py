@@ -54,7 +54,18 @@ class FollowedPlan:
     charge_soc: FloatArray
 
     @classmethod
-    def of(cls, plan: Plan, import_price: FloatArray, grid_charge_min_w: float = 0.0) -> FollowedPlan:
+    def of(
+        cls,
+        plan: Plan,
+        import_price: FloatArray,
+        grid_charge_min_w: float = 0.0,
+        efficient_charge_w: float = 0.0,
+    ) -> FollowedPlan:
+        """What the loop follows of `plan`. A planned grid charge below `grid_charge_min_w` is dropped;
+        one below `efficient_charge_w` (the power the charge is most efficient at: the first segment of
+        the LP's hull) is raised to it, and it stops at the step's planned SOC: the LP's hull prices a low
+        mean charge at the efficient power's efficiency, which running at that power for part of the step
+        gives, and running at the low power would not (the pumps)."""
         price = np.asarray(import_price, dtype=np.float64)
         if price.shape != plan.soc.shape:
             raise ValueError(f"{price.size} prices for a plan of {plan.soc.size} steps")
@@ -64,7 +75,7 @@ class FollowedPlan:
             if abs(price[i + 1] - price[i]) < PRICE_TOLERANCE:
                 ahead[i] = min(ahead[i], ahead[i + 1])
         grid = plan.grid_charge_w
-        charge = np.where(grid >= max(grid_charge_min_w, 1.0), grid, 0.0)
+        charge = np.where(grid >= max(grid_charge_min_w, 1.0), np.maximum(grid, efficient_charge_w), 0.0)
         return cls(plan, price, np.minimum(start, ahead), charge, plan.soc.copy())
 
     def at(self, t_utc: float) -> Guidance:
