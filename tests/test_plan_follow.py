@@ -9,6 +9,7 @@ import math
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -16,7 +17,7 @@ import pytest
 
 from config.loader import load_config
 from config.schema import Battery, RampControl, Setpoints, Site, Strategy
-from controller.decision import CoreState, Measurements, Mode, Reason, decide, setpoint_record
+from controller.decision import CoreState, Decision, Measurements, Mode, Reason, decide, setpoint_record
 from controller.planner.follow import NO_PLAN, FollowedPlan, Guidance, apply
 from controller.planner.load import LoadHistory
 from controller.planner.plan import Plan
@@ -32,14 +33,14 @@ def t_local(hh: int, mm: int = 0, day: int = 1) -> float:
     return (DAY0 + day) * 86400.0 + hh * 3600 + mm * 60
 
 
-def plan_sp(guidance: Guidance) -> object:
+def plan_sp(guidance: Guidance) -> Any:
     setpoints = Setpoints(strategy=Strategy.SCM_RR_PLAN, ramp_control=RampControl(soc_reserve=0.05))
     sp = setpoint_record(setpoints, Battery(), Site())
     apply(sp, guidance)
     return sp
 
 
-def one(sp: object, pv: float, load: float, soc: float, t: float, cloudy: bool | None = None) -> object:
+def one(sp: Any, pv: float, load: float, soc: float, t: float, cloudy: bool | None = None) -> Decision:
     return decide(Measurements(pv, load, soc), CoreState.fresh(64), sp, t, cloudy)
 
 
@@ -136,7 +137,10 @@ def test_a_small_grid_charge_is_dropped_and_a_low_one_runs_at_the_efficient_powe
 def test_the_load_forecast_takes_the_same_quarter_of_days_of_the_same_kind() -> None:
     cal = TariffCalendar(load_config(BI_DAILY).tariff, "Europe/Lisbon")  # type: ignore[arg-type]
     h = LoadHistory(700.0, "Europe/Lisbon", cal.is_holiday)
-    noon = lambda day: dt.datetime(2018, 1, day, 12, tzinfo=dt.UTC).timestamp()  # noqa: E731
+
+    def noon(day: int) -> float:
+        return dt.datetime(2018, 1, day, 12, tzinfo=dt.UTC).timestamp()
+
     assert h.forecast(np.array([noon(1)])).tolist() == [700.0]  # nothing measured: the default
     for day, load in ((1, 300.0), (2, 1000.0), (3, 1200.0), (6, 500.0), (7, 400.0)):  # Mon 1st: holiday
         h.add_series(np.array([noon(day), noon(day) + 60.0]), np.array([load, math.nan]))
