@@ -107,7 +107,7 @@ class OfflinePlanner:
 
     def __init__(
         self, config: Config, spec: ForecastSpec, cloudy: dict[dt.date, bool], truth: Truth | None,
-        *, seed: int = 0,
+        *, seed: int = 0, load_before: tuple[F64, F64] | None = None, run_end_utc: float | None = None,
     ) -> None:  # fmt: skip
         if spec.provider == "open-meteo":
             raise PlanError("forecast open-meteo is the daemon's (a live API): offline, give ipma-class, "
@@ -120,6 +120,8 @@ class OfflinePlanner:
         self.calendar = TariffCalendar(config.tariff, config.site.timezone)
         self.history = LoadHistory(config.setpoints.plan.default_load_w, config.site.timezone,
                                    self.calendar.is_holiday)  # fmt: skip
+        if load_before is not None:  # the load measured before the run began (the daemon's telemetry)
+            self.history.add_series(*load_before)
         self._pv_seen: list[F64] = []  # the PV simulated so far, quarter means (for persistence)
         self._pv_t: list[F64] = []
         self._replan_s = config.setpoints.plan.replan_min * 60.0
@@ -127,7 +129,10 @@ class OfflinePlanner:
         self.followed: FollowedPlan | None = None
         self.stats = PlanStats(str(spec))
         self._ac_limit = ac_limit_w(config)
-        self._end = None if truth is None else float(truth.t_utc[-1] + STEP_S)
+        # the plan's horizon ends with the run (a backtest's convention: energy bought for after the study
+        # would be a cost without its use), and with the truth's data for the oracles
+        ends = [e for e in (run_end_utc, None if truth is None else float(truth.t_utc[-1] + STEP_S)) if e]
+        self._end = min(ends) if ends else None
 
     def _horizon_end(self, now: float) -> float:
         """The end of the plan made at `now` [s UTC]: the horizon, or the end of the run's truth."""

@@ -24,6 +24,7 @@ from simulator.profiles import (
 from simulator.profiles.build import PvKind
 from simulator.profiles.source import ProfileSource, open_profiles
 from simulator.progress import QUIET, Progress
+from simulator.report.cost import add_stored_value
 from simulator.vrfb import VrfbParams
 
 RAMP_METHODS = ("limiter", "paper")
@@ -216,6 +217,7 @@ def evaluate(
         k["cost"] = cost_of(
             cfg.tariff, cfg.site.timezone, result.t_utc, result.grid_w, dt_s, no_battery_w=no_battery
         )
+        add_stored_value(k["cost"], result.stored_energy_delta_wh)
     if result.pv_available_w is not None:  # a PV inverter that may curtail
         curtailed = CurtailedEnergy(result.meta["period_s"])
         curtailed.add(result.pv_available_w, result.pv_w)

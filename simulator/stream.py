@@ -42,6 +42,7 @@ from simulator.profiles.oracle import OracleAccumulator
 from simulator.profiles.source import ProfileSource
 from simulator.progress import QUIET, Progress
 from simulator.report import daily
+from simulator.report.cost import add_stored_value
 from simulator.report.timeseries import TIMESERIES_COLUMNS, TimeseriesFile, WriterThread, resampled
 from simulator.runs import loop_of
 
@@ -51,6 +52,8 @@ CHUNK_STEPS = 131_072
 """Steps simulated, counted and written at a time (about three days at 2 s; one Parquet row group)."""
 PV_PASS_CHUNKS = 4
 """The PV-only pass reads this many chunks at a time (fewer calls into pvlib for the clear sky)."""
+LOAD_HISTORY_DAYS = 14.0
+"""scm-rr-plan: the days of load before the run its load forecast starts from, where the load has them."""
 DETAIL_DAYS = 10.0
 """Periods up to this long keep their steps for the step-by-step plots."""
 EVENT_HALF_WIDTH_S = 900.0
@@ -225,6 +228,7 @@ class _Run:
         k["meta"]["soc_end"] = round(self.run.soc, 5)
         if self.cost is not None:
             k["cost"] = self.cost.result()
+            add_stored_value(k["cost"], self.run.stored_energy_delta_wh)
         meta["forecast_detail"] = {str(key): v for key, v in forecast.detail.items()}
         return StreamedRun(self.name, self.strategy, k, meta, self.run.engine_s)
 
@@ -317,7 +321,10 @@ def simulate_streaming(
 
     def planner(strategy: Strategy, c: Config) -> OfflinePlanner | None:
         cloudy = dict(forecast.cloudy) if forecast is not None else {}
-        return OfflinePlanner(c, spec, cloudy, truth) if strategy == Strategy.SCM_RR_PLAN else None
+        if strategy != Strategy.SCM_RR_PLAN:
+            return None
+        return OfflinePlanner(c, spec, cloudy, truth, load_before=source.load_before(LOAD_HISTORY_DAYS),
+                              run_end_utc=source.end_utc)  # fmt: skip
 
     state = {name: _Run(name, s, c, forecast, source, response, definition, keep_steps, first_hour % 24,
                         planner(s, c))

@@ -262,6 +262,16 @@ class ProfileSource:
     def end_utc(self) -> float:
         return self.first_utc + self.steps * self.period_s
 
+    def load_before(self, days: float, step_s: float = 900.0) -> tuple[FloatArray, FloatArray] | None:
+        """The load of the `days` before the first step, one value per `step_s` (the standard profile's,
+        which is defined for any date: a planner's history, measured before the run began); None for a
+        load file (its rows before the period are not kept)."""
+        if len(self._load) == 4:
+            return None
+        annual, zone = self._load
+        t = self.first_utc - days * 86400.0 + step_s * np.arange(round(days * 86400.0 / step_s))
+        return t, standard_load(t + step_s / 2, annual, zone)
+
     def chunks(self, steps: int, *, load: bool = True) -> Iterator[tuple[int, Profiles]]:
         """(first step, the profiles of the next `steps` steps), from the first step to the last; each
         call reads the spool afresh. ``load=False`` leaves the load out (zeros), for PV-only passes."""

@@ -17,7 +17,23 @@ ROWS = (
     ("no_battery_eur", "no battery"),
     ("savings_eur", "saved by the battery"),
     ("standing_eur", "standing charge (apart)"),
+    ("stored_change_eur", "stored energy change, valued"),
+    ("total_less_stored_eur", "energy cost less it"),
 )
+
+
+def add_stored_value(cost: dict[str, Any], stored_change_wh: float) -> None:
+    """Value the change of the battery's stored energy over a run, for runs that end at different SOCs:
+    `stored_change_kwh` (the model's stored energy at the end less at the start), `stored_change_eur` (it
+    at the run's mean import price, import_eur / import_kwh: what the energy in store cost to buy) and
+    `total_less_stored_eur` (the energy cost less it). An estimate beside `total_eur`, which it leaves as
+    it is: a run that ends with energy bought for the day after is not charged for it twice."""
+    kwh = float(stored_change_wh) / 1000.0
+    imported = float(cost.get("import_kwh") or 0.0)
+    price = float(cost["import_eur"]) / imported if imported > 0 else 0.0
+    cost["stored_change_kwh"] = round(kwh, 3)
+    cost["stored_change_eur"] = kwh * price
+    cost["total_less_stored_eur"] = float(cost["total_eur"]) - kwh * price
 
 
 def format_cost_table(results: KpiResults) -> str | None:
