@@ -32,9 +32,10 @@ import numpy as np
 import numpy.typing as npt
 
 from config import Config, Strategy
-from controller import core, kpi, ramps
+from controller import core, kpi, ramps, timeutil
 from controller.pvforecast import ForecastSpec
 from controller.tariff import CostAccumulator, TariffCalendar
+from controller.tariff.calendar import UNPRICED
 from controller.timeutil import EPOCH, local_days
 from simulator.engine import CloudyDays, Response, RunResult, StepOutputs, StrategyRun
 from simulator.planning import OfflinePlanner, Truth
@@ -186,6 +187,7 @@ class _Run:
             None if config.tariff is None else CostAccumulator(TariffCalendar(config.tariff, source.tz))
         )
         self.nights: set[int] = set()
+        self.day_cost = np.zeros(0)  # the energy cost of each local day of the period [EUR] (a tariff)
         self.parts: list[StepOutputs] | None = [] if keep_steps else None
 
     def add(self, pv: F64, load: F64, t: F64, bucket: npt.NDArray[np.int64], tz: str) -> StepOutputs:
@@ -209,7 +211,18 @@ class _Run:
         )  # fmt: skip
         self.soc.add(out.soc, bucket)
         if self.cost is not None:  # the metered grid series, and the same load and PV with no battery
-            self.cost.add(t, grid, self.run.dt_s, no_battery_w=load - pv)
+            cal = self.cost.calendar
+            codes = cal.lookup(t)
+            self.cost.add(t, grid, self.run.dt_s, no_battery_w=load - pv, codes=codes)
+            kwh = np.where(np.isfinite(grid), grid, 0.0) * self.run.dt_s / 3.6e6
+            priced = codes != UNPRICED
+            eur = np.where(priced, np.maximum(kwh, 0.0) * cal.import_price[codes]
+                           - np.maximum(-kwh, 0.0) * cal.export_price[codes], 0.0)  # fmt: skip
+            day = (bucket + self.hour_of_day) // 24
+            per_day = np.bincount(day, weights=eur)
+            if per_day.size > self.day_cost.size:
+                self.day_cost = np.concatenate([self.day_cost, np.zeros(per_day.size - self.day_cost.size)])
+            self.day_cost[: per_day.size] += per_day
         charging = (out.mode == core.MODE_NIGHT_CHARGE) | (out.mode == core.MODE_PLAN_CHARGE)
         if charging.any():
             self.nights.update(int(d) for d in np.unique(local_days(t[charging], tz)))
@@ -380,6 +393,9 @@ def simulate_streaming(
     }
     if out is not None and not keep_steps:
         files["daily_csv"] = daily.write_daily_csv(days, out / "daily.csv")
+    if out is not None and any(r.cost is not None for r in state.values()):
+        first_day = dt.datetime.fromtimestamp(source.first_utc, dt.UTC).astimezone(timeutil.zone(tz)).date()
+        files.update(_cost_per_day(state, first_day, out, plots, outputs.plot_formats))
     if plots:
         assert out is not None
         drawn = _plots(state, results, days, windows, source, config, definition, outputs, out, progress)
@@ -388,6 +404,28 @@ def simulate_streaming(
         runs=results, files=files, steps=source.steps, period_s=dt_s,
         engine_s=sum(r.engine_s for r in results.values()), simulate_s=simulate_s, days=days,
     )  # fmt: skip
+
+
+def _cost_per_day(
+    state: Mapping[str, _Run], first_day: dt.date, out: Path, plots: bool, formats: Sequence[str]
+) -> dict[str, Path]:
+    """cost_per_day.csv (a row per local day, a column per run [EUR]) and, with plots, its bar chart."""
+    runs = {name: r.day_cost.tolist() for name, r in state.items() if r.cost is not None}
+    n = max(len(c) for c in runs.values())
+    days = [first_day + dt.timedelta(days=i) for i in range(n)]
+    path = out / "cost_per_day.csv"
+    with path.open("w", encoding="utf-8", newline="") as f:
+        f.write(",".join(["date", *(f"{name}_eur" for name in runs)]) + "\n")
+        for i, day in enumerate(days):
+            cells = [f"{c[i]:.4f}" if i < len(c) else "" for c in runs.values()]
+            f.write(",".join([day.isoformat(), *cells]) + "\n")
+    files = {"cost_per_day_csv": path}
+    if plots:
+        from simulator.report.cost import cost_per_day_plot
+
+        for fmt in formats:
+            files[f"cost_per_day_{fmt}"] = cost_per_day_plot(days, runs, out / f"cost_per_day.{fmt}")
+    return files
 
 
 def _mark_partial(files: Iterable[TimeseriesFile]) -> None:

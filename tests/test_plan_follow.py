@@ -236,3 +236,13 @@ def test_a_plan_backtest_that_cannot_run_says_so_in_one_line(
     done = simulate(tmp_path, *args, "--timeseries", "none")
     assert done.returncode == 2 and message in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1 and "Traceback" not in done.stderr
+
+
+def test_the_cost_per_day_adds_up_to_the_runs_cost(two_days: Path) -> None:
+    days = pd.read_csv(two_days / "cost_per_day.csv")
+    assert days["date"].tolist() == ["2018-01-02", "2018-01-03"]
+    kpis = json.loads((two_days / "kpis.json").read_text())
+    for name in ("scm", "scm-rr-plan"):
+        cost = kpis[name]["cost"]
+        assert days[f"{name}_eur"].sum() == pytest.approx(cost["total_eur"], abs=1e-3)
+        assert cost["total_less_stored_eur"] == pytest.approx(cost["total_eur"] - cost["stored_change_eur"])

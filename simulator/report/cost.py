@@ -1,10 +1,12 @@
 """The cost block of a report: each result's ``cost`` entry (`controller.tariff.cost`) as a text table
-(pure: results in, text out). Printed under the KPI table by `vrfb-ems simulate`; None when no result has a
-cost (no tariff configured)."""
+(pure: results in, text out), printed under the KPI table by `vrfb-ems simulate` (None when no result has
+a cost: no tariff configured); the value of the stored energy's change; the cost per day's chart."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import datetime as dt
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from simulator.report.results import KpiResults
@@ -84,3 +86,25 @@ def _eur(x: Any) -> str:
 
 def _kwh(x: Any) -> str:
     return "n/a" if x is None else f"{float(x):.1f}"
+
+
+def cost_per_day_plot(days: Sequence[dt.date], costs: Mapping[str, Sequence[float]], path: Path) -> Path:
+    """Bars of each run's energy cost per local day [EUR] (cost_per_day.csv, drawn)."""
+    import numpy as np
+
+    from simulator.report.plots import new_figure, save_figure
+
+    fig = new_figure(max(6.0, min(0.5 * len(days) * max(len(costs), 1) + 3.0, 40.0)), 4.0)
+    ax = fig.add_subplot()
+    x = np.arange(len(days), dtype=np.float64)
+    width = 0.8 / max(len(costs), 1)
+    for i, (name, cost) in enumerate(costs.items()):
+        values = np.array([cost[d] if d < len(cost) else np.nan for d in range(len(days))])
+        ax.bar(x + (i - (len(costs) - 1) / 2.0) * width, values, width, label=strategy_label(name))
+    step = max(1, len(days) // 20)
+    ax.set_xticks(x[::step], [d.isoformat() for d in days[::step]], rotation=45, ha="right", fontsize="small")
+    ax.set_ylabel("energy cost [EUR/day]")
+    ax.set_title("Energy cost per day (import cost - export revenue, from the metered grid)")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize="small")
+    return save_figure(fig, path)
