@@ -21,7 +21,6 @@ import numpy as np
 import numpy.typing as npt
 
 from config.schema import Config
-from controller.daemon.forecast.pv import ac_limit_w
 from controller.planner.cycle import horizon_steps, plan_cycle
 from controller.planner.errors import PlanError
 from controller.planner.follow import NO_PLAN, FollowedPlan, Guidance, apply
@@ -31,6 +30,7 @@ from controller.pvforecast import (
     PvForecast,
     PvForecastError,
     Series,
+    ac_limit_w,
     ipma_class_forecast,
     noisy_oracle_forecast,
     oracle_forecast,

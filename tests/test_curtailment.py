@@ -14,6 +14,7 @@ from pydantic import ValidationError
 
 from config import Config, Strategy
 from config.curtailment import PvInverter
+from config.schema import PAPER_STRATEGIES
 from controller.decision import CoreState, Decision, Measurements, decide, setpoint_record
 from simulator.engine import CloudyDays, Response, RunResult, simulate
 from simulator.profiles.base import Profiles
@@ -121,7 +122,7 @@ def test_a_run_without_the_device_is_bit_for_bit_what_it_was_before_curtailment(
     day = slice(43200, 2 * 43200)
     profiles = Profiles(week.t_utc[day], DT, week.pv_w[day], week.load_w[day], "demo", "demo")
     digest = hashlib.sha256()
-    for strategy in Strategy:
+    for strategy in PAPER_STRATEGIES:  # the strategies there were
         for kind in ("lagged", "ideal"):
             response = Response.for_site(config, kind)
             r = simulate(config, profiles, strategy, CloudyDays("none", {}), response=response)

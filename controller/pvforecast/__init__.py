@@ -30,7 +30,7 @@ from controller.pvforecast.offline import (
     oracle_forecast,
     persistence_forecast,
 )
-from controller.pvforecast.power import PVLIB_MISSING, clear_sky_pv, pv_from_poa
+from controller.pvforecast.power import PVLIB_MISSING, ac_limit_w, clear_sky_pv, pv_from_poa
 from controller.pvforecast.spec import OFFLINE_ONLY, PROVIDERS, ForecastSpec, ForecastSpecError, parse_spec
 
 __all__ = [
@@ -50,6 +50,7 @@ __all__ = [
     "PvForecastError",
     "PvForecaster",
     "Series",
+    "ac_limit_w",
     "clear_sky_pv",
     "hourly_window",
     "ipma_class_forecast",

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from config.schema import PvArray, Site
+from config.schema import Config, PvArray, Site
 from controller.pvforecast.base import FloatArray, PvForecastError
 
 PVLIB_MISSING = "the open-meteo forecast needs pvlib: pip install 'vrfb-ems[sim]'"
@@ -27,6 +27,13 @@ WIND_SPEED_M_S = 1.0
 """Wind speed of the cell-temperature model [m/s] (the forecast asks for none)."""
 ALBEDO = 0.2
 """Ground reflectance of the clear-sky model's transposition [-] (Open-Meteo's GTI assumes the same)."""
+
+
+def ac_limit_w(config: Config) -> float:
+    """The PV inverter's rated AC power [W]: `devices.pv_inverter`'s, else the PV nameplate."""
+    pv_inverter = config.devices.pv_inverter
+    nameplate = config.site.pv.nameplate_w
+    return nameplate if pv_inverter is None else pv_inverter.rated_w(nameplate)
 
 
 def pv_from_poa(poa_w_m2: ArrayLike, temp_air_c: ArrayLike, pv: PvArray, ac_limit_w: float) -> FloatArray:

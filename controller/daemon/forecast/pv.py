@@ -36,6 +36,7 @@ from controller.pvforecast import (
     PvForecaster,
     PvForecastError,
     Series,
+    ac_limit_w,
     hourly_window,
     parse_spec,
     pv_from_poa,
@@ -51,13 +52,6 @@ HEADERS = {"Accept": "application/json", "Accept-Encoding": "identity",
 
 def _utc_now() -> dt.datetime:
     return dt.datetime.now(dt.UTC)
-
-
-def ac_limit_w(config: Config) -> float:
-    """The PV inverter's rated AC power [W]: `devices.pv_inverter`'s, else the PV nameplate."""
-    pv_inverter = config.devices.pv_inverter
-    nameplate = config.site.pv.nameplate_w
-    return nameplate if pv_inverter is None else pv_inverter.rated_w(nameplate)
 
 
 class OpenMeteoForecaster:
