@@ -170,3 +170,26 @@ def test_persistence_maps_local_hours_across_the_spring_change() -> None:
     measured = Series(t, 100.0 * local_hour)  # the power says the local hour it was measured at
     fc = persistence_forecast(measured, dt.datetime(2026, 3, 29, tzinfo=LISBON), 23, LISBON, issued=ISSUED)
     assert fc.power_w.tolist() == [100.0 * h for h in (0, *range(2, 24))]
+
+
+def test_the_clear_sky_follows_the_season_with_pvlib_and_falls_back_to_numpy_without(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The demo week's clear days (1 and 7 January 2018, measured PV 30.4 and 32.3 kWh) against the
+    clear-sky estimate: Ineichen's within 10 %; the numpy model's about 20 % below (its winter bias)."""
+    import sys
+
+    from controller.pvforecast import clearsky
+
+    t = dt.datetime(2018, 1, 1, tzinfo=dt.UTC).timestamp() + 3600.0 * np.arange(24 * 7)
+    clearsky._day.cache_clear()
+    power, model = clearsky.hourly_clear_sky_pv(t, SITE, 6740.0)
+    daily_kwh = power.reshape(7, 24).sum(axis=1) / 1000.0
+    assert model == "ineichen"
+    assert 0.9 < 30.4 / daily_kwh[0] < 1.1 and 0.9 < 32.3 / daily_kwh[6] < 1.1
+    clearsky._day.cache_clear()
+    monkeypatch.setitem(sys.modules, "pvlib", None)  # a daemon installed without the sim extra
+    fallback, model = clearsky.hourly_clear_sky_pv(t, SITE, 6740.0)
+    clearsky._day.cache_clear()
+    assert model == "numpy"
+    assert 0.7 < fallback.sum() / power.sum() < 0.9

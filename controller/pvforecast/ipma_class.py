@@ -11,7 +11,7 @@ import numpy as np
 
 from config.schema import Site
 from controller.pvforecast.base import HOUR_S, PvForecast, hourly_window
-from controller.pvforecast.power import clear_sky_pv, step_instants
+from controller.pvforecast.clearsky import hourly_clear_sky_pv
 
 CLASS_FACTORS = {"clear": 0.85, "cloudy": 0.35, "unknown": 0.6}
 """The day's PV as a share of the clear-sky PV, per IPMA class [-]. A coarse rule, not fitted: a clear
@@ -37,7 +37,7 @@ def ipma_class_forecast(
 ) -> PvForecast:
     """The class-scaled clear-sky PV of each hourly step: `CLASS_FACTORS` of the step's local date."""
     t = hourly_window(start, hours)
-    clear = clear_sky_pv(step_instants(t, HOUR_S), site, ac_limit_w).mean(axis=1)
+    clear, _model = hourly_clear_sky_pv(t, site, ac_limit_w)
     tz = zoneinfo.ZoneInfo(site.timezone)
     dates = [dt.datetime.fromtimestamp(s, dt.UTC).astimezone(tz).date() for s in t]
     factors = {d: CLASS_FACTORS[class_of(cloudy_for(d))] for d in set(dates)}
