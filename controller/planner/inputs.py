@@ -1,6 +1,6 @@
 """`PlanInputs` from what the controller has: the configuration, the tariff calendar, a PV forecast.
 
-The interface the strategy's scheduler will call (not wired yet: docs/planner.md); pure.
+The builders `controller.planner.cycle.plan_cycle` calls (the daemon and the simulator alike); pure.
 """
 
 from __future__ import annotations
