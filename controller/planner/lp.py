@@ -43,6 +43,9 @@ HIGHS_OPTIONS: Final[dict[str, bool | int | float | str]] = {
     "mip_rel_gap": 1e-4,  # only where binaries are added (docs/planner.md)
     "mip_abs_gap": 1e-3,  # [EUR]: a tenth of a cent over the horizon
 }
+RETRY_OPTIONS: Final[dict[str, bool | int | float | str]] = {"simplex_strategy": 1, "presolve": "on"}
+"""A solve that ends neither optimal nor out of time is run again once with these (dual simplex, presolve:
+HiGHS's defaults)."""
 MILP_SHARE: Final = 0.8
 """The share of the time left that a solve with binaries gets; at its end the best plan found is used,
 its gap stated (it always has one: it starts from the plan of the LP with export prices cut to import)."""
@@ -288,6 +291,17 @@ class _Problem:
         h.setOptionValue("time_limit", float(left) * (MILP_SHARE if n_int else 1.0))
         h.run()
         status = h.getModelStatus()
+        if status not in (highspy.HighsModelStatus.kOptimal, highspy.HighsModelStatus.kTimeLimit):
+            # the fast settings' primal simplex without presolve ends "unknown" on a few short, degenerate
+            # horizons (the last hours of a backtest): once more with HiGHS's own defaults
+            left = deadline_s - (time.perf_counter() - started)
+            if left > 0:
+                for option, value in RETRY_OPTIONS.items():
+                    h.setOptionValue(option, value)
+                h.setOptionValue("time_limit", float(left) * (MILP_SHARE if n_int else 1.0))
+                h.clearSolver()
+                h.run()
+                status = h.getModelStatus()
         self.mip_gap = None
         info = h.getInfo()
         feasible = info.primal_solution_status == int(highspy.SolutionStatus.kSolutionStatusFeasible)
