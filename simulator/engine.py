@@ -455,12 +455,20 @@ def simulate(
 ) -> RunResult:
     """Run one strategy over the profiles; `progress(n_steps_done)` is called after each chunk.
 
-    `response` defaults to the site's lagged response (`Response.for_site`).
+    `response` defaults to the site's lagged response (`Response.for_site`). scm-rr-plan plans as the daemon
+    does with ``setpoints.plan.forecast: ipma-class`` and no telemetry yet: the IPMA classes of `forecast`,
+    the load measured in the run, a horizon that does not know the run's end (`simulator.planning`).
     """
     n = len(profiles.t_utc)
     t_utc = np.ascontiguousarray(profiles.t_utc, dtype=np.float64)
+    planner = None
+    if strategy == Strategy.SCM_RR_PLAN:  # planned as the daemon plans: ipma-class, the load measured so far
+        from controller.pvforecast import ForecastSpec
+        from simulator.planning import OfflinePlanner
+
+        planner = OfflinePlanner(config, ForecastSpec("ipma-class"), dict(forecast.cloudy), None)
     run = StrategyRun(config, strategy, forecast, float(t_utc[0]), float(t_utc[-1]), profiles.period_s,
-                      response=response)  # fmt: skip
+                      response=response, planner=planner)  # fmt: skip
     pv = np.ascontiguousarray(profiles.pv_w, dtype=np.float64)
     load = np.ascontiguousarray(profiles.load_w, dtype=np.float64)
     out = StepOutputs.empty(n, curtail=run.curtail)
