@@ -246,3 +246,19 @@ def test_the_cost_per_day_adds_up_to_the_runs_cost(two_days: Path) -> None:
         cost = kpis[name]["cost"]
         assert days[f"{name}_eur"].sum() == pytest.approx(cost["total_eur"], abs=1e-3)
         assert cost["total_less_stored_eur"] == pytest.approx(cost["total_eur"] - cost["stored_change_eur"])
+
+
+def test_the_whole_array_simulation_plans_too() -> None:
+    """`simulator.engine.simulate` (the HIL's reference) plans scm-rr-plan as the daemon does, rather than
+    running its fallback."""
+    from simulator.engine import CloudyDays
+    from simulator.engine import simulate as simulate_arrays
+    from simulator.profiles import Profiles, demo_week
+
+    cfg = load_config(BI_DAILY)
+    week = demo_week(2.0, cfg.site)
+    day = slice(43200, 2 * 43200)  # 2 January: a workday after the holiday
+    profiles = Profiles(week.t_utc[day], 2.0, week.pv_w[day], week.load_w[day], "demo", "demo")
+    r = simulate_arrays(cfg, profiles, Strategy.SCM_RR_PLAN, CloudyDays("none", {}))
+    assert r.meta["plan"]["plans"] == 96 and r.meta["plan"]["failures"] == 0
+    assert (r.mode == int(Mode.PLAN_CHARGE)).any()
