@@ -115,6 +115,11 @@ class CycleScheduler:
     def get_job(self, job_id: str) -> CycleJob | None:
         return self._jobs.get(job_id)
 
+    def remove_job(self, job_id: str) -> None:
+        """Remove a job (its runs under way go on); KeyError for an unknown id, as APScheduler's
+        JobLookupError is one."""
+        del self._jobs[job_id]
+
     def get_jobs(self) -> list[CycleJob]:
         return list(self._jobs.values())
 
