@@ -24,7 +24,7 @@ from typing import Protocol, TypeVar
 
 import structlog
 
-from config.schema import Config
+from config.schema import Config, Strategy
 from controller import core
 from controller.daemon.clock import Clock
 from controller.daemon.curtailment import Curtailment
@@ -39,6 +39,7 @@ from controller.decision import (
     Measurements,
     decide,
 )
+from controller.planner.follow import Guidance, apply
 from controller.ramps import Loop, RampWatch, SlidingWatch
 from controller.timeutil import night_date, seconds_of_day, utc_offset_s
 from drivers.protocols import BatteryInverter, PowerMeter
@@ -57,6 +58,12 @@ class ForecastSource(Protocol):
 class NoForecast:
     def cloudy_for(self, date: dt.date) -> bool | None:
         return None
+
+
+class PlanGuide(Protocol):
+    """The plan in force (`controller.daemon.plan.PlanService`), for strategy scm-rr-plan."""
+
+    def guidance(self, t_utc: float) -> Guidance: ...
 
 
 class Sink(Protocol):
@@ -102,8 +109,10 @@ class ControlLoop:
         before_cycle: Callable[[], None] | None = None,
         on_cycle_start: Callable[[], Awaitable[None]] | None = None,
         curtailment: Curtailment | None = None,
+        plan: PlanGuide | None = None,
     ) -> None:
         self.pv_meter, self.grid_meter = pv_meter, grid_meter
+        self.plan = plan  # scm-rr-plan: its guidance goes into the setpoint record each cycle
         # the PV inverter's limit (devices.pv_inverter): the core curtails only while this writes it
         self.curtailment = curtailment
         # Every write to the inverter, the shutdown setpoint included, passes this one guard.
@@ -247,6 +256,9 @@ class ControlLoop:
         t_local = t_utc + utc_offset_s(t_utc, self.config.site.tz)
         cloudy = self.forecast.cloudy_for(night_date(t_local, self._decision_s))
         measured = Measurements(pv_w, load_w, soc, p_ch, p_dis, battery_w)
+        if self.plan is not None and self.config.setpoints.strategy == Strategy.SCM_RR_PLAN:
+            # each cycle: a live edit or the end of curtailment rebuilds the record without it
+            apply(self.sp, self.plan.guidance(t_utc))
         decision = decide(measured, self.state, self.sp, t_local, cloudy)
         self.state = decision.state
         command: float | None
