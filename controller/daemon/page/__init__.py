@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 from controller.daemon.page.curves import MAX_POINTS, CurvesBusy, DayCurves
 from controller.daemon.page.routes import PageRoutes, Response
-from controller.daemon.page.view import Decisions, LiveView
+from controller.daemon.page.view import Decisions, LiveView, PlanSummary
 
 if TYPE_CHECKING:
     from config.schema import Config
@@ -42,15 +42,18 @@ class Page:
 
 
 def make_page(config: Config, telemetry_db: str | Path, decisions: Decisions, metrics: Metrics,
-              health: Health, config_path: str | None = None) -> Page:  # fmt: skip
+              health: Health, config_path: str | None = None,
+              plan: PlanSummary | None = None) -> Page:  # fmt: skip
     """The page of a daemon: the decision in force goes to the metrics' forecast gauges too, and the cost
-    under the configured tariff (`controller.daemon.cost`) to /metrics."""
+    under the configured tariff (`controller.daemon.cost`) to /metrics; `plan`: scm-rr-plan's plans
+    (`controller.daemon.plan.PlanService`)."""
     cost = None
     if config.tariff is not None:
         from controller.daemon.cost import CostMeter
 
         cost = CostMeter(config, telemetry_db)
         metrics.bind_cost(cost)
-    view = LiveView(config, decisions, on_forecast=metrics.set_forecast, config_path=config_path, cost=cost)
+    view = LiveView(config, decisions, on_forecast=metrics.set_forecast, config_path=config_path, cost=cost,
+                    plan=plan)  # fmt: skip
     curves = DayCurves(telemetry_db, config)
     return Page(view, curves, PageRoutes(view, curves, health))

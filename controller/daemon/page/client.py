@@ -139,6 +139,9 @@ def format_status(url: str, s: Status) -> str:
             )
         else:
             lines.append(f"night charge in force: night of {f['night']} ({window}): not decided yet")
+    p = doc.get("plan")
+    if p:
+        lines.extend(_plan_lines(p, tz))
     devices = doc.get("devices") or {}
     shown = []
     for name, d in devices.items():
@@ -154,3 +157,33 @@ def format_status(url: str, s: Status) -> str:
     for part, why in (health.get("degraded") or {}).items():
         lines.append(f"degraded: {part}: {why}")
     return "\n".join(lines)
+
+
+PLAN_STEPS: Final = 8  # the coming steps of the plan listed
+
+
+def _plan_lines(p: dict[str, Any], tz: str) -> list[str]:
+    """scm-rr-plan: the plan in force and its next steps, or why none (the paper's rule meanwhile)."""
+    made = p.get("made_utc")
+    if not p.get("in_force"):
+        tried = "" if made is None else f", last attempt {_local(made, tz)}"
+        return [f"plan: no plan: {p.get('reason')} (paper rule){tried}"]
+    fallback = f" (fallback: {p['forecast_fallback']})" if p.get("forecast_fallback") else ""
+    target = p.get("soc_target_now")
+    lines = [
+        f"plan in force: made {_local(made, tz)}, {p.get('status')}, solve {p.get('solve_ms')} ms, "
+        f"until {_local(p.get('horizon_end_utc'), tz)}, PV forecast {p.get('forecast')}{fallback}, "
+        f"grid charge {p.get('grid_charge_kwh')} kWh planned"
+        + ("" if target is None else f", SOC target now {100 * target:.1f} %")
+    ]
+    steps = p.get("steps") or {}
+    rows = zip(steps.get("t_utc", []), steps.get("soc", []), steps.get("floor_soc", []),
+               steps.get("grid_charge_w", []), steps.get("import_price", []), strict=False)  # fmt: skip
+    for t, soc, floor, grid, price in list(rows)[:PLAN_STEPS]:
+        lines.append(
+            f"  {_local(t, tz)[11:16]} SOC {100 * soc:.1f} % (floor {100 * floor:.1f} %), "
+            f"grid charge {_w(grid)}, import {price:.4f} EUR/kWh"
+        )
+    for warning in p.get("warnings") or []:
+        lines.append(f"  plan warning: {warning}")
+    return lines

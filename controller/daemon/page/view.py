@@ -37,6 +37,12 @@ class Decisions(Protocol):
     def decision_for(self, date: dt.date) -> ForecastDecision | None: ...
 
 
+class PlanSummary(Protocol):
+    """The plan in force (`controller.daemon.plan.PlanService`): None when the strategy does not plan."""
+
+    def summary(self, t_utc: float | None) -> dict[str, Any] | None: ...
+
+
 ForecastListener = Callable[["ForecastDecision | None", "float | None"], None]
 
 
@@ -94,6 +100,7 @@ class LiveView:
         wall_clock: Callable[[], float] = time.time,
         config_path: str | None = None,
         cost: CostMeter | None = None,
+        plan: PlanSummary | None = None,
     ) -> None:
         # which daemon this is: `vrfb-ems status` names it, so it never reports another instance silently
         self.identity = {
@@ -103,6 +110,7 @@ class LiveView:
         }
         self._decisions = decisions
         self._cost = cost  # today's cost under the tariff; fed here, each cycle
+        self._plan = plan
         self._on_forecast = on_forecast
         self._wall_clock = wall_clock
         self.started_utc = wall_clock()
@@ -190,6 +198,8 @@ class LiveView:
             },
             "forecast": _forecast_json(cfg, night, decision),
             "cost": None if self._cost is None else self._cost.today(),  # None: no tariff configured
+            # scm-rr-plan: the plan in force, or why none (None under the other strategies)
+            "plan": None if self._plan is None else self._plan.summary(_t_utc(record)),
         }
         return doc
 
@@ -198,6 +208,10 @@ class LiveView:
         with self._lock:
             cfg, version = self._s.config, self._s.config_version
         return {"config_version": version, "config": cfg.model_dump(mode="json")}
+
+
+def _t_utc(record: CycleRecord | None) -> float | None:
+    return None if record is None else record.t_utc
 
 
 def _num(x: float | None, digits: int = 1) -> float | None:

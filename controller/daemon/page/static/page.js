@@ -107,6 +107,7 @@ function showNow(s) {
   showDevices(s.devices);
   showForecast(s.forecast, s.strategy);
   showCost(s.cost);
+  showPlan(s.plan);
   setText("updated", "updated " + new Date().toLocaleTimeString());
 }
 
@@ -128,6 +129,54 @@ function showCost(c) {
   setText("cost-sub", now + saved);
   $("cost-sub").title = c.tariff + (c.by_period ? "\n" + Object.entries(c.by_period)
     .map(([p, v]) => p + ": " + money(v)).join("\n") : "");
+}
+
+// scm-rr-plan: the plan in force (the next 48 h: planned SOC, SOC floor, import price, grid charge), or
+// why there is none (the paper's rule meanwhile). Hidden under the other strategies.
+function showPlan(p) {
+  const panel = $("plan-panel");
+  panel.hidden = !p;
+  if (!p) return;
+  const box = $("plan");
+  box.dataset.inForce = String(p.in_force);
+  setText("plan-made", p.made_utc ? "made " + localTime(p.made_utc, true) : "");
+  const svg = $("chart-plan");
+  if (!p.in_force) {
+    box.replaceChildren();
+    const div = document.createElement("div");
+    div.className = "fallback";
+    div.textContent = "no plan: " + p.reason + " (paper rule)";
+    box.appendChild(div);
+    svg.replaceChildren();
+    svg.dataset.points = "0";
+    return;
+  }
+  const fallback = p.forecast_fallback ? " (fallback: " + p.forecast_fallback + ")" : "";
+  box.textContent = p.status + ", solve " + p.solve_ms + " ms, PV forecast " + p.forecast + fallback +
+    ", grid charge " + p.grid_charge_kwh + " kWh planned, until " + localTime(p.horizon_end_utc, true);
+  drawPlan(p.steps);
+}
+
+function drawPlan(d) {
+  const svg = $("chart-plan");
+  const n = d.t_utc.length;
+  if (!n) return;
+  const x0 = d.t_utc[0], x1 = d.t_utc[n - 1] + d.step_s;
+  const f = frame(svg, x0, x1, 0, 100);
+  const charging = [];
+  d.t_utc.forEach((t, i) => { if (d.grid_charge_w[i] > 0) charging.push([t, t + d.step_s]); });
+  spans(f, charging, "charging", 0, 3);
+  axes(f, [0, 25, 50, 75, 100], (v) => v + " %");
+  const ends = d.t_utc.map((t) => t + d.step_s);
+  line(f, ends, d.soc.map((v) => 100 * v), "soc");
+  line(f, d.t_utc, d.floor_soc.map((v) => 100 * v), "floor");
+  const top = Math.max(...d.import_price, 0.01);
+  const scale = (v) => (100 * v) / (1.1 * top); // the price on the SOC axis: 0 .. 110 % of its maximum
+  line(f, d.t_utc, d.import_price.map(scale), "price");
+  el(svg, "text", { x: f.W - f.m.r, y: f.m.t + 10, "text-anchor": "end" },
+     "import price, max " + top.toFixed(4) + "/kWh");
+  nowLine(f);
+  svg.dataset.points = String(n);
 }
 
 function showDevices(devices) {
