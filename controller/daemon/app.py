@@ -45,6 +45,7 @@ from controller.daemon.forecast import ForecastService
 from controller.daemon.live_config import LiveConfig
 from controller.daemon.loop import SHUTDOWN_WRITE_TIMEOUT_S as SHUTDOWN_WRITE_S
 from controller.daemon.loop import ControlLoop, Sink
+from controller.daemon.plan import PlanCollector, PlanService, reschedule_plan_on_edit, start_plan_schedule
 from controller.daemon.record import CycleRecord
 from controller.daemon.shadow import ShadowInverter
 from controller.decision import Decision
@@ -321,9 +322,12 @@ class Daemon:
         health.watch("telemetry", lambda: writer.failure)
         metrics.bind_health(health)
         forecast = ForecastService(cfg, data_dir=self.data_dir, clock=self.utc_now)
+        # scm-rr-plan's plans (made off the event loop); idle under the other strategies
+        plan = PlanService(cfg, clock=self.clock.time, decisions=forecast)
         # the live page at / of the endpoint
-        page = make_page(cfg, writer.path, forecast, metrics, health, config_path=self.config_path)
+        page = make_page(cfg, writer.path, forecast, metrics, health, config_path=self.config_path, plan=plan)
         self._closers.append(page.close)
+        metrics.registry.register(PlanCollector(plan, page.view.latest_t_utc))
         server = start_metrics_server(cfg.observability, metrics, health, page.routes, _activated_socket())
         if server is not None:
             self._closers.append(server.close)
@@ -342,6 +346,7 @@ class Daemon:
             SystemdSink(notifier, WatchdogPacer(notifier, watchdog_interval_s())),
             page.view,  # the state in force, and the decision in force on /metrics
             events,  # night charge, mode changes, the daily summary in the log
+            plan,  # the measured load, PV and SOC the next plan starts from
         ]
         if self.options.until_utc is not None:
             sinks.append(_StopAt(self.options.until_utc, self.stop))
@@ -366,7 +371,14 @@ class Daemon:
                 metrics.config_reload(False)
                 watcher.refused = 0
 
-        scheduler, check, cycle_start = self._forecast_schedule(forecast)
+        scheduler, check, forecast_start = self._forecast_schedule(forecast)
+        plan_scheduler, plan_start = self._plan_schedule(plan, scheduler)
+
+        async def cycle_start() -> None:
+            if forecast_start is not None:
+                await forecast_start()
+            await plan_start()
+
         self.loop = loop = ControlLoop(
             cfg,
             pv_meter=pv_meter,
@@ -378,6 +390,7 @@ class Daemon:
             before_cycle=before_cycle,
             on_cycle_start=cycle_start,
             curtailment=curtailment,
+            plan=plan,
         )
         live.subscribe("loop", lambda old, new: loop.apply_config(new))
         self._install_signals(watcher)
@@ -391,6 +404,8 @@ class Daemon:
             self._background(forecast.run_missed(self.utc_now()), "forecast-missed-run")
         start_forecast_schedule(scheduler, forecast, cfg)
         live.subscribe("scheduler", reschedule_on_edit(scheduler, forecast))
+        start_plan_schedule(plan_scheduler, plan, cfg)  # no job unless the strategy is scm-rr-plan
+        live.subscribe("plan", reschedule_plan_on_edit(plan_scheduler, plan))
         # APScheduler sleeps its waits on the monotonic clock: the check (every 30 s) catches a step of the
         # wall clock; on the stepped clock the loop runs it at each cycle instead (`cycle_start`)
         if not self._stepped:
@@ -415,8 +430,9 @@ class Daemon:
         finally:
             self._arm_stop_deadline()
             notifier.stopping("stopping: commanding the shutdown setpoint")
-            if scheduler.running:
-                scheduler.shutdown(wait=False)
+            for timer in {id(scheduler): scheduler, id(plan_scheduler): plan_scheduler}.values():
+                if timer.running:
+                    timer.shutdown(wait=False)
             await self._cancel_background()
             confirmed = await self._shutdown(loop)
             with contextlib.suppress(Exception):  # the PV inverter's limit released (logged either way)
@@ -502,6 +518,35 @@ class Daemon:
             await self._until_stopped(check.check())
 
         return cycle, check, cycle_start
+
+    def _plan_schedule(
+        self, plan: PlanService, scheduler: JobScheduler
+    ) -> tuple[JobScheduler, Callable[[], Awaitable[None]]]:
+        """The replan job's scheduler, and what the loop runs at each cycle start for the plan.
+
+        On the system clock the job shares the forecast's `AsyncIOScheduler`. On a simulated clock it has
+        a `CycleScheduler` of its own, run at each cycle start without waiting: a replan never holds the
+        loop up, on any clock. The plan at start is made once a cycle has read the SOC: in the background,
+        but awaited on the plant's stepped clock (deterministic runs; the plant waits meanwhile).
+        """
+        from controller.daemon.forecast.driven import CycleScheduler
+
+        timer: JobScheduler = scheduler
+        cycles: CycleScheduler | None = None
+        if not isinstance(self.clock, SystemClock):
+            timer = cycles = CycleScheduler(self.config.site.tz, self.utc_now)
+
+        async def plan_start() -> None:
+            if plan.start_pending and plan.soc is not None:
+                plan.start_pending = False
+                if self._stepped:
+                    await self._until_stopped(plan.replan("start"))
+                else:
+                    self._background(plan.replan("start"), "plan-start")
+            if cycles is not None:
+                await cycles.run_pending()
+
+        return timer, plan_start
 
     @property
     def _stepped(self) -> bool:
