@@ -4,7 +4,7 @@
 |---|---|
 | ``/`` | the page: plain HTML, CSS and JavaScript from ``static/``, no build step, no third-party code |
 | ``/page.css``, ``/page.js`` | its style and script |
-| ``/api/now`` | the latest cycle, the devices, the decision in force (`LiveView.now`) |
+| ``/api/now`` | the latest cycle, the devices, the decision and the plan in force (`LiveView.now`) |
 | ``/api/today`` | today's curves, downsampled (`DayCurves.today`) |
 | ``/api/config`` | the configuration in force, secrets masked |
 | ``/api/status`` | ``/api/now`` with the health of ``/healthz``; 200 healthy, 503 not (`vrfb-ems status`) |

@@ -2,8 +2,8 @@
 
 A sink of the control loop (in-memory work only): the latest cycle, each device's faults and since when,
 the night-charge decision in force (the one the core is given for the night the cycle belongs to), the
-configuration in force, counts since the start. The HTTP threads read it (`now`, `status`, `config`)
-under a lock held only to copy a few references.
+plan in force (scm-rr-plan), the configuration in force, counts since the start. The HTTP threads read
+it (`now`, `status`, `config`) under a lock held only to copy a few references.
 """
 
 from __future__ import annotations
@@ -88,6 +88,8 @@ class LiveView:
         The device names the loop uses in its faults.
     wall_clock : callable
         UTC seconds (the uptime is on the wall clock, whatever clock the loop runs on).
+    plan : PlanSummary, optional
+        scm-rr-plan's plans (`controller.daemon.plan.PlanService`): ``plan`` in `now` (None without).
     """
 
     def __init__(
