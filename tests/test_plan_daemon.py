@@ -31,12 +31,18 @@ from controller.daemon.record import CycleRecord
 from controller.planner.cycle import plan_cycle
 from controller.planner.follow import FollowedPlan
 from simulator.plant import Plant
+from tests.browser import Browser, BrowserError, browser_unusable, find_chromium
 from tests.ipma_server import IpmaServer, Reply
 from tests.plant_helpers import T0_UTC, flat_profiles
+from tests.ports import listening_socket
+from tests.test_daemon import DaemonProcess, config_doc, daemon, sunny_plant, wait_for, write_yaml
 from tests.test_frozen_inverter import site
 from tests.test_loop import Recorder, run_cycles
 from tests.test_plant_units import PlantClock
+from tests.test_status import healthz, run_status
 from tests.test_tariff_config import BI_DAILY
+
+pytestmark = pytest.mark.slow  # the plant, a daemon process, a browser: left out by `tasks.py test --fast`
 
 WAIT_S = 60.0  # generous: nothing here asserts on speed
 CHARGE_RAMP_CYCLES = 320  # 3 kW at the ramp limit (10 %/min of the PV nameplate), then on
@@ -314,14 +320,12 @@ def test_other_strategies_show_no_plan() -> None:
 # --- the daemon, a process --------------------------------------------------------------------------------
 
 
-async def test_the_daemon_plans_at_start_and_shows_it_on_status_and_metrics(
+@contextlib.asynccontextmanager
+async def plan_daemon(
     tmp_path: Path, ipma_server: IpmaServer
-) -> None:
-    """Open-Meteo answers 502: the plan is made on ``ipma-class``, and says so."""
-    from tests.ports import listening_socket
-    from tests.test_daemon import config_doc, daemon, sunny_plant, wait_for, write_yaml
-    from tests.test_status import healthz, run_status
-
+) -> AsyncIterator[tuple[DaemonProcess, int, Path]]:
+    """`vrfb-ems run` under scm-rr-plan (a process) against the plant, serving its endpoint on a socket
+    this test holds; Open-Meteo (the loopback stand-in) answers 502. Yields once two plans were made."""
     ipma_server.reply(FORECAST_PATH, Reply.raw("<html>Bad Gateway</html>", 502))
     async with sunny_plant() as plant, contextlib.AsyncExitStack() as stack:
         listen = stack.enter_context(listening_socket())
@@ -336,9 +340,17 @@ async def test_the_daemon_plans_at_start_and_shows_it_on_status_and_metrics(
         async with daemon(cfg, tmp_path / "daemon.log", listen=listen) as d:
             await wait_for("the replan", lambda: len(d.events("plan.updated")) >= 2, d)
             await wait_for("a healthy endpoint", lambda: healthz(port) == 200, d)
-            res = await asyncio.to_thread(run_status, "--config", str(cfg))
-            metrics = await asyncio.to_thread(_get, f"http://127.0.0.1:{port}/metrics")
+            yield d, port, cfg
             assert await d.stop() == 0, d.log_text()
+
+
+async def test_the_daemon_plans_at_start_and_shows_it_on_status_and_metrics(
+    tmp_path: Path, ipma_server: IpmaServer
+) -> None:
+    """The plan is made on ``ipma-class`` (Open-Meteo fails), and says so."""
+    async with plan_daemon(tmp_path, ipma_server) as (d, port, cfg):
+        res = await asyncio.to_thread(run_status, "--config", str(cfg))
+        metrics = await asyncio.to_thread(_get, f"http://127.0.0.1:{port}/metrics")
     updated, replanned = d.events("plan.updated")[:2]
     assert (updated["trigger"], replanned["trigger"]) == ("start", "schedule")
     assert updated["forecast"] == "ipma-class"
@@ -350,6 +362,46 @@ async def test_the_daemon_plans_at_start_and_shows_it_on_status_and_metrics(
     assert "PV forecast ipma-class (fallback: " in head
     assert "vrfb_ems_plan_in_force 1.0" in metrics
     assert "vrfb_ems_plan_solve_seconds " in metrics
+
+
+PLAN_JS = """(() => {
+  const p = document.getElementById('plan'), svg = document.getElementById('chart-plan');
+  return {hidden: document.getElementById('plan-panel').hidden, inForce: p.dataset.inForce,
+          text: p.textContent, points: svg.dataset.points, lines: svg.querySelectorAll('polyline').length};
+})()"""
+
+
+@pytest.fixture(scope="module")
+def browser_binary() -> str:
+    """Headless Chromium, once it has started and answered (else the test is skipped, saying why)."""
+    binary = find_chromium()
+    why = browser_unusable(binary)
+    if why is not None or binary is None:
+        pytest.skip(why or "no browser")
+    return binary
+
+
+async def test_the_live_page_shows_the_plan_panel_in_chromium(
+    tmp_path: Path, ipma_server: IpmaServer, browser_binary: str
+) -> None:
+    async with plan_daemon(tmp_path, ipma_server) as (_, port, _cfg):
+        shown = await asyncio.to_thread(_plan_panel, browser_binary, port, tmp_path / "page.png")
+    assert shown["hidden"] is False and shown["inForce"] == "true"
+    assert "PV forecast ipma-class (fallback: " in shown["text"]
+    assert int(shown["points"]) >= 180, "the next 48 h of 15-min steps (from the step in force)"
+    assert shown["lines"] == 3, "planned SOC, SOC floor, import price"
+
+
+def _plan_panel(binary: str, port: int, screenshot: Path) -> dict[str, Any]:
+    with Browser(binary, width=1280, height=1800) as browser:
+        try:
+            browser.open(f"http://127.0.0.1:{port}/")
+            browser.wait_for("+document.getElementById('chart-plan').dataset.points > 0", timeout_s=WAIT_S)
+            shown: dict[str, Any] = browser.evaluate(PLAN_JS)
+            browser.screenshot(screenshot)
+        except BrowserError as exc:
+            raise AssertionError(f"{exc}\n{browser.stderr_tail()}") from exc
+    return shown
 
 
 def _get(url: str) -> str:

@@ -215,7 +215,8 @@ function showForecast(f, strategy) {
   const span = localTime(f.window_utc[0]) + "–" + localTime(f.window_utc[1]);
   if (!f.decided) {
     box.dataset.decided = "no";
-    line(strategy === "scm-rr-wf" ? "not decided yet" : "no night charging under " + strategy, "verdict");
+    const nights = strategy === "scm-rr-wf" || strategy === "scm-rr-plan"; // scm-rr-plan: when no plan
+    line(nights ? "not decided yet" : "no night charging under " + strategy, "verdict");
     line("night of " + f.night + ", window " + span);
     return;
   }
