@@ -191,6 +191,19 @@ async def test_a_live_edit_that_rebuilds_the_setpoints_keeps_the_plan() -> None:
     assert all(r.reason == "plan-hold" for r in before + after), show(before + after)
 
 
+async def test_a_live_edit_of_the_tariff_takes_effect_at_the_next_replan() -> None:
+    async with running(plan_config()) as h:
+        await h.cycles(1)
+        assert await h.replan()
+        t = h.rec.records[-1].t_utc
+        assert h.service.guidance(t).charge_w == 0.0  # the example's prices: no grid charge tonight
+        dear = plan_config(dear=0.5).model_copy(update={"devices": h.config.devices})
+        h.service.apply_config(dear)
+        assert h.service.guidance(t).charge_w == 0.0, "the plan in force until the next replan"
+        assert await h.replan()
+        assert h.service.guidance(t).charge_w > 0.0  # filling up in vazio pays at 0.5 EUR/kWh
+
+
 # --- (b) failures fall back to the paper's rule -----------------------------------------------------------
 
 

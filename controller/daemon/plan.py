@@ -174,10 +174,11 @@ class PlanService:
 
     def apply_config(self, config: Config) -> None:
         """A live edit: the next replan plans with it (the tariff, the forecast, the plan's settings)."""
-        was = enabled(self.config)
+        was, old = enabled(self.config), self.config
         self.config = config
         self.history.default_w = config.setpoints.plan.default_load_w
-        self._build(config)
+        if _inputs(old) != _inputs(config):
+            self._build(config)
         if enabled(config) and not was:
             self.start_pending = True
         elif was and not enabled(config):
@@ -275,6 +276,9 @@ class PlanService:
         return await forecaster.forecast(start, hours)
 
     def _adopt(self, followed: FollowedPlan, now: float, trigger: str, pv: PvForecast) -> None:
+        if not enabled(self.config):  # the strategy was edited away during the solve
+            log.info("plan.discarded", trigger=trigger, strategy=str(self.config.setpoints.strategy))
+            return
         plan = followed.plan
         grid_kwh = float((followed.charge_w * plan.step_s).sum()) / 3.6e6
         self._set(_Outcome(followed, now, "", pv.source, pv.fallback_reason, grid_kwh))
@@ -354,6 +358,12 @@ class PlanService:
             },
         )
         return doc
+
+
+def _inputs(config: Config) -> tuple[object, ...]:
+    """What the calendar and the PV forecaster are made of."""
+    plan = config.setpoints.plan.forecast
+    return (config.tariff, config.site, config.forecast, plan, config.devices.pv_inverter)
 
 
 class _NotPlanned(Exception):
