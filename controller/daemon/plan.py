@@ -143,7 +143,7 @@ class PlanService:
     ) -> None:
         self.config = config
         self._clock, self._decisions, self._solver = clock, decisions, solver
-        self.history = LoadHistory(config.setpoints.plan.default_load_w)
+        self.history = self._new_history(config)
         self._pv: dict[int, tuple[float, int]] = {}  # measured PV per quarter hour: sum, count
         self._pv_newest = -(2**62)
         self.soc: float | None = None
@@ -157,6 +157,17 @@ class PlanService:
         self._calendar: TariffCalendar | None = None
         self._forecaster: PvForecaster | None = None
         self._build(config)
+
+    def _new_history(self, config: Config) -> LoadHistory:
+        """The load forecast, as the simulator's: by local quarter hour and kind of day (the holidays of
+        the tariff in force, looked up when the forecast is asked)."""
+        return LoadHistory(config.setpoints.plan.default_load_w, config.site.timezone, self._is_holiday)
+
+    def _is_holiday(self, days: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
+        calendar = self._calendar
+        if calendar is None:
+            return np.zeros(np.shape(days), dtype=np.bool_)
+        return calendar.is_holiday(days)
 
     def _build(self, config: Config) -> None:
         self._calendar = None
@@ -177,6 +188,8 @@ class PlanService:
         was, old = enabled(self.config), self.config
         self.config = config
         self.history.default_w = config.setpoints.plan.default_load_w
+        if old.site.timezone != config.site.timezone:  # its quarter hours are local: start again
+            self.history = self._new_history(config)
         if _inputs(old) != _inputs(config):
             self._build(config)
         if enabled(config) and not was:
