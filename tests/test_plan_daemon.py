@@ -16,6 +16,7 @@ from collections.abc import AsyncIterator, MutableMapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 from structlog.testing import capture_logs
@@ -204,6 +205,29 @@ async def test_a_live_edit_of_the_tariff_takes_effect_at_the_next_replan() -> No
         assert h.service.guidance(t).charge_w > 0.0  # filling up in vazio pays at 0.5 EUR/kWh
 
 
+async def test_the_load_earlier_runs_measured_is_read_from_the_telemetry(tmp_path: Path) -> None:
+    """A restart forecasts the load from the days before it (the telemetry), not from the default."""
+    from controller.daemon.telemetry import TelemetryWriter, config_meta
+
+    config = plan_config()
+    db = tmp_path / "telemetry.sqlite"
+    day = T0_UTC - 86400.0  # 31 December: 2500 W from 00:00 to 01:00, 400 W after
+    with TelemetryWriter(db, meta=config_meta(config), retention_days=None) as writer:
+        for k in range(0, 7200, 2):
+            load = 2500.0 if k < 3600 else 400.0
+            assert writer.append(CycleRecord(t_utc=day + k, pv_w=0.0, load_w=load, grid_w=load, soc=0.3,
+                                             mode="scm", reason="none", strategy="scm-rr-plan"))  # fmt: skip
+        assert writer.flush(timeout_s=60.0)
+    service = PlanService(config, clock=lambda: T0_UTC)
+    default = service.history.forecast(np.array([T0_UTC, T0_UTC + 3600.0]))
+    with capture_logs() as logs:
+        assert await service.seed(db, before_utc=T0_UTC) == 3600
+        assert await service.seed(tmp_path / "none.sqlite") == 0
+    assert default.tolist() == [config.setpoints.plan.default_load_w] * 2
+    assert service.history.forecast(np.array([T0_UTC, T0_UTC + 3600.0])).tolist() == [2500.0, 400.0]
+    assert [e["event"] for e in logs] == ["plan.history_loaded", "plan.history_unavailable"]
+
+
 # --- (b) failures fall back to the paper's rule -----------------------------------------------------------
 
 
@@ -370,6 +394,9 @@ async def test_the_daemon_plans_at_start_and_shows_it_on_status_and_metrics(
     assert "502" in updated["forecast_fallback"]
     assert d.events("pv_forecast.fallback") and not d.events("plan.fallback")
     assert d.events("plan.scheduled")
+    names = [e["event"] for e in d.events()]  # the telemetry's history is read before the first plan
+    [history] = [n for n in names if n.startswith("plan.history_")]
+    assert names.index(history) < names.index("plan.updated")
     assert res.returncode == 0, res.stderr
     [head] = [line for line in res.stdout.splitlines() if line.startswith("plan in force: made ")]
     assert "PV forecast ipma-class (fallback: " in head

@@ -372,7 +372,7 @@ class Daemon:
                 watcher.refused = 0
 
         scheduler, check, forecast_start = self._forecast_schedule(forecast)
-        plan_scheduler, plan_start = self._plan_schedule(plan, scheduler)
+        plan_scheduler, plan_start = self._plan_schedule(plan, scheduler, writer.path)
 
         async def cycle_start() -> None:
             if forecast_start is not None:
@@ -520,14 +520,15 @@ class Daemon:
         return cycle, check, cycle_start
 
     def _plan_schedule(
-        self, plan: PlanService, scheduler: JobScheduler
+        self, plan: PlanService, scheduler: JobScheduler, telemetry_db: str | Path
     ) -> tuple[JobScheduler, Callable[[], Awaitable[None]]]:
         """The replan job's scheduler, and what the loop runs at each cycle start for the plan.
 
         On the system clock the job shares the forecast's `AsyncIOScheduler`. On a simulated clock it has
         a `CycleScheduler` of its own, run at each cycle start without waiting: a replan never holds the
-        loop up, on any clock. The plan at start is made once a cycle has read the SOC: in the background,
-        but awaited on the plant's stepped clock (deterministic runs; the plant waits meanwhile).
+        loop up, on any clock. The plan at start is made once a cycle has read the SOC, after the load and PV
+        earlier runs measured have been read from the telemetry (the load forecast's history): in the
+        background, but awaited on the plant's stepped clock (deterministic runs; the plant waits).
         """
         from controller.daemon.forecast.driven import CycleScheduler
 
@@ -536,13 +537,22 @@ class Daemon:
         if not isinstance(self.clock, SystemClock):
             timer = cycles = CycleScheduler(self.config.site.tz, self.utc_now)
 
+        seeded = False
+
+        async def start() -> None:
+            nonlocal seeded
+            if not seeded:  # once: the load earlier runs measured, up to this run's first cycle
+                seeded = True
+                await plan.seed(telemetry_db, before_utc=plan.first_utc)
+            await plan.replan("start")
+
         async def plan_start() -> None:
             if plan.start_pending and plan.soc is not None:
                 plan.start_pending = False
                 if self._stepped:
-                    await self._until_stopped(plan.replan("start"))
+                    await self._until_stopped(start())
                 else:
-                    self._background(plan.replan("start"), "plan-start")
+                    self._background(start(), "plan-start")
             if cycles is not None:
                 await cycles.run_pending()
 

@@ -30,6 +30,7 @@ import math
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Protocol
 
 import numpy as np
@@ -42,10 +43,12 @@ from prometheus_client.registry import Collector
 from config.schema import Config, Strategy
 from controller.daemon.forecast.errors import ForecastError
 from controller.daemon.forecast.pv import FallbackForecaster, make_forecaster
+from controller.daemon.telemetry.reader import read_cycles
 from controller.planner.cycle import horizon_steps, plan_cycle
 from controller.planner.errors import PlanError
 from controller.planner.follow import NO_PLAN, FollowedPlan, Guidance
 from controller.planner.inputs import step_starts
+from controller.planner.load import DAYS as LOAD_DAYS
 from controller.planner.load import STEP_S, LoadHistory
 from controller.pvforecast import PvForecast, PvForecaster, PvForecastError
 from controller.tariff.calendar import TariffCalendar
@@ -61,6 +64,7 @@ log = structlog.get_logger("vrfb_ems.plan")
 
 F64 = npt.NDArray[np.float64]
 PLAN_JOB_ID: Final = "plan-replan"
+HISTORY_DAYS: Final = LOAD_DAYS  # read from the telemetry at start
 PV_DAYS: Final = 8  # persistence looks at the last full day: a week and a day of quarter hours is plenty
 SOLVE_MARGIN_S: Final = 5.0  # the worker's answer is awaited this much past the solve's own deadline
 FORECAST_MARGIN_S: Final = 5.0
@@ -147,6 +151,7 @@ class PlanService:
         self._pv: dict[int, tuple[float, int]] = {}  # measured PV per quarter hour: sum, count
         self._pv_newest = -(2**62)
         self.soc: float | None = None
+        self.first_utc: float | None = None  # this run's first cycle
         self._outcome = _Outcome(None, None, "no plan yet")
         self._lock = threading.Lock()
         self.plans = 0
@@ -207,16 +212,23 @@ class PlanService:
         """A sink of the loop: the measured load, PV and SOC."""
         if record.load_w is not None:
             self.history.add(record.t_utc, record.load_w)
-        if record.pv_w is not None and math.isfinite(record.pv_w):
-            q = math.floor(record.t_utc / STEP_S)
-            s, n = self._pv.get(q, (0.0, 0))
-            self._pv[q] = (s + record.pv_w, n + 1)
-            if q > self._pv_newest:
-                self._pv_newest = q
-                if len(self._pv) > (PV_DAYS + 1) * 96:
-                    for old in [k for k in self._pv if k < q - PV_DAYS * 96]:
-                        del self._pv[old]
+        if record.pv_w is not None:
+            self._add_pv(record.t_utc, record.pv_w)
         self.soc = record.soc if record.soc is not None and math.isfinite(record.soc) else None
+        if self.first_utc is None:
+            self.first_utc = record.t_utc
+
+    def _add_pv(self, t_utc: float, pv_w: float) -> None:
+        if not (math.isfinite(t_utc) and math.isfinite(pv_w)):
+            return
+        q = math.floor(t_utc / STEP_S)
+        s, n = self._pv.get(q, (0.0, 0))
+        self._pv[q] = (s + pv_w, n + 1)
+        if q > self._pv_newest:
+            self._pv_newest = q
+            if len(self._pv) > (PV_DAYS + 1) * 96:
+                for old in [k for k in self._pv if k < q - PV_DAYS * 96]:
+                    del self._pv[old]
 
     def guidance(self, t_utc: float) -> Guidance:
         """The plan's word for the instant; `NO_PLAN` without a plan or past its horizon."""
@@ -230,6 +242,26 @@ class PlanService:
     @property
     def running(self) -> bool:
         return self._running is not None and not self._running.done()
+
+    # -- the history before this run
+
+    async def seed(self, telemetry_db: str | Path, before_utc: float | None = None) -> int:
+        """Feed the load and PV forecasts with what earlier runs measured: the telemetry's last
+        `HISTORY_DAYS` days before `before_utc` (default now), read on a worker thread and added here, on the
+        event loop. The rows read; 0 when there is no telemetry (logged, never raised)."""
+        end = self._clock() if before_utc is None else before_utc
+        start = end - HISTORY_DAYS * 86400.0
+        try:
+            rows = await asyncio.to_thread(read_cycles, telemetry_db, start, end, ("load_w", "pv_w"))
+        except Exception as exc:  # no file yet, unreadable: the forecasts start from this run
+            log.info("plan.history_unavailable", error=f"{type(exc).__name__}: {exc}"[:300])
+            return 0
+        t = np.asarray(rows["t_utc"], dtype=np.float64)
+        self.history.add_series(t, np.asarray(rows["load_w"], dtype=np.float64))
+        for when, pv in zip(t.tolist(), np.asarray(rows["pv_w"], dtype=np.float64).tolist(), strict=True):
+            self._add_pv(when, pv)
+        log.info("plan.history_loaded", rows=int(t.size), days=HISTORY_DAYS)
+        return int(t.size)
 
     # -- the job's side
 
