@@ -247,21 +247,20 @@ class PlanService:
 
     async def seed(self, telemetry_db: str | Path, before_utc: float | None = None) -> int:
         """Feed the load and PV forecasts with what earlier runs measured: the telemetry's last
-        `HISTORY_DAYS` days before `before_utc` (default now), read on a worker thread and added here, on the
-        event loop. The rows read; 0 when there is no telemetry (logged, never raised)."""
+        `HISTORY_DAYS` days before `before_utc` (default now), read and averaged by quarter hour on a worker
+        thread, added here, on the event loop. The rows read; 0 without telemetry (logged, never raised)."""
         end = self._clock() if before_utc is None else before_utc
         start = end - HISTORY_DAYS * 86400.0
         try:
-            rows = await asyncio.to_thread(read_cycles, telemetry_db, start, end, ("load_w", "pv_w"))
+            rows, load, pv = await asyncio.to_thread(_history, telemetry_db, start, end)
         except Exception as exc:  # no file yet, unreadable: the forecasts start from this run
             log.info("plan.history_unavailable", error=f"{type(exc).__name__}: {exc}"[:300])
             return 0
-        t = np.asarray(rows["t_utc"], dtype=np.float64)
-        self.history.add_series(t, np.asarray(rows["load_w"], dtype=np.float64))
-        for when, pv in zip(t.tolist(), np.asarray(rows["pv_w"], dtype=np.float64).tolist(), strict=True):
-            self._add_pv(when, pv)
-        log.info("plan.history_loaded", rows=int(t.size), days=HISTORY_DAYS)
-        return int(t.size)
+        self.history.add_series(*load)  # a few hundred quarter means: little work on the event loop
+        for when, mean in zip(*(a.tolist() for a in pv), strict=True):
+            self._add_pv(when, mean)
+        log.info("plan.history_loaded", rows=rows, days=HISTORY_DAYS)
+        return rows
 
     # -- the job's side
 
@@ -409,6 +408,24 @@ def _inputs(config: Config) -> tuple[object, ...]:
     """What the calendar and the PV forecaster are made of."""
     plan = config.setpoints.plan.forecast
     return (config.tariff, config.site, config.forecast, plan, config.devices.pv_inverter)
+
+
+def _history(db: str | Path, start: float, end: float) -> tuple[int, tuple[F64, F64], tuple[F64, F64]]:
+    """The telemetry's load and PV in [start, end) as 15-min means (the worker thread's part of `seed`):
+    the rows read, (quarter midpoints, mean load), (quarter midpoints, mean PV)."""
+    rows = read_cycles(db, start, end, ("load_w", "pv_w"))
+    t = np.asarray(rows["t_utc"], dtype=np.float64)
+    return int(t.size), _quarter_means(t, rows["load_w"]), _quarter_means(t, rows["pv_w"])
+
+
+def _quarter_means(t_utc: F64, values: npt.NDArray[Any]) -> tuple[F64, F64]:
+    w = np.asarray(values, dtype=np.float64)
+    ok = np.isfinite(t_utc) & np.isfinite(w)
+    if not ok.any():
+        return np.zeros(0), np.zeros(0)
+    quarters, where = np.unique(np.floor(t_utc[ok] / STEP_S), return_inverse=True)
+    means = np.bincount(where, weights=w[ok]) / np.bincount(where)
+    return quarters * STEP_S + 0.5 * STEP_S, np.asarray(means, dtype=np.float64)
 
 
 class _NotPlanned(Exception):
