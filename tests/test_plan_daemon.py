@@ -46,6 +46,9 @@ from tests.test_tariff_config import BI_DAILY
 pytestmark = pytest.mark.slow  # the plant, a daemon process, a browser: left out by `tasks.py test --fast`
 
 WAIT_S = 60.0  # generous: nothing here asserts on speed
+# from 04:00 the 4 h of vazio left are too few to fill the battery at the grid charge's power: the plan
+# charges at every step (with the whole night ahead, which steps it takes is the LP's choice)
+LATE_H = 4.0
 CHARGE_RAMP_CYCLES = 320  # 3 kW at the ramp limit (10 %/min of the PV nameplate), then on
 SETTLE = 3  # cycles for the command to leave the ramp control's path once the guidance changes
 LOAD_W = 1000.0
@@ -65,9 +68,10 @@ def plan_config(*, dear: float | None = None, **plan: Any) -> Config:
 
 
 @contextlib.asynccontextmanager
-async def night_plant(config: Config) -> AsyncIterator[Plant]:
-    """The plant at midnight: no PV, a 1000 W load (the paper's rule discharges the battery to cover it)."""
-    profiles = flat_profiles(pv_w=0.0, load_w=LOAD_W, hours=3.0)
+async def night_plant(config: Config, start_h: float = 0.0) -> AsyncIterator[Plant]:
+    """The plant at `start_h` past midnight: no PV, a 1000 W load (the paper's rule discharges the battery
+    to cover it)."""
+    profiles = flat_profiles(pv_w=0.0, load_w=LOAD_W, hours=3.0, t0_utc=T0_UTC + 3600.0 * start_h)
     async with Plant(config, "stepped", profiles=profiles, meters_port=0, inverter_port=0,
                      control_port=0) as p:  # fmt: skip
         yield p
@@ -102,8 +106,8 @@ class Loop:
 
 
 @contextlib.asynccontextmanager
-async def running(config: Config, **service: Any) -> AsyncIterator[Loop]:
-    async with night_plant(config) as plant:
+async def running(config: Config, start_h: float = 0.0, **service: Any) -> AsyncIterator[Loop]:
+    async with night_plant(config, start_h) as plant:
         loop = Loop(plant, **service)
         try:
             yield loop
@@ -163,7 +167,7 @@ async def test_a_plan_that_holds_the_soc_in_vazio_keeps_the_battery_from_dischar
 
 
 async def test_a_planned_grid_charge_charges_the_battery_from_the_grid() -> None:
-    async with running(plan_config(dear=0.5)) as h:  # dear days: filling up at night pays
+    async with running(plan_config(dear=0.5), LATE_H) as h:  # dear days: filling up at night pays
         await h.cycles(1)
         assert await h.replan()
         followed = h.service.followed
@@ -193,7 +197,7 @@ async def test_a_live_edit_that_rebuilds_the_setpoints_keeps_the_plan() -> None:
 
 
 async def test_a_live_edit_of_the_tariff_takes_effect_at_the_next_replan() -> None:
-    async with running(plan_config()) as h:
+    async with running(plan_config(), LATE_H) as h:
         await h.cycles(1)
         assert await h.replan()
         t = h.rec.records[-1].t_utc
@@ -327,7 +331,7 @@ async def test_a_slow_solve_does_not_hold_the_loop_up() -> None:
 
 
 async def test_the_status_shows_the_plan_in_force_and_why_there_is_none() -> None:
-    async with running(plan_config(dear=0.5)) as h:
+    async with running(plan_config(dear=0.5), LATE_H) as h:
         first = await h.cycles(1)
         view = LiveView(h.config, plan=h.service)
         view.cycle(first[-1], None)
@@ -342,7 +346,7 @@ async def test_the_status_shows_the_plan_in_force_and_why_there_is_none() -> Non
     assert len(plan["steps"]["t_utc"]) == 192 and plan["steps"]["import_price"][0] == 0.0958
     text = format_status("http://x", Status(200, doc))
     lines = text.splitlines()
-    [head] = [line for line in lines if line.startswith("plan in force: made 2018-01-01 00:00")]
+    [head] = [line for line in lines if line.startswith("plan in force: made 2018-01-01 04:00")]
     assert "optimal" in head and "PV forecast ipma-class" in head and "kWh planned" in head
     steps = [line for line in lines if line.startswith("  ") and " SOC " in line]
     assert len(steps) == 8 and "import 0.0958 EUR/kWh" in steps[0] and "grid charge 3000 W" in steps[0]
