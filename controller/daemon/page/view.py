@@ -2,8 +2,8 @@
 
 A sink of the control loop (in-memory work only): the latest cycle, each device's faults and since when,
 the night-charge decision in force (the one the core is given for the night the cycle belongs to), the
-configuration in force, counts since the start. The HTTP threads read it (`now`, `status`, `config`)
-under a lock held only to copy a few references.
+plan in force (scm-rr-plan), the configuration in force, counts since the start. The HTTP threads read
+it (`now`, `status`, `config`) under a lock held only to copy a few references.
 """
 
 from __future__ import annotations
@@ -35,6 +35,12 @@ class Decisions(Protocol):
     """Where the decision of a night is looked up (`ForecastService`)."""
 
     def decision_for(self, date: dt.date) -> ForecastDecision | None: ...
+
+
+class PlanSummary(Protocol):
+    """The plan in force (`controller.daemon.plan.PlanService`): None when the strategy does not plan."""
+
+    def summary(self, t_utc: float | None) -> dict[str, Any] | None: ...
 
 
 ForecastListener = Callable[["ForecastDecision | None", "float | None"], None]
@@ -82,6 +88,8 @@ class LiveView:
         The device names the loop uses in its faults.
     wall_clock : callable
         UTC seconds (the uptime is on the wall clock, whatever clock the loop runs on).
+    plan : PlanSummary, optional
+        scm-rr-plan's plans (`controller.daemon.plan.PlanService`): ``plan`` in `now` (None without).
     """
 
     def __init__(
@@ -94,6 +102,7 @@ class LiveView:
         wall_clock: Callable[[], float] = time.time,
         config_path: str | None = None,
         cost: CostMeter | None = None,
+        plan: PlanSummary | None = None,
     ) -> None:
         # which daemon this is: `vrfb-ems status` names it, so it never reports another instance silently
         self.identity = {
@@ -103,6 +112,7 @@ class LiveView:
         }
         self._decisions = decisions
         self._cost = cost  # today's cost under the tariff; fed here, each cycle
+        self._plan = plan
         self._on_forecast = on_forecast
         self._wall_clock = wall_clock
         self.started_utc = wall_clock()
@@ -190,6 +200,8 @@ class LiveView:
             },
             "forecast": _forecast_json(cfg, night, decision),
             "cost": None if self._cost is None else self._cost.today(),  # None: no tariff configured
+            # scm-rr-plan: the plan in force, or why none (None under the other strategies)
+            "plan": None if self._plan is None else self._plan.summary(_t_utc(record)),
         }
         return doc
 
@@ -198,6 +210,10 @@ class LiveView:
         with self._lock:
             cfg, version = self._s.config, self._s.config_version
         return {"config_version": version, "config": cfg.model_dump(mode="json")}
+
+
+def _t_utc(record: CycleRecord | None) -> float | None:
+    return None if record is None else record.t_utc
 
 
 def _num(x: float | None, digits: int = 1) -> float | None:
