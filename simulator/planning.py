@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -145,7 +146,7 @@ class OfflinePlanner:
         start = dt.datetime.fromtimestamp(now, dt.UTC)
         hours = max(1, math.ceil((self._horizon_end(now) - math.floor(now / 3600.0) * 3600.0) / 3600.0))
         if self.spec.provider == "ipma-class":
-            return ipma_class_forecast(start, hours, self.config.site, self._ac_limit, self._cloudy.get,
+            return ipma_class_forecast(start, hours, self.config.site, self._ac_limit, self._known(now),
                                        issued=start)  # fmt: skip
         if self.spec.provider == "persistence":
             t = np.concatenate(self._pv_t) if self._pv_t else np.zeros(0)
@@ -156,6 +157,18 @@ class OfflinePlanner:
         if self.spec.sigma is None:
             return oracle_forecast(series, start, hours, issued=start)
         return noisy_oracle_forecast(series, start, hours, self.spec.sigma, self._seed, issued=start)
+
+    def _known(self, now: float) -> Callable[[dt.date], bool | None]:
+        """The IPMA class of a local date as the daemon has it at `now`: from that date's night decision
+        (`setpoints.night_charge.decision_time`) on, not before (`controller.daemon.plan.ipma_classes`)."""
+        tz = self.config.site.tz
+        decision = self.config.setpoints.night_charge.decision_time
+
+        def cloudy_for(date: dt.date) -> bool | None:
+            decided = dt.datetime.combine(date, decision, tzinfo=tz).timestamp()
+            return self._cloudy.get(date) if now >= decided else None
+
+        return cloudy_for
 
     def _load(self) -> Any:
         if self.spec.provider in ("oracle", "noisy-oracle"):

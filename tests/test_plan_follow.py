@@ -218,7 +218,7 @@ def test_a_plan_that_cannot_be_made_falls_back_to_the_paper_rule_and_the_run_goe
                     "--start", "2018-01-02T00:00:00Z", "--end", "2018-01-03T12:00:00Z")  # fmt: skip
     assert done.returncode == 0, done.stderr
     plan = json.loads((tmp_path / "out" / "kpis.json").read_text())["scm-rr-plan"]["meta"]["plan"]
-    assert plan["failures"] > 0 and "prices no step" in plan["first_failure"]
+    assert plan["failures"] > 0 and "does not price the step" in plan["first_failure"]
     assert 0 < plan["steps_without_plan_pct"] < 100 and plan["plans"] > 0
 
 

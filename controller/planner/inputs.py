@@ -5,6 +5,7 @@ The builders `controller.planner.cycle.plan_cycle` calls (the daemon and the sim
 
 from __future__ import annotations
 
+import datetime as dt
 import math
 
 import numpy as np
@@ -34,9 +35,8 @@ def step_prices(calendar: TariffCalendar, t_utc: FloatArray) -> tuple[FloatArray
     codes = calendar.lookup(t_utc)
     if (codes == UNPRICED).any():
         first = float(t_utc[int(np.argmax(codes == UNPRICED))])
-        raise PlanError(
-            f"planner: the tariff prices no step from {first:.0f} s UTC on (before its first schedule)"
-        )
+        when = dt.datetime.fromtimestamp(first, dt.UTC).isoformat(timespec="minutes")
+        raise PlanError(f"planner: the tariff does not price the step of {when} (before its first schedule)")
     return calendar.import_price[codes], calendar.export_price[codes]
 
 
