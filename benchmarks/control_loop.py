@@ -69,6 +69,7 @@ from simulator.hil import (
     wait_for_plant,
 )
 
+ROOT = Path(__file__).resolve().parents[1]
 SLOW_PERIOD_S = 2.0
 FAST_PERIOD_S = 0.1
 SAMPLE_EVERY_S = 0.25
@@ -422,6 +423,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", choices=["slow", "fast"], help="run one period only")
     parser.add_argument("--keep", metavar="DIR", help="keep the run folders (logs, telemetry) under DIR")
     parser.add_argument(
+        "--plan",
+        action="store_true",
+        help="strategy scm-rr-plan on config/examples/tariff-pt-bi-daily.yaml (ipma-class, a plan every "
+        "5 min, the first at start): the loop while the planner solves beside it (instead of --config)",
+    )
+    parser.add_argument(
         "--page",
         action="store_true",
         help="the live page's cost: 2 s period twice, without and with the page read (see above)",
@@ -442,6 +449,8 @@ def main(argv: list[str] | None = None) -> int:
     code = 0
     with contextlib.ExitStack() as stack:
         root = Path(args.keep) if args.keep else Path(stack.enter_context(tempfile.TemporaryDirectory()))
+        if args.plan:
+            args.config = str(plan_config(root))
         if args.page:
             return page_runs(args, root, slow)
         for period, cycles, name in runs:
@@ -455,6 +464,20 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             print(json.dumps(result), flush=True)
     return code
+
+
+def plan_config(root: Path) -> Path:
+    """The `--plan` configuration: the bi-horário example under scm-rr-plan, planned every 5 min."""
+    doc = yaml.safe_load(
+        (ROOT / "config" / "examples" / "tariff-pt-bi-daily.yaml").read_text(encoding="utf-8")
+    )
+    doc.setdefault("setpoints", {}).update(
+        {"strategy": "scm-rr-plan", "plan": {"forecast": "ipma-class", "replan_min": 5}}
+    )
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / "plan-config.yaml"
+    path.write_text(yaml.safe_dump(doc, allow_unicode=True), encoding="utf-8")
+    return path
 
 
 def page_runs(args: argparse.Namespace, root: Path, cycles: int) -> int:

@@ -456,8 +456,9 @@ def simulate(
     """Run one strategy over the profiles; `progress(n_steps_done)` is called after each chunk.
 
     `response` defaults to the site's lagged response (`Response.for_site`). scm-rr-plan plans as the daemon
-    does with ``setpoints.plan.forecast: ipma-class`` and no telemetry yet: the IPMA classes of `forecast`,
-    the load measured in the run, a horizon that does not know the run's end (`simulator.planning`).
+    does with ``setpoints.plan.forecast: ipma-class``, started with the run: the IPMA classes of `forecast`
+    from its first night decision on, the load measured in the run, a horizon that does not know the run's
+    end (`simulator.planning`).
     """
     n = len(profiles.t_utc)
     t_utc = np.ascontiguousarray(profiles.t_utc, dtype=np.float64)
@@ -466,7 +467,8 @@ def simulate(
         from controller.pvforecast import ForecastSpec
         from simulator.planning import OfflinePlanner
 
-        planner = OfflinePlanner(config, ForecastSpec("ipma-class"), dict(forecast.cloudy), None)
+        planner = OfflinePlanner(config, ForecastSpec("ipma-class"), dict(forecast.cloudy), None,
+                                 run_start_utc=float(t_utc[0]))  # fmt: skip
     run = StrategyRun(config, strategy, forecast, float(t_utc[0]), float(t_utc[-1]), profiles.period_s,
                       response=response, planner=planner)  # fmt: skip
     pv = np.ascontiguousarray(profiles.pv_w, dtype=np.float64)

@@ -41,6 +41,9 @@ from controller.tariff.calendar import TariffCalendar
 
 F64 = npt.NDArray[np.float64]
 
+IPMA_ISSUE_DAYS = 5
+"""Days in one IPMA daily issue, from its own date on (the daemon fetches one at each night decision)."""
+
 
 @dataclass
 class Truth:
@@ -101,6 +104,17 @@ class PlanStats:
         }
 
 
+def first_decision_date(config: Config, t_utc: float) -> dt.date:
+    """The local date of the first night decision (`setpoints.night_charge.decision_time`) at or after
+    `t_utc`."""
+    tz = config.site.tz
+    decision = config.setpoints.night_charge.decision_time
+    day = dt.datetime.fromtimestamp(t_utc, tz).date()
+    if dt.datetime.combine(day, decision, tzinfo=tz).timestamp() < t_utc:
+        day += dt.timedelta(days=1)
+    return day
+
+
 class OfflinePlanner:
     """Plans on a simulated clock: `before(t, soc, sp)` at each quarter hour writes the plan's guidance
     for the coming steps into the setpoint record (solving again when `replan_min` has passed);
@@ -109,6 +123,7 @@ class OfflinePlanner:
     def __init__(
         self, config: Config, spec: ForecastSpec, cloudy: dict[dt.date, bool], truth: Truth | None,
         *, seed: int = 0, load_before: tuple[F64, F64] | None = None, run_end_utc: float | None = None,
+        run_start_utc: float | None = None,
     ) -> None:  # fmt: skip
         if spec.provider == "open-meteo":
             raise PlanError("forecast open-meteo is the daemon's (a live API): offline, give ipma-class, "
@@ -130,6 +145,8 @@ class OfflinePlanner:
         self.followed: FollowedPlan | None = None
         self.stats = PlanStats(str(spec))
         self._ac_limit = ac_limit_w(config)
+        # a run that starts with the daemon: its first IPMA issue is fetched at the first night decision
+        self._first_fetch = None if run_start_utc is None else first_decision_date(config, run_start_utc)
         # the plan's horizon ends with the run (a backtest's convention: energy bought for after the study
         # would be a cost without its use), and with the truth's data for the oracles
         ends = [e for e in (run_end_utc, None if truth is None else float(truth.t_utc[-1] + STEP_S)) if e]
@@ -159,14 +176,20 @@ class OfflinePlanner:
         return noisy_oracle_forecast(series, start, hours, self.spec.sigma, self._seed, issued=start)
 
     def _known(self, now: float) -> Callable[[dt.date], bool | None]:
-        """The IPMA class of a local date as the daemon has it at `now`: from that date's night decision
-        (`setpoints.night_charge.decision_time`) on, not before (`controller.daemon.plan.ipma_classes`)."""
+        """The IPMA class of a local date as the daemon has it at `now`: from the issue it fetches at the
+        night decision (`setpoints.night_charge.decision_time`) of a date up to `IPMA_ISSUE_DAYS` - 1
+        days before, not earlier (`controller.daemon.plan.ipma_classes`)."""
         tz = self.config.site.tz
         decision = self.config.setpoints.night_charge.decision_time
+        ahead = dt.timedelta(days=IPMA_ISSUE_DAYS - 1)
+        first = self._first_fetch
 
         def cloudy_for(date: dt.date) -> bool | None:
-            decided = dt.datetime.combine(date, decision, tzinfo=tz).timestamp()
-            return self._cloudy.get(date) if now >= decided else None
+            if first is not None and date < first:
+                return None  # before the run's first fetch: a fresh daemon has no issue of it
+            issue = date - ahead if first is None else max(date - ahead, first)
+            fetched = dt.datetime.combine(issue, decision, tzinfo=tz).timestamp()
+            return self._cloudy.get(date) if now >= fetched else None
 
         return cloudy_for
 

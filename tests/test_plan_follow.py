@@ -262,3 +262,42 @@ def test_the_whole_array_simulation_plans_too() -> None:
     r = simulate_arrays(cfg, profiles, Strategy.SCM_RR_PLAN, CloudyDays("none", {}))
     assert r.meta["plan"]["plans"] == 96 and r.meta["plan"]["failures"] == 0
     assert (r.mode == int(Mode.PLAN_CHARGE)).any()
+
+
+def test_the_daemons_ipma_class_of_a_date_is_its_decision_else_the_newest_issue() -> None:
+    from controller.daemon.forecast.decision import ForecastDecision
+    from controller.daemon.plan import ipma_classes
+
+    today, tomorrow, later = dt.date(2018, 1, 2), dt.date(2018, 1, 3), dt.date(2018, 1, 9)
+
+    class Service:
+        def decision_for(self, date: dt.date) -> ForecastDecision | None:
+            if date != today:
+                return None
+            return ForecastDecision(today, today, 1, cloudy=False, fallback_used=False, reason="clear")
+
+        def weather_type(self, date: dt.date) -> int | None:
+            return {today: 4, tomorrow: 4}.get(date)  # the issue's own type for today is overruled
+
+    cloudy_for = ipma_classes(Service(), frozenset({4, 5}))
+    assert (cloudy_for(today), cloudy_for(tomorrow), cloudy_for(later)) == (False, True, None)
+    assert ipma_classes(None)(today) is None
+
+
+def test_offline_the_ipma_class_is_known_as_a_daemon_started_with_the_run_knows_it() -> None:
+    from controller.pvforecast import ForecastSpec
+    from simulator.planning import OfflinePlanner
+
+    cfg = load_config(BI_DAILY)
+    cloudy = {dt.date(2018, 1, d): True for d in range(1, 12)}
+    start = dt.datetime(2018, 1, 2, 10, tzinfo=dt.UTC).timestamp()  # after the 2nd's decision (01:30)
+    fresh = OfflinePlanner(cfg, ForecastSpec("ipma-class"), cloudy, None, run_start_utc=start)
+    steady = OfflinePlanner(cfg, ForecastSpec("ipma-class"), cloudy, None)
+    at = fresh._known(start)
+    assert (at(dt.date(2018, 1, 2)), at(dt.date(2018, 1, 3))) == (None, None)  # no issue fetched yet
+    night = fresh._known(dt.datetime(2018, 1, 3, 1, 31, tzinfo=dt.UTC).timestamp())
+    assert [night(dt.date(2018, 1, d)) for d in (2, 3, 7, 8)] == [None, True, True, None]  # 5 days
+    assert (
+        steady._known(start)(dt.date(2018, 1, 6)) is True
+        and steady._known(start)(dt.date(2018, 1, 7)) is None
+    )

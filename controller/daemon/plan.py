@@ -75,24 +75,34 @@ Solver = Callable[..., FollowedPlan]
 
 
 class Decisions(Protocol):
-    """Where the IPMA decision of a night is looked up (`ForecastService`)."""
+    """Where the IPMA decision of a night and IPMA's forecast of a date are looked up (`ForecastService`)."""
 
     def decision_for(self, date: dt.date) -> ForecastDecision | None: ...
+
+    def weather_type(self, date: dt.date) -> int | None: ...
 
 
 def enabled(config: Config) -> bool:
     return config.setpoints.strategy == Strategy.SCM_RR_PLAN
 
 
-def ipma_classes(decisions: Decisions | None) -> Callable[[dt.date], bool | None]:
-    """The IPMA class of a local date for ``ipma-class``, from the night decisions: a decision that rests
-    on a forecast (``forecast``, ``last-good``) of that date; a fallback policy's "charge" is no class."""
+def ipma_classes(
+    decisions: Decisions | None, cloudy_types: frozenset[int] = frozenset()
+) -> Callable[[dt.date], bool | None]:
+    """The IPMA class of a local date for ``ipma-class``: the night decision of that date where it rests
+    on a forecast (``forecast``, ``last-good``; a fallback policy's "charge" is no class), else IPMA's
+    forecast of the date in the newest issue fetched (an issue holds up to 5 days: at 01:30 the plan
+    learns tomorrow's class too, which it needs in the evening's vazio), cloudy when its idWeatherType is
+    in `cloudy_types` (setpoints.cloudy_weather_types)."""
 
     def cloudy_for(date: dt.date) -> bool | None:
-        d = None if decisions is None else decisions.decision_for(date)
-        if d is None or d.forecast_date != date or d.basis not in ("forecast", "last-good"):
+        if decisions is None:
             return None
-        return d.cloudy
+        d = decisions.decision_for(date)
+        if d is not None and d.forecast_date == date and d.basis in ("forecast", "last-good"):
+            return d.cloudy
+        kind = decisions.weather_type(date)
+        return None if kind is None else kind in cloudy_types
 
     return cloudy_for
 
@@ -183,10 +193,13 @@ class PlanService:
         if spec == "open-meteo":
             self._forecaster = FallbackForecaster(
                 make_forecaster("open-meteo", config),
-                make_forecaster("ipma-class", config, cloudy_for=ipma_classes(self._decisions)),
+                make_forecaster("ipma-class", config, cloudy_for=self._classes(config)),
             )
         elif spec == "ipma-class":
-            self._forecaster = make_forecaster("ipma-class", config, cloudy_for=ipma_classes(self._decisions))
+            self._forecaster = make_forecaster("ipma-class", config, cloudy_for=self._classes(config))
+
+    def _classes(self, config: Config) -> Callable[[dt.date], bool | None]:
+        return ipma_classes(self._decisions, config.setpoints.cloudy_weather_types)
 
     def apply_config(self, config: Config) -> None:
         """A live edit: the next replan plans with it (the tariff, the forecast, the plan's settings)."""

@@ -22,7 +22,7 @@ from controller.daemon.forecast.decision import (
 )
 from controller.daemon.forecast.errors import ForecastError, ForecastErrorKind, short
 from controller.daemon.forecast.freshness import age_reference, fresh_when_fetched, stale_age_h, stale_error
-from controller.daemon.forecast.ipma import IpmaDaily
+from controller.daemon.forecast.ipma import NO_INFORMATION, IpmaDaily
 from controller.daemon.forecast.nights import NightWindow, coming_night_date, night_window
 from controller.daemon.forecast.store import (
     DECISIONS_FILE,
@@ -92,6 +92,15 @@ class ForecastService:
 
     def decision_for(self, date: dt.date) -> ForecastDecision | None:
         return self._decisions.get(date)
+
+    def weather_type(self, date: dt.date) -> int | None:
+        """IPMA's idWeatherType for `date` in the newest forecast fetched that has it (an issue holds up to
+        5 days), None when none has it or it carries no information (-99, 0)."""
+        for good in self._recent:  # newest first
+            day = good.daily.day(date)
+            if day is not None:
+                return None if day.id_weather_type in NO_INFORMATION else int(day.id_weather_type)
+        return None
 
     def running(self, date: dt.date) -> bool:
         """Whether a run for the night of `date` has begun and not ended."""
