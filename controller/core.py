@@ -436,6 +436,8 @@ def step(
         if ramp_control and not limiter:  # curtailment serves the limiter and the caps, not the paper
             cmd, mode, reason, flags = _paper(pv_w, load_w, soc, p_charge_avail_w, p_discharge_avail_w, ma,
                                               flags, sp)  # fmt: skip
+            if planned and mode == MODE_SCM and cmd > 0.0 and soc <= sp.plan_floor_soc:
+                cmd, reason = 0.0, REASON_PLAN_HOLD  # the plan keeps this energy for dearer hours
             return cmd, mode, reason, flags, no_limit(st)
         if limiter:  # SCM leaves the reserve at each end of the window to the limiter
             lo, hi = soc_min + sp.soc_reserve, soc_max - sp.soc_reserve

@@ -57,6 +57,15 @@ def test_a_plan_floor_holds_the_battery_and_scm_spends_above_it() -> None:
     assert (stored.command_w, stored.mode) == (-2000.0, Mode.SCM)
 
 
+def test_the_floor_holds_under_the_papers_ramp_method_too() -> None:
+    setpoints = Setpoints(strategy=Strategy.SCM_RR_PLAN, ramp_control=RampControl(method="paper"))
+    sp = setpoint_record(setpoints, Battery(), Site())
+    apply(sp, Guidance(floor_soc=0.40, charge_w=0.0, charge_soc=0.40))
+    held = one(sp, pv=0.0, load=1200.0, soc=0.40, t=t_local(23))
+    assert (held.command_w, held.mode, held.reason) == (0.0, Mode.SCM, Reason.PLAN_HOLD)
+    assert one(sp, pv=0.0, load=1200.0, soc=0.45, t=t_local(23)).command_w == 1200.0
+
+
 def test_a_planned_grid_charge_adds_to_the_surplus_and_stops_at_its_soc() -> None:
     sp = plan_sp(Guidance(floor_soc=0.30, charge_w=2000.0, charge_soc=0.35))
     night = one(sp, pv=0.0, load=800.0, soc=0.30, t=t_local(3))
