@@ -6,7 +6,8 @@ At start (the first cycle that knows the SOC) and every `setpoints.plan.replan_m
 the 01:30 forecast job; none unless the strategy is scm-rr-plan) `replan`:
 
 1. asks the PV forecast of `setpoints.plan.forecast` (``open-meteo`` with ``ipma-class`` behind it,
-   ``ipma-class`` from the night decisions' IPMA classes, or ``persistence`` from the PV measured here),
+   ``ipma-class`` from IPMA's classes (the night decisions, the newest issue), or ``persistence`` from
+   the PV measured here),
    awaited under a deadline longer than the provider's own worst case, so that a failing Open-Meteo
    still leaves time for its fallback;
 2. runs `controller.planner.cycle.plan_cycle`, the function the offline simulator runs

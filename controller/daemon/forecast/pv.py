@@ -7,7 +7,8 @@ request (`client.get_within`, as for IPMA), retries with a doubling delay
 (`openmeteo.parse_hourly`: status, JSON shape, lengths, NaN, location) and that it covers the window, then
 converts it to PV power with pvlib (`controller.pvforecast.pv_from_poa`). `FallbackForecaster` asks one
 provider and, on any error, another, and says which answered and why in a ``pv_forecast.fallback`` event
-and in the forecast's ``fallback_reason``. Nothing here is wired into the night charge yet.
+and in the forecast's ``fallback_reason``. The planner of scm-rr-plan asks these
+(`controller.daemon.plan`); the night charge of the paper's rule does not.
 """
 
 from __future__ import annotations
