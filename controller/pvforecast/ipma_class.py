@@ -3,6 +3,7 @@ energy estimate: the clear-sky PV of the site scaled by a factor per class (pure
 
 from __future__ import annotations
 
+import asyncio
 import datetime as dt
 import zoneinfo
 from collections.abc import Callable
@@ -61,6 +62,9 @@ class IpmaClassForecaster:
         self._site, self._ac_limit_w, self._cloudy_for, self._clock = site, ac_limit_w, cloudy_for, clock
 
     async def forecast(self, start: dt.datetime, hours: int) -> PvForecast:
-        return ipma_class_forecast(
-            start, hours, self._site, self._ac_limit_w, self._cloudy_for, issued=self._clock()
-        )
+        # on a worker thread: the clear sky's first call imports pvlib and reads its turbidity table (about
+        # a second), which the daemon's event loop must not wait for
+        return await asyncio.to_thread(
+            ipma_class_forecast, start, hours, self._site, self._ac_limit_w, self._cloudy_for,
+            issued=self._clock(),
+        )  # fmt: skip

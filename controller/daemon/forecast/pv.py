@@ -96,7 +96,9 @@ class OpenMeteoForecaster:
                 f"the answer lacks {int((~covered).sum())} of the {hours} hours asked, from {first}",
             )
         where = np.searchsorted(answer.t_utc, t)  # every step is there: its index in the answer
-        power = pv_from_poa(answer.gti_w_m2[where], answer.temp_air_c[where], self._site.pv, self._ac_limit_w)
+        power = await asyncio.to_thread(  # off the event loop: pvlib's first import takes about a second
+            pv_from_poa, answer.gti_w_m2[where], answer.temp_air_c[where], self._site.pv, self._ac_limit_w
+        )
         return PvForecast(t, power, HOUR_S, self.name, self._clock())
 
     async def _get(self, url: str) -> OpenMeteoHourly:
