@@ -47,3 +47,13 @@ def test_a_stepped_run_falls_back_without_a_plan_then_follows_the_plans(tmp_path
     assert modes.get("plan-charge", 0) > 0 and first_planned >= 1514937600.0, midnight  # only once planned
     verdict = json.loads((out / "hil_vs_sim.json").read_text())["verdict"]
     assert verdict["pass"], verdict
+    report = subprocess.run(
+        [sys.executable, "-m", "controller.cli", "report", "--db", str(out / "telemetry.sqlite"),
+         "--out", str(tmp_path / "report"), "--daily-after", "0.1", "--no-plots", "--export", "none"],
+        capture_output=True, text=True, timeout=300, check=False, cwd=ROOT,
+    )  # fmt: skip
+    assert report.returncode == 0, report.stderr
+    days = (tmp_path / "report" / "daily.csv").read_text().splitlines()
+    header, rows = days[0].split(","), [d.split(",") for d in days[1:]]
+    charged = sum(float(r[header.index("plan_charge_min")]) for r in rows)
+    assert charged == pytest.approx(modes["plan-charge"] * 2.0 / 60.0, abs=0.2)  # the report shows the plan

@@ -382,6 +382,15 @@ def _daily_row(date: dt.date, data: dict[str, npt.NDArray[Any]], r: dict[str, An
         night_charge_min=round(
             float(np.count_nonzero(data["mode"] == "night-charge")) * m["dt_nominal_s"] / 60, 1
         ),
+        # scm-rr-plan: the minutes the plan charged from the grid, and held the battery for dearer hours
+        plan_charge_min=round(
+            float(np.count_nonzero(data["mode"] == "plan-charge")) * m["dt_nominal_s"] / 60, 1
+        ),
+        plan_hold_min=round(
+            float(np.count_nonzero(data["reason"] == "plan-hold")) * m["dt_nominal_s"] / 60, 1
+        )
+        if "reason" in data
+        else None,
     )
     if "total_eur" in (r.get("cost") or {}):  # a tariff recorded with the rows
         row["cost_eur"] = round(float(r["cost"]["total_eur"]), 4)
