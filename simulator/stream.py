@@ -223,7 +223,7 @@ class _Run:
             if per_day.size > self.day_cost.size:
                 self.day_cost = np.concatenate([self.day_cost, np.zeros(per_day.size - self.day_cost.size)])
             self.day_cost[: per_day.size] += per_day
-        charging = (out.mode == core.MODE_NIGHT_CHARGE) | (out.mode == core.MODE_PLAN_CHARGE)
+        charging = out.mode == core.MODE_NIGHT_CHARGE  # the paper's rule (as `simulator.runs.evaluate`)
         if charging.any():
             self.nights.update(int(d) for d in np.unique(local_days(t[charging], tz)))
         if self.parts is not None:
