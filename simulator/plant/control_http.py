@@ -76,7 +76,8 @@ class ControlServer:
                 writer.close()
             if self._connections:
                 await asyncio.wait(list(self._connections), timeout=2.0)
-            await self._server.wait_closed()
+            with contextlib.suppress(TimeoutError):  # a connection that does not end cannot hold the stop
+                await asyncio.wait_for(self._server.wait_closed(), 2.0)
             self._server = None
 
     @property

@@ -69,7 +69,7 @@ from simulator.plant.inverter_commands import (
 )
 from simulator.plant.physics import GridShare, Physics, PhysicsError, ReplayedProfiles, Snapshot, UnitSpec
 from simulator.plant.pv_inverter import ServedPvInverter, model_of
-from simulator.plant.server import Framing, PlantModbusServer
+from simulator.plant.server import STOP_S, Framing, PlantModbusServer
 from simulator.plant.truth import TruthLog, TruthLogError
 
 log = logging.getLogger(__name__)
@@ -489,8 +489,8 @@ class Plant:
     async def stop(self) -> None:
         if self._task is not None:
             self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
+            # a deadline, and no suppressed CancelledError: a stop that is itself cancelled ends
+            await asyncio.wait({self._task}, timeout=STOP_S)
             self._task = None
         await self._close_servers()
         self._started = False

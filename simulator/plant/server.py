@@ -215,7 +215,8 @@ class PlantModbusServer:
             for task in stuck:
                 task.cancel()
         if server is not None:
-            await server.wait_closed()
+            with contextlib.suppress(TimeoutError):  # a connection that does not end cannot hold the stop
+                await asyncio.wait_for(server.wait_closed(), STOP_S)
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         task = asyncio.current_task()
