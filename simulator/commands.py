@@ -314,7 +314,10 @@ def _hil_args(p: argparse.ArgumentParser, *, hours: float, start: str, start_say
         "accelerated:N (default: stepped)",
     )
     p.add_argument(
-        "--strategy", default="scm-rr-wf", metavar="S", help="scm, scm-rr or scm-rr-wf (default: scm-rr-wf)"
+        "--strategy",
+        default="scm-rr-wf",
+        metavar="S",
+        help="scm, scm-rr, scm-rr-wf or scm-rr-plan (it needs a tariff) (default: scm-rr-wf)",
     )
     p.add_argument(
         "--start",
